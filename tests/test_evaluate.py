@@ -126,6 +126,48 @@ def test_score_stage_refuses_monitors_of_another_k(tmp_path):
     assert not (tmp_path / "s.parquet").exists()
 
 
+def _corrupt_layer(shard, layer):
+    """Flip one byte of a shard's activation file (past the .npy header): the data changes,
+    the file still loads."""
+    from earlywarn.trace import layer_file
+
+    f = shard / layer_file(layer)
+    b = bytearray(f.read_bytes())
+    b[-3] ^= 0xFF
+    f.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("stage", ["fit", "score"])
+def test_fit_and_score_refuse_an_activation_file_that_changed(tmp_path, stage):
+    """The offline stages check the activation files they read against the shard manifest."""
+    from earlywarn import stages
+    from earlywarn.monitors import save_monitors
+    from earlywarn.stages import Named
+    from earlywarn.trace import TraceError
+
+    ts, lab = shard_set(tmp_path / "s", [("occlusion", 0, 7, range(4))], layers=(1, 2))
+    _corrupt_layer(ts.paths[0], 2)
+    lp = LogisticProbe(MonitorMeta(policy="minivla", site="mlp.down_proj", layer=2, d=16, K=10))
+    lp.fit(np.random.default_rng(0).standard_normal((8, 16)).astype(np.float32), np.r_[np.zeros(4), np.ones(4)])
+    save_monitors(tmp_path / "m.npz", [lp])
+    lab.to_parquet(tmp_path / "lab.parquet")
+    (tmp_path / "split.json").write_text('{"protocol": "x", "folds": []}')
+    shards = [str(p) for p in ts.paths]
+    cfg = {"labels": {"horizon_k": 10, "negative_cap": 3.0, "seed": 0}, "capture": {"layers": "all"},
+           "fit": {"logistic_c": 1.0, "max_iter": 100}}
+    out = tmp_path / "out.bin"
+    with pytest.raises(TraceError, match=r"L02\.npy does not match its manifest checksum"):
+        if stage == "fit":
+            stages.fit(Named(split=str(tmp_path / "split.json"), labels=str(tmp_path / "lab.parquet"),
+                             shards=shards), Named(monitors=str(out)), Named(protocol="x", cfg=cfg),
+                       [str(tmp_path / "log")])
+        else:
+            stages.score(Named(monitors=str(tmp_path / "m.npz"), split=str(tmp_path / "split.json"),
+                               labels=[str(tmp_path / "lab.parquet")], shards=shards),
+                         Named(scores=str(out)), Named(protocol="x", cfg=cfg), [str(tmp_path / "log")])
+    assert not out.exists()
+
+
 def test_task_holdout_folds_are_pooled():
     rng = np.random.default_rng(3)
     rows = []

@@ -163,6 +163,18 @@ def _traces(paths):
     return TraceSet(list(paths))
 
 
+def _verify_layers(ts, layers) -> None:
+    """Check the sha256 of every shard's activation file of ``layers`` against its manifest
+    (a ``TraceError`` naming the file otherwise) before a stage reads them."""
+    import time
+
+    t0 = time.perf_counter()
+    for layer in layers:
+        ts.verify_layer(layer)
+    log.info("verified the activation checksums of %d layer(s) in %d shard(s) in %.1f s",
+             len(layers), len(ts.paths), time.perf_counter() - t0)
+
+
 def _labels_with_collection(paths: Mapping[str, str]):
     import pandas as pd
 
@@ -248,6 +260,7 @@ def fit(input, output, params, log_files):
         index = {str(p): i for i, p in enumerate(ts.paths)}
         layers = _resolve_layers(cfg, ts.layers, "capture")
         K = cfg["labels"]["horizon_k"]
+        _verify_layers(ts, layers)
         mons = []
         for fold in sp["folds"]:
             fe = lab[lab["episode_id"].isin(set(fold["fit"])) & lab["keep"]]
@@ -296,6 +309,7 @@ def score(input, output, params, log_files):
         lab = lab.drop_duplicates(["episode_id", "t"])
         ts = _traces(input.shards)
         layers = sorted({int(m.meta.layer) for m in mons})
+        _verify_layers(ts, layers)
         df = score_split(ts, lab, sp, mons, layers, progress=True)
         Path(output.scores).parent.mkdir(parents=True, exist_ok=True)
         df.to_parquet(output.scores, index=False)
