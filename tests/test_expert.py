@@ -39,6 +39,22 @@ def test_expert_succeeds_in_real_libero(physics_env, init):
     assert r["steps"] < 400
 
 
+@pytest.mark.parametrize("init", [0, 2])
+def test_noisy_expert_gripper_labels_do_not_chatter(physics_env, init):
+    """Two mugs, one grasp and one release each: the gripper label changes exactly 4 times
+    (close, open, close, open). Before the rim-grasp fix it blipped open for a step right
+    after each grasp and closed for a step during each release, and the cloned policy
+    learned to chatter its gripper."""
+    env, inits = physics_env
+    grip = []
+    r = run_expert_episode(env, inits[init], TASK, max_steps=400, noise=0.05, seed=11,
+                           on_step=lambda t, obs, label, executed: grip.append(label[6]))
+    assert r["success"], r
+    changes = np.flatnonzero(np.diff(np.asarray(grip)) != 0)
+    assert len(changes) == 4, changes
+    assert grip[0] == -1.0 and grip[-1] == -1.0
+
+
 def test_expert_does_not_succeed_without_acting(physics_env):
     # the success check is real: holding still for the same budget does not solve the task
     env, inits = physics_env

@@ -208,6 +208,7 @@ class ScriptedExpert:
         self._pads = [{m.geom_name2id(n) for n in grip.important_geoms[k]}
                       for k in ("left_fingerpad", "right_fingerpad")]
         self._finger_qpos = [m.get_joint_qpos_addr(j) for j in grip.joints]
+        self._finger_qvel = [m.get_joint_qvel_addr(j) for j in grip.joints]
         self.phase = ""
         self._geom_cache: dict = {}
 
@@ -235,6 +236,11 @@ class ScriptedExpert:
     def finger_width(self) -> float:
         q = self.sim.data.qpos
         return float(abs(q[self._finger_qpos[0]]) + abs(q[self._finger_qpos[1]])) / 2.0
+
+    def finger_opening_speed(self) -> float:
+        """d(finger_width)/dt in m/s: > 0 while the fingers open, < 0 while they close."""
+        q, v = self.sim.data.qpos, self.sim.data.qvel
+        return float(sum(np.sign(q[a]) * v[b] for a, b in zip(self._finger_qpos, self._finger_qvel))) / 2.0
 
     def touching(self, geom_ids: set) -> tuple[bool, bool]:
         """(left pad touches, right pad touches) any geom in ``geom_ids``."""
@@ -304,14 +310,22 @@ class Skill:
 
 
 def _approach(ex: ScriptedExpert, grasp: np.ndarray, yaw: float, hover: float, skill: Skill,
-              close_ok: bool = True) -> Target:
-    """Move above ``grasp``, align yaw, descend, close (shared by every grasping skill)."""
+              close_ok: bool = True, geoms: Optional[set] = None) -> Target:
+    """Move above ``grasp``, align yaw, descend, close (shared by every grasping skill).
+
+    ``geoms``: the grasped object's geoms. With them, fingers nearly shut on a thin part (a
+    mug's rim closes them to ~4 mm) count as a miss only when no pad touches the object, and
+    the gripper is (re)closed only while the fingers are not opening -- without
+    this the labels blip open for one step right after a rim grasp and blip closed while a
+    released object settles, and the cloned policy learns to chatter the gripper.
+    """
     pos, _ = ex.eef()
     dxy = np.linalg.norm(pos[:2] - grasp[:2])
     dyaw = abs(wrap_pi(ex.current_yaw() - yaw))
     width = ex.finger_width()
     above = np.array([grasp[0], grasp[1], grasp[2] + hover])
-    if width < 0.004:                          # closed on nothing: open and rise
+    touch = any(ex.touching(geoms)) if geoms is not None else False
+    if width < 0.004 and not touch:            # closed on nothing: open and rise
         skill.phase = "missed"
         return Target(np.array([pos[0], pos[1], max(pos[2], grasp[2] + hover)]), yaw, -1.0)
     if dxy > 0.02 or (dyaw > 0.15 and pos[2] > grasp[2] + 0.03):
@@ -321,7 +335,8 @@ def _approach(ex: ScriptedExpert, grasp: np.ndarray, yaw: float, hover: float, s
         skill.phase = "move"
         return Target(above, yaw, -1.0)
     err = np.linalg.norm(pos - grasp)
-    if err < 0.012 or (width < OPEN_WIDTH - 0.003 and err < 0.03 and close_ok):
+    closing = geoms is None or ex.finger_opening_speed() <= 0.01
+    if closing and (err < 0.012 or (width < OPEN_WIDTH - 0.003 and err < 0.03 and close_ok)):
         skill.phase = "close"
         return Target(grasp, yaw, 1.0 if close_ok else -1.0)
     skill.phase = "descend"
@@ -415,13 +430,16 @@ class PickPlace(Skill):
             yaw = ex.current_yaw() if ang is None else yaw_for_closing_axis(ang, YAW_REF)
             if ang is None:
                 yaw = yaw_for_closing_axis(np.pi / 2, YAW_REF)
-            return _approach(ex, g, yaw, 0.10, self)
+            return _approach(ex, g, yaw, 0.10, self, geoms=ex.object_geoms(self.obj))
         # held: lift, carry, lower, release
         yaw = ex.current_yaw()
         bot = self.bottom(ex)
         goal = self.dest_xy(ex)
         d = goal - op[:2]
         dist = np.linalg.norm(d)
+        if ex.finger_opening_speed() > 0.01 and dist <= 0.03:   # a release has begun: finish it
+            self.phase = "open"
+            return Target(pos, yaw, -1.0)
         if dist > 0.015:
             if bot < self.carry_z - 0.02:
                 self.phase = "lift"

@@ -184,6 +184,10 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
     a, b = dcfg["resets"]
     imgs, acts, instr = [], [], []
     succ = n = 0
+    bar = None
+    if trainer.progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(tasks) * (int(b) - int(a)), desc=f"dagger {round_i} rollouts", unit="ep")
     for task in tasks:
         with LiberoEnv(cfg, task) as env:
             ex = None
@@ -201,6 +205,11 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
                         succ += 1
                         break
                 n += 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(task=task, successes=succ)
+    if bar is not None:
+        bar.close()
     trainer.add_frames(np.stack(imgs), np.asarray(acts), instr)
     return {"round": round_i, "episodes": n, "successes": succ, "frames": len(acts)}
 
