@@ -269,6 +269,10 @@ def run_setting(lm, setting, prompts, hasher, out):
 
 def main(argv=None):
     a = parse_args(argv)
+    settings = [s for s in a.settings.split(",") if s]
+    bad = [s for s in settings if s not in SETTINGS]
+    if bad:
+        raise SystemExit(f"--settings: unknown {bad[0]!r} (allowed: {', '.join(SETTINGS)})")
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     lines = []
 
@@ -295,9 +299,7 @@ def main(argv=None):
         n_prompt = int(torch.randint(max(2, a.prompt - 6), a.prompt + 7, (1,), generator=gen))
         prompts.append(capture_gpu.make_prefix(lm, gen, a.patches, n_prompt, device))
     hasher = Hasher(device)
-    for s in [s for s in a.settings.split(",") if s]:
-        if s not in SETTINGS:
-            raise SystemExit(f"--settings: unknown {s!r} (allowed: {', '.join(SETTINGS)})")
+    for s in settings:
         run_setting(lm, s, prompts, hasher, out)
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)

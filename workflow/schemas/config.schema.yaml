@@ -183,7 +183,7 @@ properties:
         minItems: 2
         maxItems: 2
         default: [0, 50]
-      stride: {type: integer, minimum: 1, default: 3}
+      stride: {type: integer, minimum: 1, default: 2}
       noise: {type: number, minimum: 0, default: 0.05}
       max_steps: {type: [integer, "null"], minimum: 1, default: 360}
   train:
@@ -200,18 +200,18 @@ properties:
       weight_decay: {type: number, minimum: 0, default: 0.01}
       threads: {type: integer, minimum: 1, default: 2}
       shift_px: {type: integer, minimum: 0, default: 3}
-      only_success: {type: boolean, default: false}
+      only_success: {type: boolean, default: true}
       model:
         type: object
         additionalProperties: false
         default: {}
         properties:
-          image_size: {type: integer, minimum: 16, maximum: 512, default: 64}
+          image_size: {type: integer, minimum: 16, maximum: 512, default: 128}
           enc_channels:
             type: array
             items: {type: integer, minimum: 8}
             minItems: 1
-            default: [32, 64, 96, 128]
+            default: [16, 32, 64, 96, 128]
           hidden: {type: integer, minimum: 8, default: 128}
           intermediate: {type: integer, minimum: 8, default: 384}
           layers: {type: integer, minimum: 1, default: 4}
@@ -222,7 +222,7 @@ properties:
         additionalProperties: false
         default: {}
         properties:
-          rounds: {type: integer, minimum: 0, default: 1}
+          rounds: {type: integer, minimum: 0, default: 2}
           resets:
             type: array
             items: {type: integer, minimum: 0, maximum: 50}
