@@ -51,7 +51,7 @@ _spec = importlib.util.spec_from_file_location("capture_gpu", HERE / "capture_gp
 capture_gpu = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(capture_gpu)
 
-N_ACTION = 7
+N_ACTION = capture_gpu.N_ACTION
 SETTINGS = ("default", "math", "efficient", "flash", "cudnn", "deterministic", "noreduced", "cublaslt")
 
 
@@ -142,11 +142,11 @@ class SiteHashes:
     def __init__(self, layers, hasher):
         self.rows = []
         self.handles = [layer.mlp.down_proj.register_forward_pre_hook(
-            lambda m, args, i=i: self.rows.append((i, hasher(args[0])))) for i, layer in enumerate(layers)]
+            lambda m, args: self.rows.append(hasher(args[0]))) for layer in layers]
 
     def take(self):
         rows, self.rows = self.rows, []
-        return torch.stack([h for _, h in rows]).cpu() if rows else None
+        return torch.stack(rows).cpu() if rows else None
 
     def remove(self):
         for h in self.handles:
@@ -163,15 +163,13 @@ def backend_ctx(setting):
 
 
 def eager_tokens(lm, emb):
-    mask = torch.ones(emb.shape[:2], dtype=torch.long, device=emb.device)
-    return lm.generate(inputs_embeds=emb, attention_mask=mask, max_new_tokens=N_ACTION,
-                       do_sample=False, pad_token_id=0).cpu()
+    """The eager decode exactly as capture_gpu times it (HF generate), tokens on the host."""
+    return capture_gpu.Stepper(lm, {}).tokens("eager", emb).cpu()
 
 
 def first_diff(names, ref, got):
-    """(index, name, inputs_equal) of the first call whose output hash differs, or None."""
-    if got is None or ref is None or len(names) != got.shape[0] or ref.shape != got.shape:
-        return ("length", f"{0 if ref is None else ref.shape[0]} vs {0 if got is None else got.shape[0]} calls", False)
+    """(index, name, inputs_equal) of the first call whose output hash differs, or None.
+    ``ref``/``got``: (calls, 2) hashes of the same call sequence ``names``."""
     d = (ref[:, 1] != got[:, 1]).nonzero()
     if d.numel() == 0:
         return None
@@ -185,9 +183,11 @@ def pattern(name):
 
 def run_setting(lm, setting, prompts, hasher, out):
     layers = lm.model.layers
+    cuda = hasher.device.type == "cuda"
+    prev_reduced = torch.backends.cuda.matmul.allow_bf16_reduced_precision_reduction
+    prev_blas = torch.backends.cuda.preferred_blas_library() if cuda else None
     if setting == "deterministic":
         torch.use_deterministic_algorithms(True, warn_only=True)
-    cuda = hasher.device.type == "cuda"
     if setting == "noreduced":   # no reduced-precision (bf16) split-K reductions in cuBLAS
         torch.backends.cuda.matmul.allow_bf16_reduced_precision_reduction = False
     if setting == "cublaslt" and cuda:
@@ -201,9 +201,8 @@ def run_setting(lm, setting, prompts, hasher, out):
             max_prefix = max(e.shape[1] for e in prompts) + 8
             fast_eager = FastActionDecoder(lm, N_ACTION, max_prefix_len=max_prefix, use_cuda_graphs=False,
                                            share_rotary=False)
-            fast = FastActionDecoder(lm, N_ACTION, max_prefix_len=max_prefix) if hasher.device.type == "cuda" else None
+            fast = FastActionDecoder(lm, N_ACTION, max_prefix_len=max_prefix) if cuda else None
             for emb in prompts:
-                L = emb.shape[1]
                 tr = Tracer(lm, hasher)
                 try:
                     ref_tok = eager_tokens(lm, emb)
@@ -250,17 +249,16 @@ def run_setting(lm, setting, prompts, hasher, out):
     finally:
         if setting == "deterministic":
             torch.use_deterministic_algorithms(False)
-        if setting == "noreduced":
-            torch.backends.cuda.matmul.allow_bf16_reduced_precision_reduction = True
-        if setting == "cublaslt" and cuda:
-            torch.backends.cuda.preferred_blas_library("cublas")
+        torch.backends.cuda.matmul.allow_bf16_reduced_precision_reduction = prev_reduced
+        if cuda:
+            torch.backends.cuda.preferred_blas_library(prev_blas)
     n = len(prompts)
     out(f"### {setting} ({time.perf_counter() - t0:.0f} s)")
     out()
     out("| vs first eager run | identical 7 tokens | identical trace | first differing call (count) |")
     out("| --- | --- | --- | --- |")
     for key in ("eager-repeat", "fast-eager", "fast"):
-        if key == "fast" and hasher.device.type != "cuda":
+        if key == "fast" and not cuda:
             continue
         firsts = "; ".join(f"{k}: {v}" for k, v in res[key].most_common(6)) or "-"
         out(f"| {key} | {same_tok[key]} / {n} | {same_trace[key]} / {n} | {firsts} |")
