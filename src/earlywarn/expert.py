@@ -34,6 +34,7 @@ ROT_GAIN = 1.5           # action = gain * axis-angle error (rad), saturating at
 FINGER_CLEARANCE = 0.018 # lowest eef-site height above an object's bottom for a grasp
 HELD_WIDTH = 0.036       # finger qpos below which touching pads count as a grasp
 OPEN_WIDTH = 0.039       # finger joint qpos when fully open (each finger ~0.04)
+OPENING_SPEED = 0.01     # finger_opening_speed (m/s) above which the fingers count as opening
 
 
 # --- small geometry helpers -------------------------------------------------------------
@@ -335,7 +336,7 @@ def _approach(ex: ScriptedExpert, grasp: np.ndarray, yaw: float, hover: float, s
         skill.phase = "move"
         return Target(above, yaw, -1.0)
     err = np.linalg.norm(pos - grasp)
-    closing = geoms is None or ex.finger_opening_speed() <= 0.01
+    closing = geoms is None or ex.finger_opening_speed() <= OPENING_SPEED
     if closing and (err < 0.012 or (width < OPEN_WIDTH - 0.003 and err < 0.03 and close_ok)):
         skill.phase = "close"
         return Target(grasp, yaw, 1.0 if close_ok else -1.0)
@@ -437,7 +438,7 @@ class PickPlace(Skill):
         goal = self.dest_xy(ex)
         d = goal - op[:2]
         dist = np.linalg.norm(d)
-        if ex.finger_opening_speed() > 0.01 and dist <= 0.03:   # a release has begun: finish it
+        if ex.finger_opening_speed() > OPENING_SPEED and dist <= 0.03:   # a release has begun: finish it
             self.phase = "open"
             return Target(pos, yaw, -1.0)
         if dist > 0.015:
