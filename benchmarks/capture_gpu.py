@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from earlywarn.capture import ActivationCapture  # the class rollout.run_episode uses
-from earlywarn.fastdecode import FastActionDecoder
+from earlywarn.fastdecode import FastActionDecoder, reproducible_attention
 from earlywarn import trace
 from earlywarn.writer import ShardWriter
 
@@ -132,9 +132,11 @@ class Stepper:
 
     def tokens(self, path, emb):
         if path == "eager":
+            # the attention kernels the OpenVLA backend's eager decode allows (no cuDNN SDPA)
             mask = torch.ones(emb.shape[:2], dtype=torch.long, device=emb.device)
-            return self.lm.generate(inputs_embeds=emb, attention_mask=mask, max_new_tokens=N_ACTION,
-                                    do_sample=False, pad_token_id=0)
+            with reproducible_attention():
+                return self.lm.generate(inputs_embeds=emb, attention_mask=mask, max_new_tokens=N_ACTION,
+                                        do_sample=False, pad_token_id=0)
         return self.decs[path].generate(emb)
 
     def step(self, path, emb, cap, acts_row):

@@ -62,6 +62,10 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tiny", action="store_true")
     p.add_argument("--out", default=None)
+    p.add_argument("--unpinned", action="store_true",
+                   help="let SDPA pick any kernel, cuDNN's included, as before the decoders pinned it "
+                        "(earlywarn.fastdecode.reproducible_attention); without this flag the decoders' "
+                        "own pin overrides the SDPA-backend settings")
     a = p.parse_args(argv)
     # the model flags capture_gpu.build_model reads
     a.layers, a.hidden, a.mlp, a.vocab, a.heads, a.patches, a.prompt = 32, 4096, 11008, 32064, 32, 256, 19
@@ -267,6 +271,9 @@ def run_setting(lm, setting, prompts, hasher, out):
 
 def main(argv=None):
     a = parse_args(argv)
+    if a.unpinned:
+        import earlywarn.fastdecode as fastdecode
+        fastdecode.reproducible_attention = capture_gpu.reproducible_attention = contextlib.nullcontext
     settings = [s for s in a.settings.split(",") if s]
     bad = [s for s in settings if s not in SETTINGS]
     if bad:
@@ -286,7 +293,8 @@ def main(argv=None):
     out(f"- card: {card}; date (UTC): {_dt.datetime.now(_dt.timezone.utc).strftime('%Y-%m-%d %H:%M')}")
     out(f"- torch {torch.__version__} (CUDA {torch.version.cuda}), transformers {transformers.__version__}, "
         f"python {platform.python_version()}; CUBLAS_WORKSPACE_CONFIG="
-        f"{os.environ.get('CUBLAS_WORKSPACE_CONFIG', '(unset)')}")
+        f"{os.environ.get('CUBLAS_WORKSPACE_CONFIG', '(unset)')}; decoders' SDPA pin "
+        f"{'off (--unpinned)' if a.unpinned else 'on (flash / efficient / math)'}")
     out(f"- model: random Llama {a.layers} layers, hidden {a.hidden}, MLP {a.mlp}, vocab {a.vocab}, {lm.dtype}, SDPA")
     out(f"- {a.prompts} random prefixes of 1 + {a.patches} patches + 13..25 prompt tokens; command "
         f"`{' '.join(['python'] + sys.argv)}`")
@@ -299,9 +307,9 @@ def main(argv=None):
     hasher = Hasher(device)
     for s in settings:
         run_setting(lm, s, prompts, hasher, out)
-    if a.out:
-        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.out).write_text("\n".join(lines) + "\n")
+        if a.out:  # after every setting, so a run cut short keeps what it measured
+            Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.out).write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -288,6 +288,32 @@ def test_eager_fast_and_reference_decode_agree(pol):
         pol.decode = prev
 
 
+@pytest.mark.parametrize("decode", ["eager", "fast"])
+def test_both_decodes_keep_cudnn_attention_off(pol, decode):
+    """cuDNN SDPA is not bit-reproducible on an H200 (benchmarks/results/decode_determinism.md):
+    every attention call of either decode runs with it disabled, and the setting is restored."""
+    seen = []
+
+    def hook(module, args, kwargs):
+        seen.append((torch.backends.cuda.cudnn_sdp_enabled(), torch.backends.cuda.flash_sdp_enabled(),
+                     torch.backends.cuda.math_sdp_enabled()))
+
+    before = torch.backends.cuda.cudnn_sdp_enabled()
+    hs = [layer.self_attn.register_forward_pre_hook(hook, with_kwargs=True)
+          for layer in pol.vla.language_model.model.layers]
+    prev = pol.decode
+    try:
+        pol.decode = decode
+        pol.act_tokens(pol.prepare(_smooth(33)), INSTR)
+    finally:
+        pol.decode = prev
+        for h in hs:
+            h.remove()
+    assert len(seen) == 7 * N_LAYERS
+    assert set(seen) == {(False, True, True)}
+    assert torch.backends.cuda.cudnn_sdp_enabled() == before
+
+
 def test_eos_does_not_stop_decoding(pol):
     """A model whose greedy choice is EOS still yields 7 tokens, the same in both modes."""
     head = pol.vla.language_model.lm_head.weight

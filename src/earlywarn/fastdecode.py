@@ -15,9 +15,11 @@ attention) with
   (prefill: the new states themselves; later passes: a contiguous ``(1, H, n, D)`` copy of the
   first ``n`` cache slots), so SDPA sees the inputs eager decoding gives it. On the CPU the
   tokens and captured activations are bit-for-bit the eager ones (tests). On an H100 they
-  are not always: there eager ``generate`` itself is not bit-reproducible (two eager runs of the
-  same prefix gave different tokens for 2 of 24 prompts), and fast vs eager agreed as often as
-  eager vs eager (23/24; 47/50 in the benchmark);
+  were not always while PyTorch was free to pick cuDNN attention, which is not bit-reproducible
+  (two eager runs of the same prefix gave different tokens for 2 of 24 prompts). Decoding now
+  runs under :func:`reproducible_attention` (flash / memory-efficient / math SDPA only); with
+  that, eager vs eager, eager vs static cache and eager vs graphs were bit-identical on an H200
+  (``benchmarks/results/decode_determinism.md``);
 * one CUDA graph per prefix length for the prefill and one per absolute position for the
   one-token passes (captured lazily on first use, shared memory pool); the argmax runs inside
   the graph and feeds the next graph through a device buffer, so a whole action costs a single
@@ -75,6 +77,25 @@ try:  # transformers 4.40.1 (the project's pin)
     from transformers.cache_utils import Cache, StaticCache
 except ImportError:  # pragma: no cover - other stacks
     Cache = StaticCache = object  # type: ignore
+
+
+# SDPA kernels allowed during a decode, in PyTorch's own priority order. cuDNN attention is
+# left out: on an H200 (torch 2.11, CUDA 13.0) PyTorch picks it by default for these shapes and
+# it is not bit-reproducible -- two eager decodes of the same prefix differed first at an
+# attention output in 6 of 12 prefixes, while with flash, memory-efficient or math attention
+# pinned all 12 were identical, eager vs eager, eager vs static cache and eager vs CUDA graphs
+# (benchmarks/results/decode_determinism.md).
+REPRODUCIBLE_SDPA_BACKENDS = ("FLASH_ATTENTION", "EFFICIENT_ATTENTION", "MATH")
+
+
+def reproducible_attention():
+    """Context manager: scaled-dot-product attention may use only the kernels named in
+    :data:`REPRODUCIBLE_SDPA_BACKENDS` (never cuDNN's). Both OpenVLA decode paths run under it
+    (``FastActionDecoder.generate`` and the eager ``generate`` of
+    :class:`earlywarn.policies.openvla.OpenVLA`), so they choose kernels the same way."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    return sdpa_kernel([getattr(SDPBackend, n) for n in REPRODUCIBLE_SDPA_BACKENDS])
 
 
 class _StaticKV(StaticCache):  # type: ignore[misc, valid-type]
@@ -377,14 +398,15 @@ class FastActionDecoder:
             buf = self._embeds[L] = torch.empty((1, L, inputs_embeds.shape[2]), device=self.device, dtype=self.dtype)
             self._prefix_pos[L] = torch.arange(L, device=self.device)
         buf.copy_(inputs_embeds)
-        if not self.use_cuda_graphs:
-            self._prefill_pass(L)
-            for q in range(L, L + self.n - 1):
-                self._decode_pass(q)
-        else:
-            self._replay(self._prefill_graph(L))
-            for q in range(L, L + self.n - 1):
-                self._replay(self._decode_graph(q))
+        with reproducible_attention():  # graphs are captured here too: kernels are fixed at capture
+            if not self.use_cuda_graphs:
+                self._prefill_pass(L)
+                for q in range(L, L + self.n - 1):
+                    self._decode_pass(q)
+            else:
+                self._replay(self._prefill_graph(L))
+                for q in range(L, L + self.n - 1):
+                    self._replay(self._decode_graph(q))
         return self.tok[L:L + self.n].clone().view(1, self.n)
 
 

@@ -459,8 +459,10 @@ class OpenVLA(Policy):
         """(224, 224, 3) uint8 canonical image → (7,) int64 greedy action token ids."""
         import torch
 
+        from ..fastdecode import reproducible_attention
+
         x = self.inputs(image, instruction)
-        with torch.no_grad():
+        with torch.no_grad(), reproducible_attention():  # no cuDNN attention: not bit-reproducible
             if self.decode == "fast":
                 toks = self._fast_generate(x)
             else:
