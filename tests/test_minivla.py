@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from earlywarn.capture import ActivationCapture
-from earlywarn.policies.minivla import ActionNorm, MiniVLA, MiniVLAConfig
+from earlywarn.policies.minivla import (PROPRIO_DIM, ActionNorm, MiniVLA, MiniVLAConfig, ProprioNorm,
+                                      proprio_from_obs)
 from earlywarn.tokenizer import ProjectTokenizer
 
 INSTR = "put both the alphabet soup and the tomato sauce in the basket"
@@ -122,14 +123,16 @@ def test_committed_default_checkpoint():
     assert hashlib.sha256(ck.read_bytes()).hexdigest() == prov["output_sha256"]
     pol = make_policy(cfg)
     assert pol.sha256 == prov["output_sha256"] and pol.image_size == cfg["train"]["model"]["image_size"]
+    assert pol.model.cfg.proprio == cfg["train"]["model"]["proprio"]
     S = pol.image_size
     imgs = torch.from_numpy(np.stack([_img(s, S) for s in range(4)]))
     imgs[2] = 0
     imgs[3] = 255
     instr = "put the white mug on the left plate and put the yellow and white mug on the right plate"
     prompt = pol.prompt_tensor(instr).expand(4, -1)
-    fast, lf = pol.model.generate_actions(imgs, prompt, return_logits=True)
-    ref, lr = pol.model.generate_actions_nocache(imgs, prompt, return_logits=True)
+    prop = torch.linspace(-1, 1, 4 * PROPRIO_DIM).view(4, PROPRIO_DIM) if pol.uses_state else None
+    fast, lf = pol.model.generate_actions(imgs, prompt, return_logits=True, proprio=prop)
+    ref, lr = pol.model.generate_actions_nocache(imgs, prompt, return_logits=True, proprio=prop)
     assert torch.equal(fast, ref) and torch.allclose(lf, lr, atol=1e-3)
     assert len({tuple(r) for r in fast.tolist()}) > 1
 
@@ -143,3 +146,81 @@ def test_act_batch_equals_single_calls(pol):
     np.testing.assert_allclose(batched, single, rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="images must be"):
         pol.act_batch(imgs[0], "x")
+
+
+# -- the proprio token ----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ppol():
+    torch.set_num_threads(1)
+    cfg = MiniVLAConfig(**{**SMALL.__dict__, "proprio": True})
+    p = MiniVLA.build_untrained(seed=4, cfg=cfg, tokenizer=ProjectTokenizer([INSTR]))
+    p.proprio_norm = ProprioNorm([0.0, 0.0, 0.9, 0.02, -0.02], [0.1, 0.1, 0.1, 0.01, 0.01])
+    return p
+
+
+def _obs(seed=0):
+    r = np.random.default_rng(seed)
+    return {"agentview_image": r.integers(0, 256, (64, 64, 3), dtype=np.uint8),
+            "robot0_eef_pos": r.normal(0, 0.1, 3) + [0, 0, 0.9],
+            "robot0_gripper_qpos": r.uniform(0, 0.04, 2) * [1, -1], "robot0_eef_quat": np.ones(4)}
+
+
+def test_proprio_from_obs_order_and_missing_key():
+    o = _obs(1)
+    x = proprio_from_obs(o)
+    assert x.shape == (PROPRIO_DIM,) and x.dtype == np.float32
+    np.testing.assert_allclose(x, np.r_[o["robot0_eef_pos"], o["robot0_gripper_qpos"]], rtol=1e-6)
+    with pytest.raises(KeyError, match="robot0_gripper_qpos"):
+        proprio_from_obs({"robot0_eef_pos": np.zeros(3)})
+
+
+def test_proprio_token_is_one_more_prefix_position_and_changes_the_action(ppol, pol):
+    img = torch.from_numpy(_img(0))[None]
+    prompt = ppol.prompt_tensor(INSTR)
+    x = torch.zeros((1, PROPRIO_DIM))
+    assert ppol.model.prefix_embeddings(img, prompt, x).shape[1] == pol.model.prefix_embeddings(img, prompt).shape[1] + 1
+    assert ppol.uses_state and not pol.uses_state and pol.state_from_obs(_obs()) is None
+    # the state reaches the decoder: another state, same image → other logits
+    la = ppol.model.generate_actions(img, prompt, return_logits=True, proprio=x)[1]
+    lb = ppol.model.generate_actions(img, prompt, return_logits=True, proprio=x + 1)[1]
+    assert (la - lb).abs().max() > 1e-3
+
+
+def test_proprio_decode_equals_reference_loop_and_batch(ppol):
+    prompt = ppol.prompt_tensor(INSTR)
+    for s in range(3):
+        img = torch.from_numpy(_img(s))[None]
+        x = torch.from_numpy(ppol.proprio_norm.normalize(proprio_from_obs(_obs(s))))[None]
+        a, la = ppol.model.generate_actions(img, prompt, return_logits=True, proprio=x)
+        b, lb = ppol.model.generate_actions_nocache(img, prompt, return_logits=True, proprio=x)
+        assert torch.equal(a, b) and torch.allclose(la, lb, atol=1e-4)
+    st = ppol.state_from_obs(_obs(5))
+    imgs = np.stack([_img(seed=s) for s in range(3)])
+    np.testing.assert_allclose(ppol.act_batch(imgs, INSTR, st),
+                               np.stack([ppol.act(im, INSTR, st) for im in imgs]), rtol=0, atol=1e-12)
+
+
+def test_proprio_model_needs_state_and_image_model_refuses_it(ppol, pol):
+    with pytest.raises(ValueError, match="needs state="):
+        ppol.act(_img(0), INSTR)
+    with pytest.raises(ValueError, match="no proprio token"):
+        pol.model.prefix_embeddings(torch.from_numpy(_img(0))[None], pol.prompt_tensor(INSTR),
+                                    torch.zeros((1, PROPRIO_DIM)))
+
+
+def test_proprio_checkpoint_round_trip(ppol, tmp_path):
+    ppol.save(tmp_path / "pp.pt")
+    q = MiniVLA.load(tmp_path / "pp.pt")
+    assert q.model.cfg.proprio and q.proprio_norm == ppol.proprio_norm and q.describe()["proprio"]
+    st = proprio_from_obs(_obs(3))
+    assert np.array_equal(q.act(_img(3), INSTR, st), ppol.act(_img(3), INSTR, st))
+
+
+def test_proprio_norm_fit():
+    x = np.random.default_rng(0).normal([0.1, -0.2, 1.0, 0.02, -0.02], [0.1, 0.2, 0.05, 0.0, 0.01], (400, 5))
+    n = ProprioNorm.fit(x)
+    z = n.normalize(x)
+    assert z.dtype == np.float32
+    np.testing.assert_allclose(z[:, [0, 1, 2, 4]].mean(0), 0, atol=1e-5)
+    np.testing.assert_allclose(z[:, [0, 1, 2, 4]].std(0), 1, atol=1e-4)
+    assert n.std[3] == 1e-4 and np.isfinite(z).all()   # a constant dim: std floored, no division by zero

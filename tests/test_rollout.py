@@ -199,11 +199,14 @@ class Boom:
     def prepare(self, raw):
         return self.pol.prepare(raw)
 
-    def act(self, img, ins):
+    def state_from_obs(self, obs):
+        return self.pol.state_from_obs(obs)
+
+    def act(self, img, ins, state=None):
         self.n += 1
         if self.n > self.at:
             raise FloatingPointError("policy exploded")
-        return self.pol.act(img, ins)
+        return self.pol.act(img, ins, state)
 
     def decoder_layers(self):
         return self.pol.decoder_layers()

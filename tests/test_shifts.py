@@ -123,9 +123,12 @@ class ScriptedActions:
     def prepare(self, raw):
         return self.inner.prepare(raw)
 
-    def act(self, image, instruction):
+    def state_from_obs(self, obs):
+        return self.inner.state_from_obs(obs)
+
+    def act(self, image, instruction, state=None):
         self.images.append(image.copy())
-        self.inner.act(image, instruction)
+        self.inner.act(image, instruction, state)
         a = self.actions[self.i]
         self.i += 1
         return a

@@ -27,7 +27,10 @@ def _demo_file(path, task, n=12, seed=0):
     # an image that encodes the action's first dim, so a model can learn something
     imgs = np.zeros((n, 32, 32, 3), np.uint8)
     imgs[..., 0] = ((acts[:, 0] + 1) * 127)[:, None, None].astype(np.uint8)
-    np.savez(path, images=imgs, actions=acts, executed=acts, episode=np.zeros(n, np.int32),
+    # robot states whose finger joint follows the gripper label, as in real demos
+    prop = np.c_[rng.normal(0, 0.1, (n, 3)) + [0, 0, 0.9], np.outer(1 - acts[:, 6], [0.01, -0.01])]
+    np.savez(path, images=imgs, actions=acts, executed=acts, proprio=prop.astype(np.float32),
+             episode=np.zeros(n, np.int32),
              reset=np.zeros(1, np.int32), success=np.ones(1, bool), steps=np.array([n], np.int32),
              instruction=np.asarray(INSTR[task % 2]), task=np.asarray(task), seed=np.asarray(0))
     return str(path)
@@ -63,14 +66,19 @@ def test_trained_checkpoint_loads_and_acts(demo_files, tmp_path):
     assert s["loss_last_50"] < s["loss_first"]       # it learns on the training frames
     pol = MiniVLA.load(tmp_path / "p.pt")
     assert pol.image_size == 32 and pol.n_layers == 2
-    a = pol.act(np.zeros((32, 32, 3), np.uint8), INSTR[0])
+    z = np.load(demo_files[0])
+    assert pol.uses_state     # train.model.proprio defaults to true
+    all_prop = np.concatenate([np.load(f)["proprio"] for f in demo_files]).astype(np.float64)
+    np.testing.assert_allclose(pol.proprio_norm.mean, all_prop.mean(0), atol=1e-6)   # fitted on the demos
+    a = pol.act(np.zeros((32, 32, 3), np.uint8), INSTR[0], z["proprio"][0])
     assert a.shape == (7,) and a[6] in (-1.0, 1.0)
     # on trained weights too, the 7-pass KV-cache decode equals the reference loop
     import torch
-    imgs = torch.from_numpy(np.load(demo_files[0])["images"][:6])
+    imgs = torch.from_numpy(z["images"][:6])
+    prop = torch.from_numpy(pol.proprio_norm.normalize(z["proprio"][:6]))
     prompt = pol.prompt_tensor(INSTR[0]).expand(6, -1)
-    fast, lf = pol.model.generate_actions(imgs, prompt, return_logits=True)
-    ref, lr = pol.model.generate_actions_nocache(imgs, prompt, return_logits=True)
+    fast, lf = pol.model.generate_actions(imgs, prompt, return_logits=True, proprio=prop)
+    ref, lr = pol.model.generate_actions_nocache(imgs, prompt, return_logits=True, proprio=prop)
     assert torch.equal(fast, ref) and torch.allclose(lf, lr, atol=1e-4)
     # the action norm was fitted on the demo labels
     lo = np.load(demo_files[0])["actions"][:, :6]
@@ -99,3 +107,20 @@ def test_dagger_round_adds_expert_labelled_policy_states(demo_files, tmp_path):
     s = train_policy(cfg, demo_files, tmp_path / "d.pt", None, progress=False)
     assert s["dagger"] == [{"round": 0, "episodes": 1, "successes": 0, "frames": 3}]
     assert s["frames"] == 2 * 12 + 3 and s["steps"] == 4
+
+
+def test_image_only_model_and_demos_without_proprio(tmp_path):
+    """train.model.proprio: false trains an image-only model (OpenVLA's inputs) on demo files
+    that predate the proprio array; a proprio model refuses them with a one-line error."""
+    p = _demo_file(tmp_path / "task0.npz", 0)
+    z = dict(np.load(p))
+    del z["proprio"]
+    np.savez(p, **z)
+    cfg = _tiny_cfg(steps=3)
+    cfg["train"]["model"]["proprio"] = False
+    train_policy(cfg, [p], tmp_path / "img.pt", None, progress=False)
+    pol = MiniVLA.load(tmp_path / "img.pt")
+    assert not pol.uses_state and pol.act(np.zeros((32, 32, 3), np.uint8), INSTR[0]).shape == (7,)
+    with pytest.raises(ValueError, match="no 'proprio' array"):
+        train_policy(_tiny_cfg(steps=3), [p], tmp_path / "pp.pt", None, progress=False)
+    assert not (tmp_path / "pp.pt").exists()

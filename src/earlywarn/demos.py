@@ -8,6 +8,8 @@ demos.stride)``:
              prepared exactly as :meth:`MiniVLA.prepare` does (180° rotation, resize to S =
              ``train.model.image_size``)
 ``actions``  (N, 7) float32 — the expert's action at that state (the training label)
+``proprio``  (N, 5) float32 — the robot state at that step (end-effector xyz, the two finger
+             joints: :func:`earlywarn.policies.minivla.proprio_from_obs`), for the proprio token
 ``executed`` (N, 7) float32 — what was sent to the env: the label plus Gaussian noise
              (std ``demos.noise``) on the 6 arm dims, clipped to [-1, 1]; the gripper is never
              perturbed. The noise drives the arm off the expert's path, so the data holds
@@ -30,7 +32,7 @@ import numpy as np
 
 from .env import LiberoEnv, IMAGE_KEY
 from .expert import ScriptedExpert
-from .policies.minivla import prepare_image
+from .policies.minivla import prepare_image, proprio_from_obs
 
 
 def noise_rng(seed: int, task: int, reset: int) -> np.random.Generator:
@@ -44,10 +46,11 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
     ex = expert or ScriptedExpert(env.inner, task)
     ex.reset(env.inner)
     rng = noise_rng(seed, task, reset)
-    imgs, labels, execd = [], [], []
+    imgs, labels, execd, prop = [], [], [], []
     success = False
     for _ in range(int(max_steps or env.max_steps)):
         imgs.append(prepare_image(obs[IMAGE_KEY], image_size))
+        prop.append(proprio_from_obs(obs))
         a = ex.act(obs)
         e = a.copy()
         if noise > 0:
@@ -59,7 +62,8 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
             success = True
             break
     return {"images": np.stack(imgs), "actions": np.asarray(labels, np.float32),
-            "executed": np.asarray(execd, np.float32), "success": success, "steps": len(labels)}
+            "executed": np.asarray(execd, np.float32), "proprio": np.asarray(prop, np.float32),
+            "success": success, "steps": len(labels)}
 
 
 def demo_resets(dcfg: dict) -> list[int]:
@@ -97,6 +101,7 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True) ->
              images=np.concatenate([e["images"] for e in eps]),
              actions=np.concatenate([e["actions"] for e in eps]),
              executed=np.concatenate([e["executed"] for e in eps]),
+             proprio=np.concatenate([e["proprio"] for e in eps]),
              episode=np.concatenate([np.full(e["steps"], i, np.int32) for i, e in enumerate(eps)]),
              reset=np.asarray(resets, np.int32),
              success=np.asarray([e["success"] for e in eps], bool),
@@ -109,8 +114,9 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True) ->
 
 
 def load_demos(paths, only_success: bool = False) -> dict:
-    """Concatenate demo files (in the given order) → images, actions, instructions per frame."""
-    imgs, acts, instr, eps = [], [], [], []
+    """Concatenate demo files (in the given order) → images, actions, proprio, instructions per
+    frame (``proprio`` is None if a file predates it)."""
+    imgs, acts, instr, eps, prop = [], [], [], [], []
     for p in paths:
         with np.load(p) as z:
             keep = np.ones(len(z["actions"]), bool)
@@ -118,10 +124,12 @@ def load_demos(paths, only_success: bool = False) -> dict:
                 keep = z["success"][z["episode"]]
             imgs.append(z["images"][keep])
             acts.append(z["actions"][keep])
+            prop.append(z["proprio"][keep] if "proprio" in z.files else None)
             instr += [str(z["instruction"])] * int(keep.sum())
             eps.append(z["episode"][keep] + 1000 * int(z["task"]))
+    proprio = None if any(p is None for p in prop) else np.concatenate(prop).astype(np.float64)
     return {"images": np.concatenate(imgs), "actions": np.concatenate(acts).astype(np.float64),
-            "instructions": instr, "episode": np.concatenate(eps)}
+            "proprio": proprio, "instructions": instr, "episode": np.concatenate(eps)}
 
 
 def main(argv=None) -> int:

@@ -3,7 +3,8 @@
 Per control step ``t`` (after ``num_steps_wait`` warm-up steps)::
 
     img    = shift(policy.prepare(obs["agentview_image"]), reset, t)   # only the policy's image
-    action = policy.act(img, instruction)         # capture hooks record every layer's down_proj input
+    state  = policy.state_from_obs(obs)           # robot proprio (mini-VLA) or None (OpenVLA); never shifted
+    action = policy.act(img, instruction, state)  # capture hooks record every layer's down_proj input
     acts   = capture.collect()                    # (n_layers, d) float16
     disagreement = mean_dim var(policy.act_batch(noisy copies of img))  # never executed
     executed = response(action)                   # online warnings: none | noop | hold_last | abort
@@ -268,12 +269,13 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         for t in range(max_steps):
             img = shift(policy.prepare(obs["agentview_image"]), reset_id, t)
             capture.reset()
-            action = np.asarray(policy.act(img, instruction), dtype=np.float64).reshape(7)
+            state = policy.state_from_obs(obs)
+            action = np.asarray(policy.act(img, instruction, state), dtype=np.float64).reshape(7)
             capture.collect(out=acts[t])
             if use_dis:
                 rng = shift_rng(shift.seed, shift.task, reset_id, t, STREAM_DISAGREEMENT)
                 noisy = noisy_copies(img, disagreement["samples"], disagreement["sigma"], rng)
-                dis.append(disagreement_score(policy.act_batch(noisy, instruction)))
+                dis.append(disagreement_score(policy.act_batch(noisy, instruction, state)))
             active = onset = False
             if warnings is not None:
                 active, onset, score = warnings.step(acts[t])

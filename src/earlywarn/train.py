@@ -10,6 +10,9 @@ Training (``train.*`` in config.yaml):
   (the decoder's greedy decode also takes its arg-max over those ids only);
 - batches hold frames of one instruction (prompt lengths differ between tasks); the batch list
   of every epoch is drawn from ``numpy.random.default_rng(SeedSequence([seed, epoch]))``;
+- proprio (``train.model.proprio``, default true): the demo files' (N, 5) robot states,
+  standardised by a :class:`ProprioNorm` fitted on them (stored in the checkpoint), feed the
+  model's proprio token; DAgger frames record the state the same way;
 - augmentation: a random translation of up to ``train.shift_px`` pixels per frame (edge
   padding, seeded from the same generator);
 - AdamW, linear warm-up then cosine decay over ``train.steps`` optimiser steps;
@@ -33,7 +36,7 @@ import numpy as np
 import torch
 
 from .demos import load_demos
-from .policies.minivla import ActionNorm, MiniVLA, MiniVLAConfig
+from .policies.minivla import ActionNorm, MiniVLA, MiniVLAConfig, ProprioNorm
 from .tokenizer import N_BINS, build_tokenizer
 
 N_ACTION = 7
@@ -90,6 +93,15 @@ class Trainer:
         self.tokenizer = build_tokenizer()
         self.policy = MiniVLA.build_untrained(self.seed, model_config(tcfg), self.tokenizer)
         self.policy.norm = ActionNorm.fit(data["actions"])
+        self.use_proprio = bool(self.policy.model.cfg.proprio)
+        if self.use_proprio:
+            if data["proprio"] is None:
+                raise ValueError("train.model.proprio is true but the demo files hold no 'proprio' "
+                                 "array (recorded before it existed): rerun rule demos")
+            self.policy.proprio_norm = ProprioNorm.fit(data["proprio"])
+            self.proprio = self.policy.proprio_norm.normalize(data["proprio"])
+        else:
+            self.proprio = np.zeros((len(data["actions"]), 0), np.float32)
         self.images = data["images"]
         self.instructions = list(data["instructions"])
         self.labels = self._bins(data["actions"])
@@ -108,7 +120,14 @@ class Trainer:
         from .tokenizer import action_to_bins
         return action_to_bins(self.policy.norm.normalize(actions))
 
-    def add_frames(self, images: np.ndarray, actions: np.ndarray, instructions: list) -> None:
+    def add_frames(self, images: np.ndarray, actions: np.ndarray, instructions: list,
+                   proprio: Optional[np.ndarray] = None) -> None:
+        """Append frames: (n, S, S, 3) uint8 images, (n, 7) expert actions, n instructions and,
+        for a proprio model, the (n, 5) raw robot states."""
+        if self.use_proprio:
+            self.proprio = np.concatenate([self.proprio, self.policy.proprio_norm.normalize(proprio)])
+        else:
+            self.proprio = np.concatenate([self.proprio, np.zeros((len(actions), 0), np.float32)])
         self.images = np.concatenate([self.images, images])
         self.labels = np.concatenate([self.labels, self._bins(actions)])
         self.instructions += list(instructions)
@@ -151,7 +170,8 @@ class Trainer:
                 img = torch.from_numpy(_augment(self.images[idx], shift, rng))
                 prompt = self._prompt_ids(self.instructions[idx[0]])[None].expand(len(idx), -1)
                 bins = torch.from_numpy(self.labels[idx])
-                logits = self.model.forward_train(img, prompt, bins + off)[..., off:]
+                prop = torch.from_numpy(self.proprio[idx]) if self.use_proprio else None
+                logits = self.model.forward_train(img, prompt, bins + off, prop)[..., off:]
                 loss = torch.nn.functional.cross_entropy(logits.reshape(-1, N_BINS), bins.reshape(-1))
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -177,12 +197,12 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
     """The policy acts; the expert labels every visited state. Returns the round's summary."""
     from .env import IMAGE_KEY, LiberoEnv
     from .expert import ScriptedExpert
-    from .policies.minivla import prepare_image
+    from .policies.minivla import prepare_image, proprio_from_obs
 
     dcfg = cfg["train"]["dagger"]
     size = trainer.model.cfg.image_size
     a, b = dcfg["resets"]
-    imgs, acts, instr = [], [], []
+    imgs, acts, instr, props = [], [], [], []
     succ = n = 0
     bar = None
     if trainer.progress:
@@ -197,10 +217,12 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
                 ex.reset(env.inner)
                 for _ in range(int(dcfg["max_steps"])):
                     im = prepare_image(obs[IMAGE_KEY], size)
+                    state = trainer.policy.state_from_obs(obs)
                     imgs.append(im)
+                    props.append(proprio_from_obs(obs))
                     acts.append(ex.act(obs))
                     instr.append(env.task.instruction)
-                    obs, _, _, _ = env.step(trainer.policy.act(im, env.task.instruction))
+                    obs, _, _, _ = env.step(trainer.policy.act(im, env.task.instruction, state))
                     if env.check_success():
                         succ += 1
                         break
@@ -210,7 +232,7 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
                     bar.set_postfix(task=task, successes=succ)
     if bar is not None:
         bar.close()
-    trainer.add_frames(np.stack(imgs), np.asarray(acts), instr)
+    trainer.add_frames(np.stack(imgs), np.asarray(acts), instr, np.asarray(props, np.float64))
     return {"round": round_i, "episodes": n, "successes": succ, "frames": len(acts)}
 
 

@@ -183,7 +183,7 @@ properties:
         minItems: 2
         maxItems: 2
         default: [0, 50]
-      stride: {type: integer, minimum: 1, default: 2}
+      stride: {type: integer, minimum: 1, default: 1}
       noise: {type: number, minimum: 0, default: 0.05}
       max_steps: {type: [integer, "null"], minimum: 1, default: 360}
   train:
@@ -217,6 +217,8 @@ properties:
           layers: {type: integer, minimum: 1, default: 4}
           heads: {type: integer, minimum: 1, default: 4}
           max_positions: {type: integer, minimum: 64, default: 256}
+          # one robot-state token (eef xyz + finger joints) after the image patches; false = image only, as OpenVLA
+          proprio: {type: boolean, default: true}
       dagger:
         type: object
         additionalProperties: false

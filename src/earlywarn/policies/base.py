@@ -4,10 +4,11 @@ A rollout step is::
 
     img = policy.prepare(raw_agentview)      # backend's canonical uint8 image (S, S, 3)
     img = shift(img)                         # visual shift changes only the policy's image
-    action = policy.act(img, instruction)    # (7,) float64, ready for env.step
+    state = policy.state_from_obs(obs)       # robot proprio, or None (OpenVLA: image only)
+    action = policy.act(img, instruction, state)   # (7,) float64, ready for env.step
 
 so the shift lands where the study applies it (OpenVLA: on the 224 image before the centre
-crop). Activation capture hooks ``policy.decoder_layers()[i].mlp.down_proj``.
+crop); the robot state is never shifted. Activation capture hooks ``policy.decoder_layers()[i].mlp.down_proj``.
 """
 from __future__ import annotations
 
@@ -43,15 +44,24 @@ class Policy(abc.ABC):
         """Raw env camera image (H, W, 3) uint8, as LIBERO renders it (upside down)
         → canonical policy image (S, S, 3) uint8, upright."""
 
-    @abc.abstractmethod
-    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """Canonical image (S, S, 3) uint8 + instruction → env action (7,) float64
-        (6 OSC_POSE deltas in [-1, 1], gripper in {-1, +1}; -1 opens)."""
+    #: whether ``act`` reads the robot state (``state_from_obs``); False: image + instruction only
+    uses_state: bool = False
 
-    def act_batch(self, images: np.ndarray, instruction: str) -> np.ndarray:
-        """(B, S, S, 3) uint8 → (B, 7) actions. Default: one ``act`` per image; a backend may
-        batch (used for the extra action-disagreement calls, never for the executed action)."""
-        return np.stack([np.asarray(self.act(im, instruction), dtype=np.float64) for im in images])
+    def state_from_obs(self, obs: dict):
+        """The robot state this backend conditions on, from the env observation dict, or None
+        (the default: an image-only policy such as OpenVLA)."""
+        return None
+
+    @abc.abstractmethod
+    def act(self, image: np.ndarray, instruction: str, state=None) -> np.ndarray:
+        """Canonical image (S, S, 3) uint8 + instruction [+ ``state_from_obs(obs)``] → env
+        action (7,) float64 (6 OSC_POSE deltas in [-1, 1], gripper in {-1, +1}; -1 opens)."""
+
+    def act_batch(self, images: np.ndarray, instruction: str, state=None) -> np.ndarray:
+        """(B, S, S, 3) uint8 → (B, 7) actions, all with the same ``state``. Default: one
+        ``act`` per image; a backend may batch (used for the extra action-disagreement calls,
+        never for the executed action)."""
+        return np.stack([np.asarray(self.act(im, instruction, state), dtype=np.float64) for im in images])
 
     @abc.abstractmethod
     def decoder_layers(self):

@@ -3,7 +3,9 @@
 Architecture (all from scratch)::
 
     image (S, S, 3) uint8 ─► CNN encoder ─► (P, C) patch features ─► MLP projector ─► (P, H)
-    <s> + patch embeddings + prompt-token embeddings ─► LlamaForCausalLM (``language_model``)
+    robot state (5,) ─► normalise ─► MLP ─► (1, H) proprio token    [only if config.proprio]
+    <s> + patch embeddings [+ proprio token] + prompt-token embeddings
+    ─► LlamaForCausalLM (``language_model``)
     ─► 7 action tokens, greedy, with the KV cache (7 decoding passes) ─► 256-bin centres
     ─► un-normalised 6 arm dims, gripper binarised to ±1
 
@@ -11,6 +13,12 @@ The decoder is a ``transformers`` ``LlamaForCausalLM`` at ``model.language_model
 ``model.language_model.model.layers[i].mlp.down_proj`` is the capture site, as in OpenVLA.
 Greedy decoding takes the arg-max over the 256 action ids only (OpenVLA takes it over the whole
 vocabulary and clips afterwards; restricting makes an untrained model emit actions too).
+
+The proprio token departs from OpenVLA, which conditions on the image alone. Without it the
+mini-VLA could not tell "descending", "holding the mug" and "missed" apart from one 128-px
+agentview frame (docs/policy.md). It carries the end-effector position (3) and the two finger
+joint positions (2) from the env observation (:data:`PROPRIO_KEYS`), standardised with the
+demonstrations' mean and std (:class:`ProprioNorm`). Visual shifts still change only the image.
 
 Action normalisation (OpenVLA's ``q01``/``q99`` scheme): arm dims ``a`` map to
 ``clip(2 (a - q01) / (q99 - q01) - 1, -1, 1)`` before binning; the gripper dim (already ±1)
@@ -32,6 +40,16 @@ from ..tokenizer import N_BINS, ProjectTokenizer, build_tokenizer
 from .base import Policy, register_backend
 
 N_ACTION = 7
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_gripper_qpos")   # observation keys of the proprio token
+PROPRIO_DIM = 5
+
+
+def proprio_from_obs(obs: dict) -> np.ndarray:
+    """LIBERO observation dict → (5,) float32: end-effector xyz (m), the two finger joints (m)."""
+    try:
+        return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in PROPRIO_KEYS])
+    except KeyError as e:
+        raise KeyError(f"minivla: the observation has no {e.args[0]!r} (needed for the proprio token)") from None
 
 
 @dataclass
@@ -45,6 +63,7 @@ class MiniVLAConfig:
     heads: int = 6
     vocab_size: int = 0            # filled from the tokenizer
     max_positions: int = 256
+    proprio: bool = False          # one proprio token after the patches (PROPRIO_KEYS)
 
     @property
     def n_patches(self) -> int:
@@ -83,6 +102,9 @@ class MiniVLAModel(nn.Module):
         c = cfg.enc_channels[-1]
         self.patch_pos = nn.Parameter(torch.zeros(1, cfg.n_patches, c))
         self.projector = nn.Sequential(nn.Linear(c, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, cfg.hidden))
+        if cfg.proprio:
+            self.proprio_projector = nn.Sequential(nn.Linear(PROPRIO_DIM, cfg.hidden), nn.GELU(),
+                                                   nn.Linear(cfg.hidden, cfg.hidden))
         lcfg = LlamaConfig(vocab_size=cfg.vocab_size, hidden_size=cfg.hidden,
                            intermediate_size=cfg.intermediate, num_hidden_layers=cfg.layers,
                            num_attention_heads=cfg.heads, num_key_value_heads=cfg.heads,
@@ -97,35 +119,46 @@ class MiniVLAModel(nn.Module):
         f = self.vision_backbone(x) + self.patch_pos
         return self.projector(f)
 
-    def prefix_embeddings(self, images: torch.Tensor, prompt_ids: torch.Tensor) -> torch.Tensor:
-        """``<s>`` + patches + prompt words: (B, 1 + P + L - 1, H). ``prompt_ids`` (B, L) starts
-        with ``<s>``."""
+    def prefix_embeddings(self, images: torch.Tensor, prompt_ids: torch.Tensor,
+                          proprio: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``<s>`` + patches [+ proprio token] + prompt words: (B, 1 + P [+ 1] + L - 1, H).
+        ``prompt_ids`` (B, L) starts with ``<s>``; ``proprio`` (B, 5) float, already normalised
+        (:class:`ProprioNorm`), required iff ``cfg.proprio``."""
         emb = self.language_model.get_input_embeddings()
         tok = emb(prompt_ids)                               # (B, L, H)
-        return torch.cat([tok[:, :1], self.patch_embeddings(images), tok[:, 1:]], dim=1)
+        parts = [tok[:, :1], self.patch_embeddings(images)]
+        if self.cfg.proprio:
+            if proprio is None or tuple(proprio.shape) != (images.shape[0], PROPRIO_DIM):
+                got = None if proprio is None else tuple(proprio.shape)
+                raise ValueError(f"minivla: this model needs proprio of shape ({images.shape[0]}, {PROPRIO_DIM}), got {got}")
+            parts.append(self.proprio_projector(proprio.float())[:, None])
+        elif proprio is not None:
+            raise ValueError("minivla: this model has no proprio token (config.proprio is false)")
+        return torch.cat(parts + [tok[:, 1:]], dim=1)
 
-    def forward_train(self, images, prompt_ids, action_ids) -> torch.Tensor:
+    def forward_train(self, images, prompt_ids, action_ids, proprio=None) -> torch.Tensor:
         """Teacher-forced logits for the 7 action tokens: (B, 7, V).
 
         ``images`` (B, S, S, 3) uint8, ``prompt_ids`` (B, L) (same L in the batch: one
         instruction length per batch, or the caller pads on the left with attention), ``action_ids``
-        (B, 7). Position t of the output predicts action token t.
+        (B, 7), ``proprio`` (B, 5) normalised (proprio models only). Position t of the output
+        predicts action token t.
         """
         emb = self.language_model.get_input_embeddings()
-        prefix = self.prefix_embeddings(images, prompt_ids)
+        prefix = self.prefix_embeddings(images, prompt_ids, proprio)
         x = torch.cat([prefix, emb(action_ids[:, :-1])], dim=1)
         out = self.language_model(inputs_embeds=x, use_cache=False)
         return out.logits[:, prefix.shape[1] - 1:]
 
     # -- decoding --------------------------------------------------------------------
     @torch.no_grad()
-    def generate_actions(self, images, prompt_ids, return_logits: bool = False):
+    def generate_actions(self, images, prompt_ids, return_logits: bool = False, proprio=None):
         """Greedy 7-token decode with the KV cache: 7 passes (prefix, then one token each).
 
         Returns (B, 7) int64 token ids (and (B, 7, V) logits if asked)."""
         lm = self.language_model
         V = self.cfg.vocab_size
-        x = self.prefix_embeddings(images, prompt_ids)
+        x = self.prefix_embeddings(images, prompt_ids, proprio)
         past, toks, logits = None, [], []
         for _ in range(N_ACTION):
             out = lm(inputs_embeds=x, past_key_values=past, use_cache=True)
@@ -139,11 +172,11 @@ class MiniVLAModel(nn.Module):
         return (ids, torch.stack(logits, 1)) if return_logits else ids
 
     @torch.no_grad()
-    def generate_actions_nocache(self, images, prompt_ids, return_logits: bool = False):
+    def generate_actions_nocache(self, images, prompt_ids, return_logits: bool = False, proprio=None):
         """Reference greedy loop without the cache (recomputes the whole sequence each step)."""
         lm = self.language_model
         V = self.cfg.vocab_size
-        prefix = self.prefix_embeddings(images, prompt_ids)
+        prefix = self.prefix_embeddings(images, prompt_ids, proprio)
         toks, logits = [], []
         for _ in range(N_ACTION):
             x = prefix if not toks else torch.cat(
@@ -185,6 +218,24 @@ class ActionNorm:
         return a
 
 
+@dataclass
+class ProprioNorm:
+    """Standardisation of the 5 proprio dims: ``(x - mean) / std``."""
+    mean: list = field(default_factory=lambda: [0.0] * PROPRIO_DIM)
+    std: list = field(default_factory=lambda: [1.0] * PROPRIO_DIM)
+
+    @classmethod
+    def fit(cls, proprio: np.ndarray) -> "ProprioNorm":
+        """(N, 5) → mean and std per dim (std floored at 1e-4)."""
+        x = np.asarray(proprio, dtype=np.float64).reshape(-1, PROPRIO_DIM)
+        return cls([float(v) for v in x.mean(0)], [float(v) for v in np.maximum(x.std(0), 1e-4)])
+
+    def normalize(self, proprio: np.ndarray) -> np.ndarray:
+        """(..., 5) → (..., 5) float32."""
+        x = np.asarray(proprio, dtype=np.float64)
+        return ((x - np.asarray(self.mean)) / np.asarray(self.std)).astype(np.float32)
+
+
 def prepare_image(raw: np.ndarray, size: int) -> np.ndarray:
     """(H, W, 3) uint8 as LIBERO renders it → (size, size, 3) uint8 upright (rotated 180°,
     then resized with antialiased bilinear interpolation if the side differs). Used by
@@ -201,11 +252,14 @@ def prepare_image(raw: np.ndarray, size: int) -> np.ndarray:
 
 
 def _state_bytes(model: nn.Module, cfg: MiniVLAConfig, tok: ProjectTokenizer, norm: ActionNorm,
-                 extra: Optional[dict] = None) -> bytes:
+                 extra: Optional[dict] = None, proprio_norm: Optional[ProprioNorm] = None) -> bytes:
     buf = io.BytesIO()
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    torch.save({"format": "earlywarn-minivla-1", "config": asdict(cfg), "tokenizer": tok.to_json(),
-                "action_norm": asdict(norm), "state_dict": state, "extra": dict(extra or {})}, buf)
+    ck = {"format": "earlywarn-minivla-1", "config": asdict(cfg), "tokenizer": tok.to_json(),
+          "action_norm": asdict(norm), "state_dict": state, "extra": dict(extra or {})}
+    if cfg.proprio:
+        ck["proprio_norm"] = asdict(proprio_norm or ProprioNorm())
+    torch.save(ck, buf)
     return buf.getvalue()
 
 
@@ -217,16 +271,19 @@ class MiniVLA(Policy):
     model : :class:`MiniVLAModel` (eval mode is set here).
     tokenizer : :class:`~earlywarn.tokenizer.ProjectTokenizer`.
     norm : :class:`ActionNorm`.
+    proprio_norm : :class:`ProprioNorm` (used iff ``model.cfg.proprio``).
     checkpoint : path it was loaded from (or None), ``sha256`` its digest.
     """
 
     policy_id = "minivla"
 
     def __init__(self, model: MiniVLAModel, tokenizer: ProjectTokenizer, norm: ActionNorm,
-                 checkpoint: Optional[str] = None, sha256: Optional[str] = None, threads: int = 1):
+                 checkpoint: Optional[str] = None, sha256: Optional[str] = None, threads: int = 1,
+                 proprio_norm: Optional[ProprioNorm] = None):
         self.model = model.eval()
         self.tokenizer = tokenizer
         self.norm = norm
+        self.proprio_norm = proprio_norm or ProprioNorm()
         self.checkpoint = checkpoint
         self.sha256 = sha256
         self.image_size = model.cfg.image_size
@@ -261,12 +318,13 @@ class MiniVLA(Policy):
         cfg.enc_channels = tuple(cfg.enc_channels)
         model = MiniVLAModel(cfg)
         model.load_state_dict(ck["state_dict"])
+        pn = ProprioNorm(**ck["proprio_norm"]) if "proprio_norm" in ck else None
         return cls(model, ProjectTokenizer.from_json(ck["tokenizer"]), ActionNorm(**ck["action_norm"]),
-                   checkpoint=str(path), sha256=hashlib.sha256(raw).hexdigest())
+                   checkpoint=str(path), sha256=hashlib.sha256(raw).hexdigest(), proprio_norm=pn)
 
     def save(self, path: str | Path, extra: Optional[dict] = None) -> str:
         """Write the checkpoint (state dict + config + tokenizer JSON + action norm); returns sha256."""
-        raw = _state_bytes(self.model, self.model.cfg, self.tokenizer, self.norm, extra)
+        raw = _state_bytes(self.model, self.model.cfg, self.tokenizer, self.norm, extra, self.proprio_norm)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
@@ -287,8 +345,27 @@ class MiniVLA(Policy):
             self._prompt_cache[instruction] = ids
         return ids
 
-    def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """(S, S, 3) uint8 → (7,) int64 action token ids."""
+    @property
+    def uses_state(self) -> bool:
+        return bool(self.model.cfg.proprio)
+
+    def state_from_obs(self, obs: dict) -> Optional[np.ndarray]:
+        """(5,) float32 robot state for the proprio token, or None for an image-only model."""
+        return proprio_from_obs(obs) if self.uses_state else None
+
+    def _proprio_tensor(self, state, batch: int) -> Optional[torch.Tensor]:
+        if not self.uses_state:
+            return None
+        if state is None:
+            raise ValueError("minivla: this checkpoint has a proprio token: act() needs state= "
+                             "(policy.state_from_obs(obs))")
+        x = self.proprio_norm.normalize(np.asarray(state, dtype=np.float64).reshape(-1, PROPRIO_DIM))
+        if x.shape[0] == 1 and batch > 1:
+            x = np.repeat(x, batch, axis=0)
+        return torch.from_numpy(x)
+
+    def act_tokens(self, image: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
+        """(S, S, 3) uint8 [+ (5,) state] → (7,) int64 action token ids."""
         if image.shape != (self.image_size, self.image_size, 3):
             raise ValueError(f"minivla: image must be ({self.image_size}, {self.image_size}, 3), got {image.shape}")
         prev = torch.get_num_threads()
@@ -296,18 +373,20 @@ class MiniVLA(Policy):
             torch.set_num_threads(self.threads)
         try:
             img = torch.from_numpy(np.ascontiguousarray(image))[None]
-            return self.model.generate_actions(img, self.prompt_tensor(instruction))[0].numpy()
+            return self.model.generate_actions(img, self.prompt_tensor(instruction),
+                                               proprio=self._proprio_tensor(state, 1))[0].numpy()
         finally:
             if self.threads:
                 torch.set_num_threads(prev)
 
-    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        ids = self.act_tokens(image, instruction)
+    def act(self, image: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
+        ids = self.act_tokens(image, instruction, state)
         return self.norm.unnormalize(self.tokenizer.token_ids_to_action(ids))
 
-    def act_batch(self, images: np.ndarray, instruction: str) -> np.ndarray:
-        """(B, S, S, 3) uint8 → (B, 7) actions in ONE batched 7-pass decode (the extra
-        action-disagreement calls; about half the time of B single calls)."""
+    def act_batch(self, images: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
+        """(B, S, S, 3) uint8 [+ (5,) state, shared by the B images] → (B, 7) actions in ONE
+        batched 7-pass decode (the extra action-disagreement calls; about half the time of B
+        single calls)."""
         images = np.asarray(images)
         if images.ndim != 4 or images.shape[1:] != (self.image_size, self.image_size, 3):
             raise ValueError(f"minivla: images must be (B, {self.image_size}, {self.image_size}, 3), "
@@ -318,7 +397,7 @@ class MiniVLA(Policy):
         try:
             img = torch.from_numpy(np.ascontiguousarray(images))
             prompt = self.prompt_tensor(instruction).expand(len(images), -1)
-            ids = self.model.generate_actions(img, prompt).numpy()
+            ids = self.model.generate_actions(img, prompt, proprio=self._proprio_tensor(state, len(images))).numpy()
         finally:
             if self.threads:
                 torch.set_num_threads(prev)
@@ -332,6 +411,7 @@ class MiniVLA(Policy):
         return {"policy": self.policy_id, "checkpoint": self.checkpoint, "sha256": self.sha256,
                 "n_layers": self.n_layers, "d": self.mlp_dim, "hidden": c.hidden,
                 "image_size": c.image_size, "n_patches": c.n_patches, "vocab_size": c.vocab_size,
+                "proprio": bool(c.proprio),
                 "n_params": int(sum(p.numel() for p in self.model.parameters()))}
 
 

@@ -500,7 +500,9 @@ class OpenVLA(Policy):
         norm = tokens_to_normalized(ids, self.vocab_end, self.n_action_bins)
         return postprocess_gripper(unnormalize(norm, self.stats))
 
-    def act(self, image: np.ndarray, instruction: str) -> np.ndarray:
+    def act(self, image: np.ndarray, instruction: str, state=None) -> np.ndarray:
+        """OpenVLA conditions on the image and the instruction only: ``state`` is not read
+        (``state_from_obs`` returns None for this backend)."""
         return self.tokens_to_action(self.act_tokens(image, instruction))
 
     def decoder_layers(self):
