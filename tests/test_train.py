@@ -124,3 +124,42 @@ def test_image_only_model_and_demos_without_proprio(tmp_path):
     with pytest.raises(ValueError, match="no 'proprio' array"):
         train_policy(_tiny_cfg(steps=3), [p], tmp_path / "pp.pt", None, progress=False)
     assert not (tmp_path / "pp.pt").exists()
+
+
+@pytest.mark.libero
+def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
+    """``snakemake results/policy/minivla/policy.pt`` on a tiny config in real LIBERO: the demos
+    of task 4 are recorded as demos.shards = 2 files (init states 0, 2 | 1), each with proprio,
+    and train_policy trains a proprio checkpoint from both."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = {"env": {"tasks": [4], "num_steps_wait": 2},
+           "demos": {"resets": [0, 3], "stride": 1, "shards": 2, "max_steps": 6},
+           "train": {"steps": 3, "batch": 4, "warmup": 1, "threads": 1, "dagger": {"rounds": 0}, "only_success": False,
+                     "model": {"image_size": 32, "enc_channels": [8, 16], "hidden": 32, "intermediate": 48,
+                               "layers": 2, "heads": 2}}}
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(cfg))
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
+               PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", "egl"))
+    cmd = [str(Path(sys.executable).with_name("snakemake")), "--snakefile", str(root / "Snakefile"),
+           "--directory", str(tmp_path), "--configfile", str(tmp_path / "tiny.yaml"), "--cores", "2",
+           "results/policy/minivla/policy.pt"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-4000:]
+    d = tmp_path / "results" / "policy" / "minivla"
+    parts = [np.load(d / "demos" / f"task4_part{k}.npz") for k in (0, 1)]
+    assert [z["reset"].tolist() for z in parts] == [[0, 2], [1]]
+    for z in parts:
+        n = len(z["actions"])
+        assert z["images"].shape == (n, 32, 32, 3) and z["proprio"].shape == (n, 5)
+        assert n == int(z["steps"].sum()) and 0.5 < z["proprio"][0, 2] < 1.5   # eef height (m)
+    pol = MiniVLA.load(d / "policy.pt")
+    assert pol.uses_state and pol.image_size == 32
+    prov = json.loads((d / "policy.prov.json").read_text())
+    assert prov["output_sha256"] == pol.sha256 and len(prov["inputs"]) == 2

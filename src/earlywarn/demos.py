@@ -1,8 +1,8 @@
 """Demonstrations for the mini-VLA: scripted-expert rollouts rendered at the policy's input.
 
-One file per task, ``results/policy/minivla/demos/task{t}.npz`` (rule ``demos``), holding every
-recorded step of the episodes over init states ``range(demos.resets[0], demos.resets[1],
-demos.stride)``:
+``demos.shards`` files per task, ``results/policy/minivla/demos/task{t}_part{k}.npz`` (rule
+``demos``, one job each, so they record in parallel), part ``k`` holding every recorded step of
+the episodes over the init states ``range(demos.resets[0], demos.resets[1], demos.stride)[k::shards]``:
 
 ``images``   (N, S, S, 3) uint8 — the agentview camera (rendered at ``env.camera_size``),
              prepared exactly as :meth:`MiniVLA.prepare` does (180° rotation, resize to S =
@@ -71,17 +71,24 @@ def demo_resets(dcfg: dict) -> list[int]:
     return list(range(int(a), int(b), int(dcfg["stride"])))
 
 
-def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True) -> dict:
-    """Record the demos of one task into ``out`` (npz, written atomically). Returns a summary."""
+def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, part: int = 0) -> dict:
+    """Record part ``part`` (of ``demos.shards``) of the demos of one task into ``out`` (npz,
+    written atomically). Returns a summary."""
     dcfg = cfg["demos"]
     size = int(cfg["train"]["model"]["image_size"])
-    resets = demo_resets(dcfg)
+    shards = int(dcfg.get("shards", 1))
+    if not 0 <= int(part) < shards:
+        raise ValueError(f"demos: part {part} outside 0..demos.shards-1 = {shards - 1}")
+    resets = demo_resets(dcfg)[int(part)::shards]
+    if not resets:
+        raise ValueError(f"demos: part {part} gets no init state (demos.shards = {shards} > "
+                         f"{len(demo_resets(dcfg))} init states from demos.resets/stride)")
     eps = []
     t0 = time.time()
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(resets), desc=f"demos task {task}", unit="ep")
+        bar = tqdm(total=len(resets), desc=f"demos task {task} part {part}", unit="ep")
     with LiberoEnv(cfg, task) as env:
         ex = None
         for r in resets:
@@ -109,7 +116,7 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True) ->
              instruction=np.asarray(instruction), task=np.asarray(int(task)),
              seed=np.asarray(int(dcfg["seed"])))
     tmp.replace(out)
-    return {"task": int(task), "episodes": len(eps), "successes": int(sum(e["success"] for e in eps)),
+    return {"task": int(task), "part": int(part), "episodes": len(eps), "successes": int(sum(e["success"] for e in eps)),
             "frames": int(sum(e["steps"] for e in eps)), "wall_s": round(time.time() - t0, 1)}
 
 
@@ -117,7 +124,7 @@ def load_demos(paths, only_success: bool = False) -> dict:
     """Concatenate demo files (in the given order) → images, actions, proprio, instructions per
     frame (``proprio`` is None if a file predates it)."""
     imgs, acts, instr, eps, prop = [], [], [], [], []
-    for p in paths:
+    for i, p in enumerate(paths):
         with np.load(p) as z:
             keep = np.ones(len(z["actions"]), bool)
             if only_success:
@@ -126,7 +133,7 @@ def load_demos(paths, only_success: bool = False) -> dict:
             acts.append(z["actions"][keep])
             prop.append(z["proprio"][keep] if "proprio" in z.files else None)
             instr += [str(z["instruction"])] * int(keep.sum())
-            eps.append(z["episode"][keep] + 1000 * int(z["task"]))
+            eps.append(z["episode"][keep] + 1000 * i)   # episode ids unique across files
     proprio = None if any(p is None for p in prop) else np.concatenate(prop).astype(np.float64)
     return {"images": np.concatenate(imgs), "actions": np.concatenate(acts).astype(np.float64),
             "proprio": proprio, "instructions": instr, "episode": np.concatenate(eps)}
@@ -140,10 +147,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="record scripted-expert demonstrations of one task")
     ap.add_argument("--config", default=None)
     ap.add_argument("--task", type=int, required=True)
+    ap.add_argument("--part", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args(argv)
     cfg = load_config(a.config)
-    print(json.dumps(record_task(cfg, a.task, a.out)))
+    print(json.dumps(record_task(cfg, a.task, a.out, part=a.part)))
     return 0
 
 
@@ -151,11 +159,11 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-def demos_rule(cfg: dict, task: int, out: str | Path, log_path: str | Path) -> dict:
+def demos_rule(cfg: dict, task: int, out: str | Path, log_path: str | Path, part: int = 0) -> dict:
     """The ``demos`` rule's call: :func:`record_task`, its summary written to ``log_path`` (JSON)."""
     import json
 
-    summary = record_task(cfg, int(task), out)
+    summary = record_task(cfg, int(task), out, part=int(part))
     Path(log_path).parent.mkdir(parents=True, exist_ok=True)
     Path(log_path).write_text(json.dumps(summary) + "\n")
     return summary

@@ -5,10 +5,13 @@
 from earlywarn.config import subset
 
 POLICY_DIR = f"{RESULTS}/policy/minivla"
-DEMOS = f"{POLICY_DIR}/demos/task{{task}}.npz"
+DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"   # demos.shards parts per task
 
 
 rule demos:
+    wildcard_constraints:
+        task=r"\d+",
+        part=r"\d+",
     input:
         code=pkg("demos", "expert", "env") + [str(PKG_DIR / "policies" / "minivla.py")],
     output:
@@ -17,18 +20,18 @@ rule demos:
         cfg=subset(EW, ["demos", "env.suite", "env.camera_size", "env.max_steps", "env.num_steps_wait",
                          "train.model.image_size"]),
     log:
-        f"logs/policy/demos_task{{task}}.log",
+        f"logs/policy/demos_task{{task}}_part{{part}}.log",
     resources:
         mem_mb=4000,
     run:
         from earlywarn.demos import demos_rule  # imported here: torch/LIBERO stay out of parsing
 
-        demos_rule(EW, wildcards.task, output[0], log[0])
+        demos_rule(EW, wildcards.task, output[0], log[0], part=wildcards.part)
 
 
 rule train_policy:
     input:
-        demos=expand(DEMOS, task=EW["env"]["tasks"]),
+        demos=expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"])),
         code=pkg("train", "demos", "tokenizer") + [str(PKG_DIR / "policies" / "minivla.py")],
     output:
         ckpt=f"{POLICY_DIR}/policy.pt",

@@ -184,6 +184,8 @@ properties:
         maxItems: 2
         default: [0, 50]
       stride: {type: integer, minimum: 1, default: 1}
+      # files (= parallel jobs) per task; part k records every shards-th of the init states from the k-th
+      shards: {type: integer, minimum: 1, maximum: 50, default: 2}
       noise: {type: number, minimum: 0, default: 0.05}
       max_steps: {type: [integer, "null"], minimum: 1, default: 360}
   train:
