@@ -4,8 +4,8 @@ OpenVLA predicts one action as 7 greedy tokens: a prefill pass over the multimod
 (BOS, 256 image-patch embeddings, the prompt) and 6 one-token passes with the KV cache. Eager
 ``generate`` spends most of a pass launching ~1,500 small kernels from Python: on one H100
 (``benchmarks/results/capture_gpu.md``) an eager one-token pass of a 7B decoder took ~31 ms
-against a weight-read floor of 4.5 ms, a graph replay of it 8.4 ms, and a whole action 212 ms
-eager vs 63 ms here (3.4x with all-layer capture on).
+against a weight-read floor of 4.5 ms, a graph replay of it 8.6 ms, and a whole action 223 ms
+eager vs 65 ms here (3.43x with all-layer capture on; same tokens for 50 of 50 prompts).
 
 :class:`FastActionDecoder` runs the same Hugging Face modules (transformers 4.40.1 Llama, SDPA
 attention) with
