@@ -154,7 +154,7 @@ def ppol():
     torch.set_num_threads(1)
     cfg = MiniVLAConfig(**{**SMALL.__dict__, "proprio": True})
     p = MiniVLA.build_untrained(seed=4, cfg=cfg, tokenizer=ProjectTokenizer([INSTR]))
-    p.proprio_norm = ProprioNorm([0.0, 0.0, 0.9, 0.02, -0.02], [0.1, 0.1, 0.1, 0.01, 0.01])
+    p.proprio_norm = ProprioNorm([0.0, 0.0, 0.9] + [0.0] * 6 + [0.02, -0.02], [0.1] * 3 + [0.5] * 6 + [0.01, 0.01])
     return p
 
 
@@ -162,16 +162,34 @@ def _obs(seed=0):
     r = np.random.default_rng(seed)
     return {"agentview_image": r.integers(0, 256, (64, 64, 3), dtype=np.uint8),
             "robot0_eef_pos": r.normal(0, 0.1, 3) + [0, 0, 0.9],
-            "robot0_gripper_qpos": r.uniform(0, 0.04, 2) * [1, -1], "robot0_eef_quat": np.ones(4)}
+            "robot0_gripper_qpos": r.uniform(0, 0.04, 2) * [1, -1], "robot0_eef_quat": r.normal(0, 1, 4)}
+
+
+def _quat_xyzw_to_mat(q):
+    """Independent reference: scipy-free rotation matrix of a unit quaternion (x, y, z, w)."""
+    x, y, z, w = np.asarray(q) / np.linalg.norm(q)
+    # the Hamilton product form R v = q v q*, applied to the basis vectors
+    def rot(v):
+        qv = np.r_[v, 0.0]
+        def mul(a, b):
+            ax, ay, az, aw = a
+            bx, by, bz, bw = b
+            return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                             aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+        return mul(mul([x, y, z, w], qv), [-x, -y, -z, w])[:3]
+    return np.stack([rot(e) for e in np.eye(3)], axis=1)
 
 
 def test_proprio_from_obs_order_and_missing_key():
     o = _obs(1)
     x = proprio_from_obs(o)
     assert x.shape == (PROPRIO_DIM,) and x.dtype == np.float32
-    np.testing.assert_allclose(x, np.r_[o["robot0_eef_pos"], o["robot0_gripper_qpos"]], rtol=1e-6)
+    R = _quat_xyzw_to_mat(o["robot0_eef_quat"])
+    np.testing.assert_allclose(x, np.r_[o["robot0_eef_pos"], R[:, 0], R[:, 1], o["robot0_gripper_qpos"]], atol=1e-6)
+    # q and -q are the same orientation: the same state
+    np.testing.assert_array_equal(x, proprio_from_obs({**o, "robot0_eef_quat": -o["robot0_eef_quat"]}))
     with pytest.raises(KeyError, match="robot0_gripper_qpos"):
-        proprio_from_obs({"robot0_eef_pos": np.zeros(3)})
+        proprio_from_obs({"robot0_eef_pos": np.zeros(3), "robot0_eef_quat": np.r_[0, 0, 0, 1.0]})
 
 
 def test_proprio_token_is_one_more_prefix_position_and_changes_the_action(ppol, pol):
@@ -217,10 +235,12 @@ def test_proprio_checkpoint_round_trip(ppol, tmp_path):
 
 
 def test_proprio_norm_fit():
-    x = np.random.default_rng(0).normal([0.1, -0.2, 1.0, 0.02, -0.02], [0.1, 0.2, 0.05, 0.0, 0.01], (400, 5))
+    sd = np.r_[[0.1, 0.2, 0.05], [0.3] * 6, [0.0, 0.01]]
+    x = np.random.default_rng(0).normal(np.r_[[0.1, -0.2, 1.0], [0.0] * 6, [0.02, -0.02]], sd, (400, PROPRIO_DIM))
     n = ProprioNorm.fit(x)
     z = n.normalize(x)
+    var = sd > 0
     assert z.dtype == np.float32
-    np.testing.assert_allclose(z[:, [0, 1, 2, 4]].mean(0), 0, atol=1e-5)
-    np.testing.assert_allclose(z[:, [0, 1, 2, 4]].std(0), 1, atol=1e-4)
-    assert n.std[3] == 1e-4 and np.isfinite(z).all()   # a constant dim: std floored, no division by zero
+    np.testing.assert_allclose(z[:, var].mean(0), 0, atol=1e-5)
+    np.testing.assert_allclose(z[:, var].std(0), 1, atol=1e-4)
+    assert n.std[9] == 1e-4 and np.isfinite(z).all()   # a constant dim: std floored, no division by zero

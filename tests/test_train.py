@@ -28,7 +28,8 @@ def _demo_file(path, task, n=12, seed=0):
     imgs = np.zeros((n, 32, 32, 3), np.uint8)
     imgs[..., 0] = ((acts[:, 0] + 1) * 127)[:, None, None].astype(np.uint8)
     # robot states whose finger joint follows the gripper label, as in real demos
-    prop = np.c_[rng.normal(0, 0.1, (n, 3)) + [0, 0, 0.9], np.outer(1 - acts[:, 6], [0.01, -0.01])]
+    prop = np.c_[rng.normal(0, 0.1, (n, 3)) + [0, 0, 0.9], rng.normal(0, 0.3, (n, 6)),
+                 np.outer(1 - acts[:, 6], [0.01, -0.01])]
     np.savez(path, images=imgs, actions=acts, executed=acts, proprio=prop.astype(np.float32),
              episode=np.zeros(n, np.int32),
              reset=np.zeros(1, np.int32), success=np.ones(1, bool), steps=np.array([n], np.int32),
@@ -157,7 +158,8 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     assert [z["reset"].tolist() for z in parts] == [[0, 2], [1]]
     for z in parts:
         n = len(z["actions"])
-        assert z["images"].shape == (n, 32, 32, 3) and z["proprio"].shape == (n, 5)
+        assert z["images"].shape == (n, 32, 32, 3) and z["proprio"].shape == (n, 11)
+        np.testing.assert_allclose(np.linalg.norm(z["proprio"][:, 3:6], axis=1), 1, atol=1e-5)  # a rotation column
         assert n == int(z["steps"].sum()) and 0.5 < z["proprio"][0, 2] < 1.5   # eef height (m)
     pol = MiniVLA.load(d / "policy.pt")
     assert pol.uses_state and pol.image_size == 32

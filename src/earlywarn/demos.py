@@ -8,7 +8,7 @@ the episodes over the init states ``range(demos.resets[0], demos.resets[1], demo
              prepared exactly as :meth:`MiniVLA.prepare` does (180° rotation, resize to S =
              ``train.model.image_size``)
 ``actions``  (N, 7) float32 — the expert's action at that state (the training label)
-``proprio``  (N, 5) float32 — the robot state at that step (end-effector xyz, the two finger
+``proprio``  (N, 11) float32 — the robot state at that step (end-effector xyz, orientation, the two finger
              joints: :func:`earlywarn.policies.minivla.proprio_from_obs`), for the proprio token
 ``executed`` (N, 7) float32 — what was sent to the env: the label plus Gaussian noise
              (std ``demos.noise``) on the 6 arm dims, clipped to [-1, 1]; the gripper is never

@@ -10,7 +10,7 @@ Training (``train.*`` in config.yaml):
   (the decoder's greedy decode also takes its arg-max over those ids only);
 - batches hold frames of one instruction (prompt lengths differ between tasks); the batch list
   of every epoch is drawn from ``numpy.random.default_rng(SeedSequence([seed, epoch]))``;
-- proprio (``train.model.proprio``, default true): the demo files' (N, 5) robot states,
+- proprio (``train.model.proprio``, default true): the demo files' (N, 11) robot states,
   standardised by a :class:`ProprioNorm` fitted on them (stored in the checkpoint), feed the
   model's proprio token; DAgger frames record the state the same way;
 - augmentation: a random translation of up to ``train.shift_px`` pixels per frame (edge
@@ -123,7 +123,7 @@ class Trainer:
     def add_frames(self, images: np.ndarray, actions: np.ndarray, instructions: list,
                    proprio: Optional[np.ndarray] = None) -> None:
         """Append frames: (n, S, S, 3) uint8 images, (n, 7) expert actions, n instructions and,
-        for a proprio model, the (n, 5) raw robot states."""
+        for a proprio model, the (n, 11) raw robot states."""
         if self.use_proprio:
             self.proprio = np.concatenate([self.proprio, self.policy.proprio_norm.normalize(proprio)])
         else:

@@ -3,7 +3,7 @@
 Architecture (all from scratch)::
 
     image (S, S, 3) uint8 ─► CNN encoder ─► (P, C) patch features ─► MLP projector ─► (P, H)
-    robot state (5,) ─► normalise ─► MLP ─► (1, H) proprio token    [only if config.proprio]
+    robot state (11,) ─► normalise ─► MLP ─► (1, H) proprio token    [only if config.proprio]
     <s> + patch embeddings [+ proprio token] + prompt-token embeddings
     ─► LlamaForCausalLM (``language_model``)
     ─► 7 action tokens, greedy, with the KV cache (7 decoding passes) ─► 256-bin centres
@@ -16,9 +16,10 @@ vocabulary and clips afterwards; restricting makes an untrained model emit actio
 
 The proprio token departs from OpenVLA, which conditions on the image alone. Without it the
 mini-VLA could not tell "descending", "holding the mug" and "missed" apart from one 128-px
-agentview frame (docs/policy.md). It carries the end-effector position (3) and the two finger
-joint positions (2) from the env observation (:data:`PROPRIO_KEYS`), standardised with the
-demonstrations' mean and std (:class:`ProprioNorm`). Visual shifts still change only the image.
+agentview frame (docs/policy.md). It carries the end-effector position (3), its orientation
+(6: two rotation-matrix columns) and the two finger joint positions (2) from the env
+observation (:data:`PROPRIO_KEYS`), standardised with the demonstrations' mean and std
+(:class:`ProprioNorm`). Visual shifts still change only the image.
 
 Action normalisation (OpenVLA's ``q01``/``q99`` scheme): arm dims ``a`` map to
 ``clip(2 (a - q01) / (q99 - q01) - 1, -1, 1)`` before binning; the gripper dim (already ±1)
@@ -40,16 +41,27 @@ from ..tokenizer import N_BINS, ProjectTokenizer, build_tokenizer
 from .base import Policy, register_backend
 
 N_ACTION = 7
-PROPRIO_KEYS = ("robot0_eef_pos", "robot0_gripper_qpos")   # observation keys of the proprio token
-PROPRIO_DIM = 5
+PROPRIO_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")   # observation keys of the proprio token
+PROPRIO_DIM = 11
+
+
+def _quat_xyzw_columns(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) → the first two columns of its rotation matrix (6,): a
+    continuous orientation code (no sign ambiguity, unlike the quaternion itself)."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / max(float(np.linalg.norm(q)), 1e-12)
+    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w),
+                     2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)])
 
 
 def proprio_from_obs(obs: dict) -> np.ndarray:
-    """LIBERO observation dict → (5,) float32: end-effector xyz (m), the two finger joints (m)."""
+    """LIBERO observation dict → (11,) float32: end-effector xyz (m), its orientation as the
+    first two columns of the rotation matrix (from ``robot0_eef_quat``, x y z w), the two
+    finger joints (m)."""
     try:
-        return np.concatenate([np.asarray(obs[k], dtype=np.float32).reshape(-1) for k in PROPRIO_KEYS])
+        pos, quat, fingers = (np.asarray(obs[k], dtype=np.float64).reshape(-1) for k in PROPRIO_KEYS)
     except KeyError as e:
         raise KeyError(f"minivla: the observation has no {e.args[0]!r} (needed for the proprio token)") from None
+    return np.concatenate([pos, _quat_xyzw_columns(quat), fingers]).astype(np.float32)
 
 
 @dataclass
@@ -122,7 +134,7 @@ class MiniVLAModel(nn.Module):
     def prefix_embeddings(self, images: torch.Tensor, prompt_ids: torch.Tensor,
                           proprio: Optional[torch.Tensor] = None) -> torch.Tensor:
         """``<s>`` + patches [+ proprio token] + prompt words: (B, 1 + P [+ 1] + L - 1, H).
-        ``prompt_ids`` (B, L) starts with ``<s>``; ``proprio`` (B, 5) float, already normalised
+        ``prompt_ids`` (B, L) starts with ``<s>``; ``proprio`` (B, 11) float, already normalised
         (:class:`ProprioNorm`), required iff ``cfg.proprio``."""
         emb = self.language_model.get_input_embeddings()
         tok = emb(prompt_ids)                               # (B, L, H)
@@ -141,7 +153,7 @@ class MiniVLAModel(nn.Module):
 
         ``images`` (B, S, S, 3) uint8, ``prompt_ids`` (B, L) (same L in the batch: one
         instruction length per batch, or the caller pads on the left with attention), ``action_ids``
-        (B, 7), ``proprio`` (B, 5) normalised (proprio models only). Position t of the output
+        (B, 7), ``proprio`` (B, 11) normalised (proprio models only). Position t of the output
         predicts action token t.
         """
         emb = self.language_model.get_input_embeddings()
@@ -220,18 +232,18 @@ class ActionNorm:
 
 @dataclass
 class ProprioNorm:
-    """Standardisation of the 5 proprio dims: ``(x - mean) / std``."""
+    """Standardisation of the 11 proprio dims: ``(x - mean) / std``."""
     mean: list = field(default_factory=lambda: [0.0] * PROPRIO_DIM)
     std: list = field(default_factory=lambda: [1.0] * PROPRIO_DIM)
 
     @classmethod
     def fit(cls, proprio: np.ndarray) -> "ProprioNorm":
-        """(N, 5) → mean and std per dim (std floored at 1e-4)."""
+        """(N, 11) → mean and std per dim (std floored at 1e-4)."""
         x = np.asarray(proprio, dtype=np.float64).reshape(-1, PROPRIO_DIM)
         return cls([float(v) for v in x.mean(0)], [float(v) for v in np.maximum(x.std(0), 1e-4)])
 
     def normalize(self, proprio: np.ndarray) -> np.ndarray:
-        """(..., 5) → (..., 5) float32."""
+        """(..., 11) → (..., 11) float32."""
         x = np.asarray(proprio, dtype=np.float64)
         return ((x - np.asarray(self.mean)) / np.asarray(self.std)).astype(np.float32)
 
@@ -350,7 +362,7 @@ class MiniVLA(Policy):
         return bool(self.model.cfg.proprio)
 
     def state_from_obs(self, obs: dict) -> Optional[np.ndarray]:
-        """(5,) float32 robot state for the proprio token, or None for an image-only model."""
+        """(11,) float32 robot state for the proprio token, or None for an image-only model."""
         return proprio_from_obs(obs) if self.uses_state else None
 
     def _proprio_tensor(self, state, batch: int) -> Optional[torch.Tensor]:
@@ -365,7 +377,7 @@ class MiniVLA(Policy):
         return torch.from_numpy(x)
 
     def act_tokens(self, image: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
-        """(S, S, 3) uint8 [+ (5,) state] → (7,) int64 action token ids."""
+        """(S, S, 3) uint8 [+ (11,) state] → (7,) int64 action token ids."""
         if image.shape != (self.image_size, self.image_size, 3):
             raise ValueError(f"minivla: image must be ({self.image_size}, {self.image_size}, 3), got {image.shape}")
         prev = torch.get_num_threads()
@@ -384,7 +396,7 @@ class MiniVLA(Policy):
         return self.norm.unnormalize(self.tokenizer.token_ids_to_action(ids))
 
     def act_batch(self, images: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
-        """(B, S, S, 3) uint8 [+ (5,) state, shared by the B images] → (B, 7) actions in ONE
+        """(B, S, S, 3) uint8 [+ (11,) state, shared by the B images] → (B, 7) actions in ONE
         batched 7-pass decode (the extra action-disagreement calls; about half the time of B
         single calls)."""
         images = np.asarray(images)
