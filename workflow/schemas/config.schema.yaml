@@ -226,7 +226,7 @@ properties:
         additionalProperties: false
         default: {}
         properties:
-          rounds: {type: integer, minimum: 0, default: 2}
+          rounds: {type: integer, minimum: 0, default: 0}   # 2026-12-16: BC alone 7/10, after one DAgger round 0/10 (docs/policy.md)
           resets:
             type: array
             items: {type: integer, minimum: 0, maximum: 50}
