@@ -217,9 +217,9 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
                 ex.reset(env.inner)
                 for _ in range(int(dcfg["max_steps"])):
                     im = prepare_image(obs[IMAGE_KEY], size)
-                    state = trainer.policy.state_from_obs(obs)
+                    props.append(proprio_from_obs(obs))     # recorded whatever the model reads
+                    state = props[-1] if trainer.policy.uses_state else None
                     imgs.append(im)
-                    props.append(proprio_from_obs(obs))
                     acts.append(ex.act(obs))
                     instr.append(env.task.instruction)
                     obs, _, _, _ = env.step(trainer.policy.act(im, env.task.instruction, state))

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..expert import quat_xyzw_to_mat   # numpy only: the expert's own quaternion convention
 from ..tokenizer import N_BINS, ProjectTokenizer, build_tokenizer
 from .base import Policy, register_backend
 
@@ -46,11 +47,10 @@ PROPRIO_DIM = 11
 
 
 def _quat_xyzw_columns(q: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) → the first two columns of its rotation matrix (6,): a
-    continuous orientation code (no sign ambiguity, unlike the quaternion itself)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / max(float(np.linalg.norm(q)), 1e-12)
-    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w),
-                     2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)])
+    """Quaternion (x, y, z, w), normalised here → the first two columns of its rotation matrix
+    (6,): a continuous orientation code (no sign ambiguity, unlike the quaternion itself)."""
+    q = np.asarray(q, dtype=np.float64)
+    return quat_xyzw_to_mat(q / max(float(np.linalg.norm(q)), 1e-12))[:, :2].T.reshape(6)
 
 
 def proprio_from_obs(obs: dict) -> np.ndarray:
