@@ -218,7 +218,7 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
                 for _ in range(int(dcfg["max_steps"])):
                     im = prepare_image(obs[IMAGE_KEY], size)
                     props.append(proprio_from_obs(obs))     # recorded whatever the model reads
-                    state = props[-1] if trainer.policy.uses_state else None
+                    state = trainer.policy.state_from_obs(obs)   # what the rollout stage passes
                     imgs.append(im)
                     acts.append(ex.act(obs))
                     instr.append(env.task.instruction)
