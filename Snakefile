@@ -1,4 +1,4 @@
-# earlywarn study DAG: rollout -> label -> split -> fit -> evaluate -> bootstrap -> tables/figures.
+# earlywarn study DAG: rollout -> label -> split -> fit -> evaluate -> bootstrap -> paper outputs.
 # All logic lives in src/earlywarn/; each rule is a thin call into one function there.
 import os
 
@@ -10,6 +10,9 @@ min_version("9.0")
 configfile: os.path.join(workflow.basedir, "config.yaml")
 
 
+report: "workflow/report/workflow.rst"
+
+
 include: "workflow/rules/common.smk"
 include: "workflow/rules/policy.smk"
 include: "workflow/rules/rollout.smk"
@@ -18,10 +21,10 @@ include: "workflow/rules/split.smk"
 include: "workflow/rules/fit.smk"
 include: "workflow/rules/evaluate.smk"
 include: "workflow/rules/bootstrap.smk"
-include: "workflow/rules/tables.smk"
+include: "workflow/rules/paper.smk"
 
 
 rule all:
     input:
-        PAPER_TARGETS,
+        get_final_output(),
     default_target: True

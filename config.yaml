@@ -1,6 +1,6 @@
 # earlywarn default study. Every key is validated against workflow/schemas/config.schema.yaml
-# (which also holds the defaults). Override on the command line with
-#   snakemake --config horizon_k=20   or   --configfile my.yaml
+# (which describes each key and holds the defaults). Override on the command line with
+#   snakemake --config 'labels={horizon_k: 20}'   or   --configfile my.yaml
 
 policy:
   backend: minivla            # minivla (embedded default, CPU) | openvla (local checkpoint, GPU)
@@ -61,6 +61,7 @@ protocols:
 
 fit:
   shift: occlusion            # monitors are fitted on this shift (plus clean successes)
+  monitors: all               # every registered monitor (earlywarn.analysis.monitors), or a list
   logistic_c: 1.0
   max_iter: 1000
   clean_successes: true       # also fit on the fitting collection's clean successful episodes
@@ -80,16 +81,15 @@ warnings:
   cooldown: 5
   window_factor: 3            # lead-time window W = window_factor * K
   online_shards: {}           # {noop|hold_last|abort: [shard dirs]} of online-response rollouts
-
-# Optional online monitor during rollouts (off in the study): response to an active warning is
-# none | noop (zero motion, gripper unchanged) | hold_last | abort (abort results are descriptive).
-online_warnings:
-  enabled: false
-  response: none
-  monitors: null              # monitors .npz (results/monitors/...), needed when enabled
-  kind: logistic              # direction | logistic
-  layer: null                 # a captured layer, needed when enabled
-  threshold: null             # warning threshold (e.g. the calibrated 95th percentile), needed when enabled
+  # Optional online monitor during rollouts (off in the study): response to an active warning is
+  # none | noop (zero motion, gripper unchanged) | hold_last | abort (abort results are descriptive).
+  online:
+    enabled: false
+    response: none
+    monitors: null            # monitors .npz (results/monitors/...), needed when enabled
+    kind: logistic            # direction | logistic
+    layer: null               # a captured layer, needed when enabled
+    threshold: null           # warning threshold (e.g. the calibrated 95th percentile), needed when enabled
 
 paper:
   layers: all                 # layers shown in tables/figures: all recorded, or a list

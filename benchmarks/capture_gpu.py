@@ -5,10 +5,10 @@ vocab 32064, bf16; no download), a stand-in multimodal prefix (BOS, 256 random "
 embeddings, a random prompt; 1 + 256 + 19 = 276 positions by default) and times OpenVLA's
 policy step: greedy decoding of 7 action tokens (prefill + 6 one-token passes with the KV
 cache), the tokens brought to the host, and -- with capture on -- the project's own
-:class:`earlywarn.capture.ActivationCapture` (the class the rollout stage uses) collecting
+:class:`earlywarn.policies.capture.ActivationCapture` (the class the rollout stage uses) collecting
 every hooked layer's ``mlp.down_proj`` input into the episode's float16 array
 (``collect(out=acts[t])``, as ``rollout.run_episode`` does). The fp16 write goes through the
-rollout's writer (:class:`earlywarn.writer.ShardWriter`: ``add_episode`` then ``finalize``,
+rollout's writer (:class:`earlywarn.traces.writer.ShardWriter`: ``add_episode`` then ``finalize``,
 which calls ``trace.write_shard``); its wall time is spread over the steps it wrote and added to
 each step.
 
@@ -16,7 +16,7 @@ Two decoders run the same weights in the same process:
 
 * eager: ``language_model.generate(inputs_embeds=..., max_new_tokens=7, do_sample=False)``
   (what OpenVLA's ``predict_action`` does, past the vision backbone);
-* fast: :class:`earlywarn.fastdecode.FastActionDecoder` (static KV cache + CUDA graphs).
+* fast: :class:`earlywarn.policies.openvla.fastdecode.FastActionDecoder` (static KV cache + CUDA graphs).
 
 Step times are CUDA-event times (the end event is recorded after the host has the tokens and
 the activations, so host work is inside), medians over ``--steps`` steps after ``--warmup``
@@ -46,10 +46,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from earlywarn.capture import ActivationCapture  # the class rollout.run_episode uses
-from earlywarn.fastdecode import FastActionDecoder, reproducible_attention
+from earlywarn.policies.capture import ActivationCapture  # the class rollout.run_episode uses
+from earlywarn.policies.openvla.fastdecode import FastActionDecoder, reproducible_attention
 from earlywarn import trace
-from earlywarn.writer import ShardWriter
+from earlywarn.traces.writer import ShardWriter
 
 OPENVLA_4090_HZ = 6.0   # OpenVLA paper: ~6 Hz on one RTX 4090 (bf16, no quantisation)
 N_ACTION = 7

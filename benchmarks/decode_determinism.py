@@ -2,7 +2,7 @@
 
 ``capture_gpu.py`` found that HF ``generate`` of a random-weight 7B Llama in bf16 on an H100
 does not always give the same 7 tokens twice for the same prefix, and that the fast path
-(:class:`earlywarn.fastdecode.FastActionDecoder`) agrees with eager about as often as eager
+(:class:`earlywarn.policies.openvla.fastdecode.FastActionDecoder`) agrees with eager about as often as eager
 agrees with itself. This script locates the first operation whose output differs.
 
 For every setting -- ``default``; the SDPA backend pinned to ``math`` / ``efficient`` /
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import torch
 
-from earlywarn.fastdecode import FastActionDecoder
+from earlywarn.policies.openvla.fastdecode import FastActionDecoder
 
 HERE = Path(__file__).resolve().parent
 _spec = importlib.util.spec_from_file_location("capture_gpu", HERE / "capture_gpu.py")
@@ -64,7 +64,7 @@ def parse_args(argv=None):
     p.add_argument("--out", default=None)
     p.add_argument("--unpinned", action="store_true",
                    help="let SDPA pick any kernel, cuDNN's included, as before the decoders pinned it "
-                        "(earlywarn.fastdecode.reproducible_attention); without this flag the decoders' "
+                        "(earlywarn.policies.openvla.fastdecode.reproducible_attention); without this flag the decoders' "
                         "own pin overrides the SDPA-backend settings")
     a = p.parse_args(argv)
     # the model flags capture_gpu.build_model reads
@@ -272,7 +272,7 @@ def run_setting(lm, setting, prompts, hasher, out):
 def main(argv=None):
     a = parse_args(argv)
     if a.unpinned:
-        import earlywarn.fastdecode as fastdecode
+        import earlywarn.policies.openvla.fastdecode as fastdecode
         fastdecode.reproducible_attention = capture_gpu.reproducible_attention = contextlib.nullcontext
     settings = [s for s in a.settings.split(",") if s]
     bad = [s for s in settings if s not in SETTINGS]

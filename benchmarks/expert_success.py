@@ -25,7 +25,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=520)
     ap.add_argument("--out", default=None, help="also write the per-episode results as JSON")
     a = ap.parse_args(argv)
-    from earlywarn.expert import make_physics_env, run_expert_episode
+    from earlywarn.training.expert import make_physics_env, run_expert_episode
 
     rows, per_ep = [], []
     for task in a.tasks:

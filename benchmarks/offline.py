@@ -33,7 +33,7 @@ EP_LEN = 500
 def make_shard(root: Path, rows: int, d: int) -> Path:
     import pandas as pd
 
-    from earlywarn.trace import (ACTION_COLS, EPISODE_SCHEMA, EXECUTED_COLS, OPTIONAL_STEP_FIELDS, STEP_SCHEMA,
+    from earlywarn.traces.shard import (ACTION_COLS, EPISODE_SCHEMA, EXECUTED_COLS, OPTIONAL_STEP_FIELDS, STEP_SCHEMA,
                                  TRACE_VERSION, _table, _write_parquet, episode_id, layer_file, sha256_file)
 
     path = root / "rollouts" / "openvla" / "occlusion" / "task0" / "seed7"

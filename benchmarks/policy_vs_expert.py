@@ -30,10 +30,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     from earlywarn.config import load_config
-    from earlywarn.env import IMAGE_KEY, LiberoEnv
-    from earlywarn.expert import ScriptedExpert
+    from earlywarn.collect.env import IMAGE_KEY, LiberoEnv
+    from earlywarn.training.expert import ScriptedExpert
     from earlywarn.policies import make_policy
-    from earlywarn.shifts import Shift
+    from earlywarn.collect.shifts import Shift
 
     over = {"policy": {"minivla": {"checkpoint": a.checkpoint}}} if a.checkpoint else {}
     cfg = load_config(overrides=over)

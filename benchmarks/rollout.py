@@ -4,7 +4,7 @@
 
 * **bare**: ``env.step(action)`` with the 128 px agentview render (what any LIBERO evaluation
   pays), replaying the executed actions of the full loop from the same init state;
-* **full**: the rollout loop of ``earlywarn.rollout.run_episode``: policy ``prepare`` + occlusion
+* **full**: the rollout loop of ``earlywarn.collect.rollout.run_episode``: policy ``prepare`` + occlusion
   shift + ``act`` with every decoder layer's ``mlp.down_proj`` input captured (fp16) + env step
   and render + failure detectors + per-step records, plus the writer's per-episode save
   (``ShardWriter.add_episode``) spread over the episode's steps.
@@ -46,8 +46,8 @@ def _bare(env, actions, reset_id, seed):
 
 
 def _full(env, policy, shift, writer, max_steps, reset_id, seed, disagreement):
-    from earlywarn.capture import ActivationCapture
-    from earlywarn.rollout import run_episode
+    from earlywarn.policies.capture import ActivationCapture
+    from earlywarn.collect.rollout import run_episode
     stamps = []
     with ActivationCapture(policy.decoder_layers(), "all") as cap:
         res = run_episode(env, policy, shift, cap, reset_id=reset_id, seed=seed, max_steps=max_steps,
@@ -69,10 +69,10 @@ def main(argv=None) -> int:
     ap.add_argument("--disagreement", action="store_true", help="also time 3 extra policy calls/step")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    from earlywarn.env import LiberoEnv
-    from earlywarn.policies.minivla import MiniVLA
-    from earlywarn.shifts import Shift
-    from earlywarn.writer import ShardWriter
+    from earlywarn.collect.env import LiberoEnv
+    from earlywarn.policies.minivla.policy import MiniVLA
+    from earlywarn.collect.shifts import Shift
+    from earlywarn.traces.writer import ShardWriter
 
     cfg = tiny_config(max_steps=a.steps)
     from earlywarn.config import REPO_ROOT

@@ -25,7 +25,7 @@ TINY_ARCH = dict(image_size=64, enc_channels=(8, 16, 16, 32), hidden=64, interme
 
 def tiny_policy(seed: int = 0, path: str | Path | None = None, **arch):
     """A real, randomly initialised small MiniVLA; saved to ``path`` (and reloaded) if given."""
-    from earlywarn.policies.minivla import MiniVLA, MiniVLAConfig
+    from earlywarn.policies.minivla.policy import MiniVLA, MiniVLAConfig
     pol = MiniVLA.build_untrained(seed=seed, cfg=MiniVLAConfig(**{**TINY_ARCH, **arch}))
     if path is not None:
         pol.save(path)
@@ -49,7 +49,7 @@ def tiny_config(checkpoint: str | Path = "resources/minivla/policy.pt", tasks=(0
 
 
 class Scripted:
-    """Scripted OSC_POSE motions on a :class:`earlywarn.env.LiberoEnv` (privileged state).
+    """Scripted OSC_POSE motions on a :class:`earlywarn.collect.env.LiberoEnv` (privileged state).
 
     ``goto(p)`` steps toward ``p`` with delta actions ``clip((p - eef) / 0.05 * gain, -1, 1)``
     (0.05 m per unit action), keeping the gripper command; every step is recorded in

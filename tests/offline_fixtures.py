@@ -1,5 +1,5 @@
 """Helpers of the offline-half tests: a tiny study config, synthetic contract-format shards
-(:mod:`earlywarn.synthetic`) laid out where the rollout rule writes them, and a Snakemake runner.
+(:mod:`earlywarn.traces.synthetic`) laid out where the rollout rule writes them, and a Snakemake runner.
 """
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def write_shards(workdir: Path, cfg: dict, layers=LAYERS, d: int = D, **kw) -> l
     """Synthetic shards for every (collection, shift, task) of ``cfg`` under
     ``workdir/results/rollouts/{policy}/{shift}/task{t}/seed{s}``, written after (so newer than)
     the policy checkpoint, which is created as a placeholder file if missing."""
-    from earlywarn.synthetic import write_study
+    from earlywarn.traces.synthetic import write_study
 
     ckpt = workdir / cfg["policy"]["minivla"]["checkpoint"]
     if not ckpt.exists():
@@ -107,10 +107,10 @@ def shard_set(root: Path, specs, layers=LAYERS, d: int = D, signal=None, policy:
               site: str = "mlp.down_proj", **kw):
     """Write synthetic shards ``specs`` = [(shift, task, seed, resets), ...] under ``root`` and
     return ``(TraceSet, label table)`` with K = 5 (labels' ``shard`` = shard path)."""
-    from earlywarn.labels import label_steps
-    from earlywarn.synthetic import make_shard
-    from earlywarn.trace import shard_dir, write_shard
-    from earlywarn.traces import TraceSet
+    from earlywarn.analysis.labels import label_steps
+    from earlywarn.traces.synthetic import make_shard
+    from earlywarn.traces.shard import shard_dir, write_shard
+    from earlywarn.traces.traceset import TraceSet
 
     paths = []
     for shift, task, seed, resets in specs:

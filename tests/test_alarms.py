@@ -4,7 +4,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from earlywarn.alarms import (WarningController, calibrate_threshold, episode_outcome, replay, replay_frame,
+from earlywarn.analysis.warnings import (WarningController, calibrate_threshold, episode_outcome, replay, replay_frame,
                               summarize, warning_table)
 
 

@@ -6,7 +6,7 @@ import pytest
 from scipy.stats import norm
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from earlywarn.bootstrap import bootstrap_ci, bootstrap_table, episode_counts, weighted_auroc_ap
+from earlywarn.analysis.bootstrap import bootstrap_ci, bootstrap_table, episode_counts, weighted_auroc_ap
 
 
 def test_weighted_metrics_equal_sklearn_with_ties():

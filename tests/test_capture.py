@@ -8,7 +8,7 @@ import torch
 
 from helpers_rollout import tiny_policy
 
-from earlywarn.capture import ActivationCapture, capture_layers_once, resolve_layers
+from earlywarn.policies.capture import ActivationCapture, capture_layers_once, resolve_layers
 
 INSTR = "put both the alphabet soup and the tomato sauce in the basket"
 

@@ -12,7 +12,7 @@ import pytest
 
 from helpers_rollout import Scripted, tiny_config
 
-from earlywarn.detectors import (DRIFT_WINDOW, EventDetector, WorldState, failure_time, read_state,
+from earlywarn.collect.detectors import (DRIFT_WINDOW, EventDetector, WorldState, failure_time, read_state,
                                  target_predicates)
 
 
@@ -95,7 +95,7 @@ def test_failure_time_rules():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def scene():
-    from earlywarn.env import LiberoEnv
+    from earlywarn.collect.env import LiberoEnv
     env = LiberoEnv(tiny_config(), task_id=0, render=False)
     yield env
     env.close()

@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.libero, pytest.mark.e2e]
 def _tiny_config(tmp: Path) -> dict:
     ckpt = ROOT / "resources" / "minivla" / "policy.pt"
     if not ckpt.exists():
-        from earlywarn.policies.minivla import MiniVLA
+        from earlywarn.policies.minivla.policy import MiniVLA
 
         ckpt = tmp / "untrained_policy.pt"
         MiniVLA.build_untrained(seed=0).save(ckpt)
@@ -85,7 +85,7 @@ def test_dag_builds_every_paper_output(built):
 def test_rollout_shards_are_real_closed_loop_traces(built):
     import numpy as np
 
-    from earlywarn.trace import read_shard
+    from earlywarn.traces.shard import read_shard
 
     work, _ = built
     shard_dir = work / "results" / "rollouts" / "minivla" / "occlusion" / "task0" / "seed7"

@@ -5,9 +5,9 @@ import pandas as pd
 import pytest
 from sklearn.metrics import average_precision_score, roc_auc_score
 
-from earlywarn.evaluate import binary_metrics, metrics_table, score_split
-from earlywarn.labels import fit_subset
-from earlywarn.monitors import LogisticProbe, MeanDirection, MonitorMeta
+from earlywarn.analysis.evaluate import binary_metrics, metrics_table, score_split
+from earlywarn.analysis.labels import fit_subset
+from earlywarn.analysis.monitors import LogisticProbe, MeanDirection, MonitorMeta
 from offline_fixtures import shard_set
 
 SIGNAL = {0: 0.0, 1: 3.0}
@@ -109,7 +109,7 @@ def test_transfer_without_refit_and_undefined_colour(scored):
 def test_score_stage_refuses_monitors_of_another_k(tmp_path):
     """One K everywhere: the score rule refuses monitors fitted at another horizon."""
     from earlywarn import stages
-    from earlywarn.monitors import save_monitors
+    from earlywarn.analysis.monitors import save_monitors
     from earlywarn.stages import Named
 
     ts, lab = shard_set(tmp_path / "s", [("occlusion", 0, 7, range(4))], layers=(1,))
@@ -129,7 +129,7 @@ def test_score_stage_refuses_monitors_of_another_k(tmp_path):
 def _corrupt_layer(shard, layer):
     """Flip one byte of a shard's activation file (past the .npy header): the data changes,
     the file still loads."""
-    from earlywarn.trace import layer_file
+    from earlywarn.traces.shard import layer_file
 
     f = shard / layer_file(layer)
     b = bytearray(f.read_bytes())
@@ -141,9 +141,9 @@ def _corrupt_layer(shard, layer):
 def test_fit_and_score_refuse_an_activation_file_that_changed(tmp_path, stage):
     """The offline stages check the activation files they read against the shard manifest."""
     from earlywarn import stages
-    from earlywarn.monitors import save_monitors
+    from earlywarn.analysis.monitors import save_monitors
     from earlywarn.stages import Named
-    from earlywarn.trace import TraceError
+    from earlywarn.traces.shard import TraceError
 
     ts, lab = shard_set(tmp_path / "s", [("occlusion", 0, 7, range(4))], layers=(1, 2))
     _corrupt_layer(ts.paths[0], 2)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from earlywarn.config import load_config
-from earlywarn.expert import (TASK_PLANS, ScriptedExpert, make_physics_env, rotvec_from_mat, rotz,
+from earlywarn.training.expert import (TASK_PLANS, ScriptedExpert, make_physics_env, rotvec_from_mat, rotz,
                               run_expert_episode, yaw_for_closing_axis)
 
 TASK = 4          # the mug task: the expert's most reliable plan (see docs/policy.md)
@@ -67,8 +67,8 @@ def test_expert_does_not_succeed_without_acting(physics_env):
 
 
 def test_demo_recording_is_seeded_and_labels_stay_clean():
-    from earlywarn.demos import record_episode
-    from earlywarn.env import LiberoEnv
+    from earlywarn.training.demos import record_episode
+    from earlywarn.collect.env import LiberoEnv
 
     cfg = load_config(overrides={"env": {"camera_size": 64}})
     with LiberoEnv(cfg, TASK) as env:

@@ -11,8 +11,8 @@ import pytest
 import torch
 from transformers import LlamaConfig, LlamaForCausalLM
 
-from earlywarn.capture import ActivationCapture
-from earlywarn.fastdecode import FastActionDecoder, _call_pre_hooks, _shared_rotary, prismatic_prefix_embeds
+from earlywarn.policies.capture import ActivationCapture
+from earlywarn.policies.openvla.fastdecode import FastActionDecoder, _call_pre_hooks, _shared_rotary, prismatic_prefix_embeds
 
 HID = 64
 

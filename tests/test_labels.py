@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from earlywarn.labels import eval_rows, fit_subset, label_steps
+from earlywarn.analysis.labels import eval_rows, fit_subset, label_steps
 
 
 def _episodes(rows):
@@ -118,7 +118,7 @@ def test_aborted_episode_without_event_is_censored_not_an_error():
     out of fitting and AUROC/AUPRC — but not a crash."""
     import pandas as pd
 
-    from earlywarn.labels import eval_rows, label_steps
+    from earlywarn.analysis.labels import eval_rows, label_steps
 
     eps = pd.DataFrame({"episode_id": ["a", "b"], "shift": "occlusion", "task_id": 0, "seed": 7,
                         "reset_id": [0, 1], "success": [False, False],

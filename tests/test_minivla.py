@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 import torch
 
-from earlywarn.capture import ActivationCapture
-from earlywarn.policies.minivla import (PROPRIO_DIM, ActionNorm, MiniVLA, MiniVLAConfig, ProprioNorm,
+from earlywarn.policies.capture import ActivationCapture
+from earlywarn.policies.minivla.policy import (PROPRIO_DIM, ActionNorm, MiniVLA, MiniVLAConfig, ProprioNorm,
                                       proprio_from_obs)
-from earlywarn.tokenizer import ProjectTokenizer
+from earlywarn.policies.minivla.tokenizer import ProjectTokenizer
 
 INSTR = "put both the alphabet soup and the tomato sauce in the basket"
 SMALL = MiniVLAConfig(image_size=64, enc_channels=(16, 16, 32, 32), hidden=64, intermediate=128,

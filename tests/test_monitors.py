@@ -7,8 +7,8 @@ from sklearn.metrics import roc_auc_score
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from earlywarn.labels import fit_subset
-from earlywarn.monitors import (LogisticProbe, MeanDirection, MonitorError, MonitorMeta, find,
+from earlywarn.analysis.labels import fit_subset
+from earlywarn.analysis.monitors import (LogisticProbe, MeanDirection, MonitorError, MonitorMeta, find,
                                 load_monitors, save_monitors)
 from offline_fixtures import shard_set
 

@@ -25,9 +25,9 @@ import pytest
 import torch
 from PIL import Image
 
-from earlywarn.capture import ActivationCapture
+from earlywarn.policies.capture import ActivationCapture
 from earlywarn.policies import openvla as ov
-from earlywarn.policies.openvla import OpenVLA, OpenVLAError
+from earlywarn.policies.openvla.policy import OpenVLA, OpenVLAError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_openvla.build import BASE_VOCAB, build_tiny_checkpoint, norm_stats_entry  # noqa: E402
@@ -225,7 +225,7 @@ def test_act_is_tokens_through_unnorm_and_gripper(pol, ckpt):
 
 
 def test_shift_is_applied_to_the_224_image_before_the_crop(pol):
-    from earlywarn.shifts import Shift
+    from earlywarn.collect.shifts import Shift
 
     seen = []
 

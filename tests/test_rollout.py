@@ -100,7 +100,7 @@ def test_parse_time_errors_name_the_key(work, tmp_path):
 
 def test_shard_resets_mapping():
     from earlywarn.config import ConfigError
-    from earlywarn.rollout import shard_resets
+    from earlywarn.collect.rollout import shard_resets
     cfg = tiny_config(over={"collections": {"calib": {"seed": 9, "resets": [40, 50], "shifts": ["clean"]}}})
     assert shard_resets(cfg, "occlusion", 0, 7) == [0, 1]
     assert shard_resets(cfg, "clean", 0, 9) == list(range(40, 50))
@@ -110,7 +110,7 @@ def test_shard_resets_mapping():
         shard_resets(cfg, "jitter", 0, 9)
     with pytest.raises(ConfigError, match=r"env.tasks does not have task 4"):
         shard_resets(cfg, "clean", 4, 7)
-    from earlywarn.rollout import policy_inputs
+    from earlywarn.collect.rollout import policy_inputs
     assert policy_inputs(tiny_config("/abs/ckpt.pt")) == ["/abs/ckpt.pt"]
     assert policy_inputs(tiny_config("nowhere/ckpt.pt")) == ["nowhere/ckpt.pt"]   # Snakemake reports it
     assert policy_inputs(tiny_config("pyproject.toml", tasks=(0,))) in (
@@ -120,7 +120,7 @@ def test_shard_resets_mapping():
 
 
 def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_path):
-    """Run the shard directly (python -m earlywarn.rollout), SIGKILL it once the first episode
+    """Run the shard directly (python -m earlywarn.collect.rollout), SIGKILL it once the first episode
     is finished and the second is under way, rerun, and compare with the Snakemake run."""
     from earlywarn.config import deep_merge, load_config
     base = yaml.safe_load((REPO / "config.yaml").read_text())
@@ -128,7 +128,7 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
     out, partial = tmp_path / "shard", tmp_path / ".partial" / "shard"
     spec = json.dumps({"config": cfg, "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],
                        "out": str(out), "partial": str(partial)})
-    cmd = [sys.executable, "-m", "earlywarn.rollout", "--spec", spec, "--no-progress"]
+    cmd = [sys.executable, "-m", "earlywarn.collect.rollout", "--spec", spec, "--no-progress"]
     logf = tmp_path / "killed.log"
     env = {**os.environ, **GL}
     proc = subprocess.Popen(cmd + ["--log", str(logf)], env=env, stdout=subprocess.PIPE,
@@ -168,7 +168,7 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def env():
-    from earlywarn.env import LiberoEnv
+    from earlywarn.collect.env import LiberoEnv
     e = LiberoEnv(tiny_config(), 0)
     yield e
     e.close()
@@ -180,9 +180,9 @@ def pol():
 
 
 def _episode(env, pol, max_steps=6, **kw):
-    from earlywarn.capture import ActivationCapture
-    from earlywarn.rollout import run_episode
-    from earlywarn.shifts import Shift
+    from earlywarn.policies.capture import ActivationCapture
+    from earlywarn.collect.rollout import run_episode
+    from earlywarn.collect.shifts import Shift
     with ActivationCapture(pol.decoder_layers(), "all") as cap:
         return run_episode(env, pol, Shift("clean", 0.35, 7, 0), cap, reset_id=0, seed=7,
                            max_steps=max_steps, **kw)
@@ -213,7 +213,7 @@ class Boom:
 
 
 def test_exception_in_an_episode_fails_loudly_not_timeout(env, pol):
-    from earlywarn.rollout import RolloutError
+    from earlywarn.collect.rollout import RolloutError
     with pytest.raises(RolloutError, match=r"task 0 reset 0 failed at step 3: FloatingPointError: "
                                            r"policy exploded"):
         _episode(env, Boom(pol, 3))
@@ -230,8 +230,8 @@ class Always:
 
 
 def _warn(response):
-    from earlywarn.alarms import WarningController
-    from earlywarn.rollout import OnlineWarnings
+    from earlywarn.analysis.warnings import WarningController
+    from earlywarn.collect.rollout import OnlineWarnings
     return OnlineWarnings(Always(), WarningController(0.5, consecutive=2, active_steps=3, cooldown=5),
                           slot=1, response=response, layer=1)
 
@@ -271,7 +271,7 @@ def test_abort_ends_the_episode_without_inventing_a_failure_time(env, pol):
 
 def test_online_warnings_config_errors():
     from earlywarn.config import ConfigError
-    from earlywarn.rollout import OnlineWarnings
+    from earlywarn.collect.rollout import OnlineWarnings
     cfg = tiny_config(over={"online_warnings": {"enabled": True, "response": "noop"}})
     with pytest.raises(ConfigError, match=r"online_warnings.monitors is null"):
         OnlineWarnings.from_config(cfg, [0, 1, 2])

@@ -8,7 +8,7 @@ import pytest
 from helpers_rollout import tiny_config, tiny_policy  # noqa: F401  (sets MUJOCO_GL)
 
 from earlywarn import shifts
-from earlywarn.shifts import STREAM_DISAGREEMENT, STREAM_SHIFT, Shift, shift_rng
+from earlywarn.collect.shifts import STREAM_DISAGREEMENT, STREAM_SHIFT, Shift, shift_rng
 
 IMG = np.random.default_rng(0).integers(1, 256, size=(224, 224, 3), dtype=np.uint8)
 
@@ -139,9 +139,9 @@ class ScriptedActions:
 
 @pytest.mark.libero
 def test_shift_changes_only_the_policy_image():
-    from earlywarn.capture import ActivationCapture
-    from earlywarn.env import LiberoEnv
-    from earlywarn.rollout import run_episode
+    from earlywarn.policies.capture import ActivationCapture
+    from earlywarn.collect.env import LiberoEnv
+    from earlywarn.collect.rollout import run_episode
 
     n = 8
     rng = np.random.default_rng(3)

@@ -2,7 +2,7 @@
 import pandas as pd
 import pytest
 
-from earlywarn.splits import SplitError, check_disjoint, make_split
+from earlywarn.analysis.splits import SplitError, check_disjoint, make_split
 
 
 def _col(seed, resets, shifts=("clean", "occlusion"), tasks=(0, 1)):

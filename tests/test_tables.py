@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from earlywarn import tables
-from earlywarn.figures import layer_figure
+from earlywarn.paper.figures import layer_figure
 
 
 def _metrics(layers, shifts=("occlusion", "jitter", "color"), fold="all"):
@@ -124,11 +124,11 @@ def test_layer_figure_two_panels(tmp_path):
 
 def test_online_response_rows(tmp_path):
     """Rollouts run with an online monitor (warning_active recorded) fill the No-op rows."""
-    from earlywarn.labels import fit_subset, label_steps
-    from earlywarn.monitors import LogisticProbe, MonitorMeta, save_monitors
-    from earlywarn.synthetic import make_shard
-    from earlywarn.trace import write_shard
-    from earlywarn.traces import TraceSet
+    from earlywarn.analysis.labels import fit_subset, label_steps
+    from earlywarn.analysis.monitors import LogisticProbe, MonitorMeta, save_monitors
+    from earlywarn.traces.synthetic import make_shard
+    from earlywarn.traces.shard import write_shard
+    from earlywarn.traces.traceset import TraceSet
 
     e, s, a = make_shard("minivla", "occlusion", 0, 7, list(range(12)), layers=(1,), d=16, signal={1: 3.0},
                          success_p=0.3)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from earlywarn.tokenizer import (N_BINS, PROMPT_TEMPLATE, ProjectTokenizer, action_to_bins,
+from earlywarn.policies.minivla.tokenizer import (N_BINS, PROMPT_TEMPLATE, ProjectTokenizer, action_to_bins,
                                  bins_to_action)
 
 INSTR = ["put both the alphabet soup and the tomato sauce in the basket",

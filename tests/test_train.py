@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from earlywarn.config import load_config
-from earlywarn.policies.minivla import MiniVLA
-from earlywarn.train import train_policy, train_rule
+from earlywarn.policies.minivla.policy import MiniVLA
+from earlywarn.training.train import train_policy, train_rule
 
 INSTR = ["put both the alphabet soup and the tomato sauce in the basket",
          "put the white mug on the left plate and put the yellow and white mug on the right plate"]

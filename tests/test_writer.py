@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from earlywarn import trace
-from earlywarn.writer import ShardWriter
+from earlywarn.traces.writer import ShardWriter
 
 LAYERS = [0, 1, 2]
 D = 8

@@ -1,7 +1,9 @@
 """The ``earlywarn`` command.
 
+``earlywarn --version`` prints the package version and the commit of the checkout it runs from.
+
 ``earlywarn audit paper_outputs/<name>.tex`` reads the output's provenance sidecar
-(``<name>.prov.json``), checks that the output itself and every input file still have the
+(``<name>.tex.prov.json``), checks that the output itself and every input file still have the
 recorded sha256, follows inputs that have their own sidecar (``<file>.prov.json``, written by
 every offline stage) back to the trace shards, checks each shard's ``manifest.json`` and (with
 ``--shards``) every file of the shard against the manifest's checksums, and prints which trace
@@ -9,7 +11,7 @@ shards the numbers (and, for tables, each row) came from. Exit status 0 when eve
 matches, 1 when something changed or is missing, 2 when there is no provenance record.
 
 ``earlywarn synthetic ROOT`` writes synthetic contract-format shards (see
-:mod:`earlywarn.synthetic`).
+:mod:`earlywarn.traces.synthetic`).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from pathlib import Path
 
 
 def _prov_of(path: Path) -> Path:
-    from .stages import prov_path
+    from earlywarn.stages import prov_path
 
     return prov_path(path)
 
@@ -51,7 +53,7 @@ class Audit:
             self.problems.append(f"{status} {what}")
 
     def file(self, path: Path, want: str, label: str) -> None:
-        from .trace import sha256_file
+        from earlywarn.traces.shard import sha256_file
 
         key = (str(path.resolve()) if path.exists() else str(path), want)
         if key in self.checked:
@@ -65,7 +67,7 @@ class Audit:
             self.say("ok", label)
 
     def shard(self, shard_dir: Path, label: str) -> None:
-        from .trace import TraceError, read_shard
+        from earlywarn.traces.shard import TraceError, read_shard
 
         self.shards.add(label)
         if not self.check_shards:
@@ -131,8 +133,19 @@ def audit(path: str | Path, out=sys.stdout, check_shards: bool = False) -> int:
     return 0
 
 
+def version() -> str:
+    """``earlywarn <version> (commit <sha>[, dirty])``; the commit is unknown outside a checkout."""
+    from earlywarn import __version__
+    from earlywarn.provenance import git_state
+
+    g = git_state()
+    commit = g["commit"][:12] + (", dirty" if g["dirty"] else "") if g["commit"] else "unknown"
+    return f"earlywarn {__version__} (commit {commit})"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="earlywarn", description="earlywarn study tools")
+    ap.add_argument("--version", action="version", version=version())
     sub = ap.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("audit", help="check a paper output's inputs against its provenance record")
     a.add_argument("output", help="e.g. paper_outputs/tab_layer_performance.tex")
@@ -147,7 +160,7 @@ def main(argv=None) -> int:
     if args.cmd == "audit":
         return audit(args.output, check_shards=args.shards)
     if args.cmd == "synthetic":
-        from .synthetic import main as syn
+        from earlywarn.traces.synthetic import main as syn
 
         syn([args.root] + (["--config", args.config] if args.config else [])
             + ["--layers", args.layers, "--d", str(args.d)])

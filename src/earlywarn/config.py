@@ -19,8 +19,6 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCHEMA_PATH = REPO_ROOT / "workflow" / "schemas" / "config.schema.yaml"
 
-SHIFTS = ("clean", "occlusion", "jitter", "color")
-PROTOCOLS = ("matched_reset", "heldout", "task_holdout")
 #: protocols whose fit / calibrate / evaluate partitions must share no episode, reset or seed
 DISJOINT_PROTOCOLS = ("heldout", "task_holdout")
 
@@ -185,18 +183,14 @@ def check_semantics(cfg: dict) -> None:
                         raise ConfigError(
                             f"config: protocols.{proto} partitions overlap: {ra}={a!r} and "
                             f"{rb}={b!r} share {what} (a {proto} protocol needs disjoint seeds and resets)")
-    if cfg["policy"]["backend"] == "openvla":
-        ckpt = cfg["policy"]["openvla"]["checkpoint_dir"]
-        if not ckpt or not Path(ckpt).is_dir():
+    seeds: dict = {}
+    for name, col in cols.items():       # a shard path names only the seed: one seed per collection
+        s = int(col["seed"])
+        if s in seeds:
             raise ConfigError(
-                f"config: policy.openvla.checkpoint_dir = {ckpt!r} is not an existing directory "
-                f"(set it to a local copy of openvla/openvla-7b-finetuned-libero-10)")
-        cam = int(cfg["env"]["camera_size"])
-        if cfg["policy"]["openvla"].get("require_camera_size", True) and cam != 256:
-            raise ConfigError(
-                f"config: env.camera_size = {cam} is not allowed with policy.backend = openvla "
-                f"(allowed values: 256, as upstream renders agentview; or set "
-                f"policy.openvla.require_camera_size = false)")
+                f"config: collections.{name}.seed = {s} is also the seed of collections.{seeds[s]} "
+                f"(each collection needs its own seed: a shard path names only the seed)")
+        seeds[s] = name
     for shift in cfg["evaluate"]["transfer_shifts"]:
         if not any(shift in c["shifts"] for c in cols.values()):
             raise ConfigError(
@@ -224,6 +218,20 @@ def check_layers(cfg: dict, available: Iterable[int], source: str) -> list[int]:
                 f"config: {key}.layers = {req}: {source} holds no layers")
         if key == "paper":
             out = sorted(req)
+    return out
+
+
+def resolve_layers(cfg: Mapping, available: Iterable[int], key: str = "capture") -> list[int]:
+    """The layers a stage uses: ``capture.layers`` (fit/score) or ``paper.layers`` (tables)
+    against the ``available`` layers of the traces; a ConfigError names a missing one."""
+    available = sorted(set(int(a) for a in available))
+    full = {"capture": {"layers": cfg.get("capture", {}).get("layers", "all")},
+            "paper": {"layers": cfg.get("paper", {}).get("layers", "all") if key == "paper" else "all"}}
+    out = check_layers(full, available, "the traces")
+    if key == "capture" and full["capture"]["layers"] != "all":
+        out = sorted(full["capture"]["layers"])
+    if key == "paper" and full["paper"]["layers"] == "all" and full["capture"]["layers"] != "all":
+        out = sorted(set(full["capture"]["layers"]) & set(available))
     return out
 
 
@@ -287,6 +295,14 @@ def subset(cfg: Mapping, keys: Iterable[str]) -> dict:
         for p in key.split("."):
             src = src[p]
         _set_dotted(out, key, copy.deepcopy(src))
+    return out
+
+
+def with_k(cfg: Mapping, k) -> dict:
+    """``cfg`` (a config subset) with ``labels.horizon_k`` = ``k``: the horizon of an offline
+    rule is the ``{k}`` wildcard of its paths, not a global."""
+    out = copy.deepcopy(dict(cfg))
+    out.setdefault("labels", {})["horizon_k"] = int(k)
     return out
 
 

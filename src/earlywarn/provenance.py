@@ -1,21 +1,29 @@
-"""Provenance shared by every stage: git state, package versions, checksums.
+"""Provenance shared by every stage: git state, package versions, checksums, and the package
+code a stage runs.
 
-``collect(...)`` returns the dict that goes into a shard's ``manifest.json`` or next to a
-paper output as ``<name>.prov.json``.
+``collect(...)`` returns the dict that goes into a shard's ``manifest.json`` or next to an
+output as ``<output>.prov.json``. ``code_files(...)`` derives, from the imports themselves, which
+package source files a stage depends on (Snakemake does not track imported modules: the rules
+declare these files as inputs, and the rollout stage fingerprints them).
 """
 from __future__ import annotations
 
+import ast
 import datetime as _dt
+import hashlib
 import importlib.metadata as _md
 import json
 import platform
 import subprocess
 import sys
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Iterable, Mapping, Sequence
 
-from .config import REPO_ROOT, config_hash
-from .trace import sha256_file
+from earlywarn.config import REPO_ROOT, config_hash
+from earlywarn.traces.shard import sha256_file
+
+PACKAGE = "earlywarn"
+PACKAGE_DIR = Path(__file__).resolve().parent
 
 #: packages whose versions are recorded with every output
 TRACKED_PACKAGES = ("earlywarn", "numpy", "torch", "transformers", "tokenizers", "pandas", "pyarrow",
@@ -74,3 +82,113 @@ def write_json(path: str | Path, obj: Mapping) -> None:
         json.dump(obj, fh, indent=2, sort_keys=True, default=str)
         fh.write("\n")
     tmp.replace(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# the package code a stage runs
+# ---------------------------------------------------------------------------------------------
+def _module_file(mod: str, pkg_dir: Path) -> Path | None:
+    rel = mod.split(".")[1:]
+    for cand in (pkg_dir.joinpath(*rel).with_suffix(".py") if rel else None,
+                 pkg_dir.joinpath(*rel, "__init__.py")):
+        if cand is not None and cand.is_file():
+            return cand
+    return None
+
+
+def _imported(node: ast.AST, here: str, is_pkg: bool, pkg_dir: Path) -> list[str]:
+    """Package modules an import statement names (``from a import b`` counts b when it is a
+    module)."""
+    out = []
+    if isinstance(node, ast.Import):
+        out = [a.name for a in node.names if a.name.split(".")[0] == PACKAGE]
+    elif isinstance(node, ast.ImportFrom):
+        if node.level:
+            base = here.split(".") if is_pkg else here.split(".")[:-1]
+            base = base[: len(base) - node.level + 1]
+            mod = ".".join(base + ([node.module] if node.module else []))
+        else:
+            mod = node.module or ""
+        if mod.split(".")[0] != PACKAGE:
+            return []
+        out = [mod] + [f"{mod}.{a.name}" for a in node.names if _module_file(f"{mod}.{a.name}", pkg_dir)]
+    return [m for m in out if _module_file(m, pkg_dir)]
+
+
+def code_files(*entries: str, skip: Sequence[str] = (), pkg_dir: str | Path | None = None) -> list[str]:
+    """Package source files that running ``entries`` imports, found from the imports themselves.
+
+    Parameters
+    ----------
+    entries : modules (``"earlywarn.collect.rollout"``: every import in the file counts) or
+        functions (``"earlywarn.stages:fit"``: the module's top-level imports, the function's own
+        and those of the module's functions it calls). Imported modules are followed whole,
+        transitively; each module's package ``__init__.py`` files count too.
+    skip : module prefixes not followed (e.g. ``"earlywarn.analysis"``).
+    pkg_dir : the package directory to read (default: this installed package).
+
+    Returns
+    -------
+    sorted paths relative to ``pkg_dir`` (``"collect/rollout.py"``, ...).
+    """
+    pkg_dir = Path(pkg_dir) if pkg_dir is not None else PACKAGE_DIR
+    trees: dict[str, ast.Module] = {}
+
+    def tree(mod):
+        if mod not in trees:
+            trees[mod] = ast.parse(_module_file(mod, pkg_dir).read_text())
+        return trees[mod]
+
+    def skipped(mod):
+        return any(mod == s or mod.startswith(s + ".") for s in skip)
+
+    def imports_in(mod, nodes):
+        is_pkg = _module_file(mod, pkg_dir).name == "__init__.py"
+        return [m for n in nodes for sub in ast.walk(n) for m in _imported(sub, mod, is_pkg, pkg_dir)]
+
+    seen: set[str] = set()
+    todo: list[str] = []
+    for entry in entries:
+        mod, _, func = entry.partition(":")
+        if not func:
+            todo.append(mod)
+            continue
+        t = tree(mod)
+        defs = {n.name: n for n in t.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+        top = [n for n in t.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        funcs, stack = set(), [func]
+        while stack:
+            f = stack.pop()
+            if f in funcs or f not in defs:
+                continue
+            funcs.add(f)
+            stack += [n.id for n in ast.walk(defs[f]) if isinstance(n, ast.Name) and n.id in defs]
+        if func not in defs:
+            raise ValueError(f"provenance: {mod} defines no {func}")
+        seen.add(mod)
+        todo += imports_in(mod, top + [defs[f] for f in funcs])
+    while todo:
+        mod = todo.pop()
+        if mod in seen or skipped(mod):
+            continue
+        seen.add(mod)
+        todo += imports_in(mod, [tree(mod)])
+    files = set()
+    for mod in seen:
+        parts = mod.split(".")
+        for i in range(1, len(parts)):          # the package __init__ files run first
+            init = _module_file(".".join(parts[:i]), pkg_dir)
+            if init is not None and init.name == "__init__.py":
+                files.add(init)
+        files.add(_module_file(mod, pkg_dir))
+    return sorted(str(f.relative_to(pkg_dir)) for f in files)
+
+
+def code_digest(files: Iterable[str], pkg_dir: str | Path | None = None) -> str:
+    """sha256 over the names and bytes of package source ``files`` (as :func:`code_files` gives)."""
+    pkg_dir = Path(pkg_dir) if pkg_dir is not None else PACKAGE_DIR
+    h = hashlib.sha256()
+    for rel in sorted(files):
+        h.update(rel.encode())
+        h.update((pkg_dir / rel).read_bytes())
+    return h.hexdigest()

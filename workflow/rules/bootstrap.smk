@@ -5,18 +5,18 @@
 rule bootstrap:
     input:
         scores=SCORES,
-        code=pkg("bootstrap", "evaluate", "labels", "stages"),
+        code=stage_code("bootstrap"),
     output:
         bootstrap=BOOTSTRAP,
     params:
         protocol=lambda wc: wc.protocol,
-        cfg=lambda wc: stages.with_k(
-            subset(EW, ["labels.horizon_k", "bootstrap.draws", "bootstrap.seed", "bootstrap.level"]),
-            wc.k,
-        ),
+        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k", "bootstrap.draws", "bootstrap.seed",
+                                          "bootstrap.level"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/bootstrap_{{protocol}}.log",
+    threads: 1
     resources:
         mem_mb=3000,
+        runtime=30,
     run:
         stages.bootstrap(input, output, params, log)

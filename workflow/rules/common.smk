@@ -1,52 +1,191 @@
-# Shared helpers: the validated config, shard paths, and the package code each rule depends on.
+# Shared by every rule file: the validated config, every result path, the input functions and
+# get_final_output(). Rule files hold rules only; their logic is one call into earlywarn.
+import json
+import os
+import re
 import sys
 from pathlib import Path
 
-from earlywarn.config import ConfigError, load_config
+from earlywarn import stages
+from earlywarn.collect.job import run_job, shard_spec
+from earlywarn.collect.rollout import BOOKKEEPING, rollout_code, shard_config
+from earlywarn.analysis.fitting import config_keys as fit_config_keys
+from earlywarn.config import ConfigError, check_layers, load_config, subset, with_k
+from earlywarn.paper import registry as paper_registry
+from earlywarn.policies import backend
+from earlywarn.provenance import code_files
+from earlywarn.traces.traceset import manifest_layers
 
-try:
-    EW = load_config(dict(config))
-except ConfigError as err:
+
+def _die(err):
     # one line naming the key; raised at parse time, before any job runs
     sys.stderr.write(f"{err}\n")
     raise SystemExit(1)
 
+
+try:
+    EW = load_config(dict(config))
+    BACKEND = backend(EW["policy"]["backend"])
+    BACKEND.check(EW)
+except ConfigError as err:
+    _die(err)
+
 POLICY = EW["policy"]["backend"]
-RESULTS = "results"
-ROLLOUTS = f"{RESULTS}/rollouts"
+K = EW["labels"]["horizon_k"]
 PKG_DIR = Path(workflow.basedir) / "src" / "earlywarn"
 
+# ---- paths ---------------------------------------------------------------------------------
+RESULTS = "results"
+ROLLOUTS = f"{RESULTS}/rollouts"
+ROLLOUT_PARTIAL = f"{ROLLOUTS}/.partial"   # finished episodes of unfinished shards (resume)
+SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}"
+OFFLINE = {
+    stage: f"{RESULTS}/{stage}/{POLICY}/K{{k}}"
+    for stage in ("labels", "splits", "monitors", "scores", "metrics", "bootstrap", "warnings", "online")
+}
+LABELS = f"{OFFLINE['labels']}/{{collection}}.parquet"
+SPLIT = f"{OFFLINE['splits']}/{{protocol}}.json"
+MONITORS = f"{OFFLINE['monitors']}/{{protocol}}.npz"
+SCORES = f"{OFFLINE['scores']}/{{protocol}}.parquet"
+METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
+BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
+WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
+ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
+POLICY_DIR = f"{RESULTS}/policy/minivla"
+DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
+PAPER = "paper_outputs"
+LOGS = "logs"
+OFFLINE_LOGS = f"{LOGS}/offline/{POLICY}/K{{k}}"
+PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
+STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
+               "bootstrap": BOOTSTRAP, "online": ONLINE}
 
-def pkg(*modules):
-    """Package source files that a rule's code imports. Snakemake does not track imports, so
-    each is declared as input: a change to any of them reruns the rule."""
-    return [str(PKG_DIR / f"{m}.py") for m in modules]
+
+def code(*entries, skip=()):
+    """The package source files ``entries`` import (earlywarn.provenance.code_files), as rule
+    inputs relative to the working directory: a change to any of them reruns the rule."""
+    return [os.path.relpath(PKG_DIR / f) for f in code_files(*entries, skip=skip, pkg_dir=PKG_DIR)]
 
 
-def shard(shift, task, seed, policy=POLICY):
-    return f"{ROLLOUTS}/{policy}/{shift}/task{task}/seed{seed}"
+#: the code a shard's bytes depend on (also its partial episodes' fingerprint)
+ROLLOUT_CODE = [os.path.relpath(PKG_DIR / f) for f in rollout_code(EW, pkg_dir=PKG_DIR)]
+
+
+def stage_code(name):
+    """Code inputs of the offline stage adapter ``earlywarn.stages.<name>``."""
+    return code(f"earlywarn.stages:{name}")
+
+
+# config keys that reach the fit and warnings stages (the monitors' own parameters included)
+FIT_KEYS = fit_config_keys()
+WARNING_KEYS = [f"warnings.{k}" for k in ("percentile", "consecutive", "active_steps", "cooldown", "window_factor")]
+
+
+# ---- shards and collections ----------------------------------------------------------------
+def shard(shift, task, seed):
+    return SHARD.format(shift=shift, task=task, seed=seed)
 
 
 def collection_shards(name, shifts=None):
     """Shard directories of a collection (optionally only some shifts)."""
     col = EW["collections"][name]
-    out = []
-    for s in col["shifts"]:
-        if shifts is not None and s not in shifts:
-            continue
-        for t in EW["env"]["tasks"]:
-            out.append(shard(s, t, col["seed"]))
-    return out
+    return [shard(s, t, col["seed"]) for s in col["shifts"] if shifts is None or s in shifts
+            for t in EW["env"]["tasks"]]
 
 
 def all_shards():
-    seen = []
-    for name in EW["collections"]:
-        for p in collection_shards(name):
-            if p not in seen:
-                seen.append(p)
-    return seen
+    return list(dict.fromkeys(p for name in EW["collections"] for p in collection_shards(name)))
 
 
-# Filled in by tables.smk: every paper output the default target builds.
-PAPER_TARGETS = []
+# collections each protocol reads, in role order (fit, calibrate, evaluate), without repeats
+PROTO_COLS = {p: list(dict.fromkeys(spec[r] for r in ("fit", "calibrate", "evaluate")))
+              for p, spec in EW["protocols"].items()}
+
+
+def role(protocol, r):
+    return EW["protocols"][protocol][r]
+
+
+def fit_shifts():
+    return [EW["fit"]["shift"]] + (["clean"] if EW["fit"]["clean_successes"] else [])
+
+
+def rollout_spec(wc, output):
+    """The job spec of shard (shift, task, seed); a shard the config does not define is a
+    one-line ConfigError naming the key."""
+    return shard_spec(EW, wc.shift, wc.task, wc.seed, output[0], ROLLOUT_PARTIAL)
+
+
+def rollout_runtime(wc):
+    """Minutes a rollout job may take: its episodes at up to max_steps steps of about 0.25 s on
+    one CPU core, plus setup."""
+    n_eps = len(json.loads(rollout_spec(wc, ["-"]))["resets"])
+    return int(10 + n_eps * EW["env"]["max_steps"] * 0.25 / 60)
+
+
+# ---- input functions -------------------------------------------------------------------------
+def labels_of(protocol, k, roles=("fit", "calibrate", "evaluate")):
+    cols = dict.fromkeys(role(protocol, r) for r in roles)
+    return [LABELS.format(collection=c, k=k) for c in cols]
+
+
+def score_shards(wc):
+    return list(dict.fromkeys(collection_shards(role(wc.protocol, "calibrate"), ["clean"])
+                              + collection_shards(role(wc.protocol, "evaluate"))))
+
+
+def online_shards():
+    return sorted({p for ps in EW["warnings"]["online_shards"].values() for p in ps})
+
+
+def paper_inputs(wc):
+    """Named inputs of paper output ``wc.file``, from its registry entry, plus its code."""
+    out = PAPER_FILES[wc.file]
+    named = {}
+    for key, inp in out.inputs.items():
+        proto = paper_registry.resolve_protocol(inp.protocol, EW)
+        ks = paper_registry.ks_of(inp, EW)
+        if inp.stage == "labels":
+            cols = list(EW["collections"]) if inp.protocol == "all" else PROTO_COLS[proto]
+            named[key] = [LABELS.format(collection=c, k=k) for k in ks for c in cols]
+        else:
+            named[key] = [STAGE_PATHS[inp.stage].format(protocol=proto, k=k) for k in ks]
+    named["code"] = stage_code("paper")
+    return named
+
+
+def paper_cfg(file):
+    return subset(EW, paper_registry.config_keys(PAPER_FILES[file]))
+
+
+def caption_text(file):
+    """The caption of paper output ``file`` (``workflow/report/<caption file>``)."""
+    return (Path(workflow.basedir) / "workflow" / "report" / PAPER_FILES[file].caption_file).read_text()
+
+
+#: {file name: registry entry} of every paper output this config builds
+PAPER_FILES = {f: o for o in paper_registry.outputs(EW).values() for f in o.files()}
+
+
+def get_final_output():
+    """Every paper output the default target builds (one per file of each registry entry)."""
+    return [f"{PAPER}/{f}" for f in PAPER_FILES]
+
+
+# ---- parse-time checks -----------------------------------------------------------------------
+_held, _source = manifest_layers(all_shards())
+if _held is not None:
+    try:
+        check_layers(EW, _held, _source)
+    except ConfigError as err:
+        _die(err)
+
+
+wildcard_constraints:
+    k=r"\d+",
+    collection="|".join(EW["collections"]),
+    protocol="|".join(EW["protocols"]),
+    shift="[a-z_]+",
+    task=r"\d+",
+    seed=r"\d+",
+    part=r"\d+",

@@ -1,33 +1,26 @@
 # evaluate stage: per-step scores of every monitor (+ action disagreement from the trace),
-# AUROC/AUPRC tables (failed episodes; with successes), and the offline warning replay.
+# AUROC/AUPRC tables (failed episodes; with successes), the offline warning replay, and the
+# summaries of online-response rollouts (warnings.online_shards).
 
 
 rule score:
     input:
         monitors=MONITORS,
         split=SPLIT,
-        labels=lambda wc: [
-            LABELS.format(collection=c, k=wc.k)
-            for c in dict.fromkeys(
-                EW["protocols"][wc.protocol][r] for r in ("calibrate", "evaluate")
-            )
-        ],
-        shards=lambda wc: list(
-            dict.fromkeys(
-                collection_shards(EW["protocols"][wc.protocol]["calibrate"], ["clean"])
-                + collection_shards(EW["protocols"][wc.protocol]["evaluate"])
-            )
-        ),
-        code=pkg("evaluate", "monitors", "traces", "trace", "stages"),
+        labels=lambda wc: labels_of(wc.protocol, wc.k, ("calibrate", "evaluate")),
+        shards=score_shards,
+        code=stage_code("score"),
     output:
         scores=SCORES,
     params:
         protocol=lambda wc: wc.protocol,
-        cfg=lambda wc: stages.with_k(subset(EW, ["labels.horizon_k"]), wc.k),
+        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/score_{{protocol}}.log",
+    threads: 1
     resources:
         mem_mb=3000,
+        runtime=30,
     run:
         stages.score(input, output, params, log)
 
@@ -35,16 +28,18 @@ rule score:
 rule metrics:
     input:
         scores=SCORES,
-        code=pkg("evaluate", "labels", "stages"),
+        code=stage_code("metrics"),
     output:
         metrics=METRICS,
     params:
         protocol=lambda wc: wc.protocol,
-        cfg=lambda wc: stages.with_k(subset(EW, ["labels.horizon_k"]), wc.k),
+        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/metrics_{{protocol}}.log",
+    threads: 1
     resources:
         mem_mb=2000,
+        runtime=10,
     run:
         stages.metrics(input, output, params, log)
 
@@ -52,28 +47,38 @@ rule metrics:
 rule warnings:
     input:
         scores=SCORES,
-        code=pkg("alarms", "evaluate", "stages"),
+        code=stage_code("warnings"),
     output:
         warnings=WARNINGS,
     params:
         protocol=lambda wc: wc.protocol,
-        cfg=lambda wc: stages.with_k(
-            subset(
-                EW,
-                [
-                    "labels.horizon_k",
-                    "warnings.percentile",
-                    "warnings.consecutive",
-                    "warnings.active_steps",
-                    "warnings.cooldown",
-                    "warnings.window_factor",
-                ],
-            ),
-            wc.k,
-        ),
+        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"] + WARNING_KEYS), wc.k),
     log:
         f"{OFFLINE_LOGS}/warnings_{{protocol}}.log",
+    threads: 1
     resources:
         mem_mb=2000,
+        runtime=10,
     run:
-        stages.warnings_replay(input, output, params, log)
+        stages.warnings(input, output, params, log)
+
+
+rule online:
+    input:
+        monitors=MONITORS,
+        shards=online_shards(),
+        code=stage_code("online"),
+    output:
+        online=ONLINE,
+    params:
+        protocol=lambda wc: wc.protocol,
+        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor",
+                                          "warnings.online_shards"]), wc.k),
+    log:
+        f"{OFFLINE_LOGS}/online_{{protocol}}.log",
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    run:
+        stages.online(input, output, params, log)

@@ -1,253 +1,587 @@
 $schema: "https://json-schema.org/draft/2020-12/schema"
-description: earlywarn study configuration (defaults are filled in by earlywarn.config.load_config)
+description: >-
+  earlywarn study configuration. Defaults are filled in by earlywarn.config.load_config; every
+  value is checked before any job runs, and a bad one fails with one line naming the key.
 type: object
 additionalProperties: false
 properties:
   policy:
+    description: the frozen policy that acts in the simulator
     type: object
     additionalProperties: false
     default: {}
     properties:
-      backend: {type: string, enum: [minivla, openvla], default: minivla}
+      backend:
+        description: >-
+          policy backend (one folder under src/earlywarn/policies/): minivla, the embedded
+          mini-VLA on the CPU; openvla, OpenVLA-7B from a local checkpoint on a GPU
+        type: string
+        enum: [minivla, openvla]
+        default: minivla
       minivla:
-        type: object
-        default: {}
-        additionalProperties: true
-        properties:
-          checkpoint: {type: string, default: resources/minivla/policy.pt}
-      openvla:
+        description: settings of the minivla backend
         type: object
         default: {}
         additionalProperties: false
         properties:
-          checkpoint_dir: {type: [string, "null"], default: null}
-          unnorm_key: {type: string, default: libero_10}
-          dtype: {type: string, enum: [bfloat16, float16, float32], default: bfloat16}
-          device: {type: string, default: cuda}
-          decode: {type: string, enum: [eager, fast], default: eager}
-          attn_implementation: {type: string, enum: [sdpa, eager, flash_attention_2], default: sdpa}
-          require_camera_size: {type: boolean, default: true}
+          checkpoint:
+            description: >-
+              mini-VLA checkpoint (.pt); relative paths are tried against the working directory,
+              then the repository (the committed resources/minivla/policy.pt)
+            type: string
+            default: resources/minivla/policy.pt
+      openvla:
+        description: settings of the openvla backend
+        type: object
+        default: {}
+        additionalProperties: false
+        properties:
+          checkpoint_dir:
+            description: local directory of openvla/openvla-7b-finetuned-libero-10 (required with openvla)
+            type: [string, "null"]
+            default: null
+          unnorm_key:
+            description: action un-normalisation statistics of the checkpoint (falls back to libero_10_no_noops)
+            type: string
+            default: libero_10
+          dtype:
+            description: weight and activation dtype on the device
+            type: string
+            enum: [bfloat16, float16, float32]
+            default: bfloat16
+          device:
+            description: torch device the model runs on
+            type: string
+            default: cuda
+          decode:
+            description: eager (the model's own generate) or fast (static KV cache + CUDA graphs, same tokens)
+            type: string
+            enum: [eager, fast]
+            default: eager
+          attn_implementation:
+            description: transformers attention implementation (decode fast needs sdpa)
+            type: string
+            enum: [sdpa, eager, flash_attention_2]
+            default: sdpa
+          require_camera_size:
+            description: refuse env.camera_size other than 256, the size upstream renders agentview at
+            type: boolean
+            default: true
   env:
+    description: the LIBERO scenes
     type: object
     additionalProperties: false
     default: {}
     properties:
-      suite: {type: string, enum: [libero_10], default: libero_10}
+      suite:
+        description: LIBERO benchmark suite
+        type: string
+        enum: [libero_10]
+        default: libero_10
       tasks:
+        description: task ids of the suite that every collection runs
         type: array
         items: {type: integer, minimum: 0, maximum: 9}
         minItems: 1
         uniqueItems: true
         default: [0, 1, 2, 3, 4]
-      camera_size: {type: integer, minimum: 32, maximum: 512, default: 128}
-      max_steps: {type: integer, minimum: 1, default: 520}
-      num_steps_wait: {type: integer, minimum: 0, default: 10}
-      render_backend: {type: string, enum: [egl, osmesa], default: egl}
+      camera_size:
+        description: rendered side of the agentview camera, in pixels (openvla needs 256)
+        type: integer
+        minimum: 32
+        maximum: 512
+        default: 128
+      max_steps:
+        description: control steps per episode after the warm-up (the study's 520 for libero_10)
+        type: integer
+        minimum: 1
+        default: 520
+      num_steps_wait:
+        description: warm-up steps with the dummy action before the policy acts (objects settle)
+        type: integer
+        minimum: 0
+        default: 10
+      render_backend:
+        description: headless OpenGL for MuJoCo (EGL, or the slower OSMesa)
+        type: string
+        enum: [egl, osmesa]
+        default: egl
   collections:
+    description: >-
+      rollout collections by name; each makes one shard per (shift, task) at its own seed over
+      init states [resets[0], resets[1]).
     type: object
     minProperties: 1
     default:
       main: {seed: 7, resets: [0, 20], shifts: [clean, occlusion, jitter, color]}
     additionalProperties:
+      description: one collection
       type: object
       additionalProperties: false
       required: [seed, resets, shifts]
       properties:
-        seed: {type: integer, minimum: 0}
+        seed:
+          description: env seed and shift RNG key; distinct per collection (a shard path names only the seed)
+          type: integer
+          minimum: 0
         resets:
+          description: "[start, stop) of the LIBERO benchmark init states (0..50)"
           type: array
           items: {type: integer, minimum: 0, maximum: 50}
           minItems: 2
           maxItems: 2
         shifts:
+          description: visual shifts recorded (registered in earlywarn.collect.shifts)
           type: array
           minItems: 1
           uniqueItems: true
           items: {type: string, enum: [clean, occlusion, jitter, color]}
   shift:
+    description: the visual shifts' common settings
     type: object
     additionalProperties: false
     default: {}
     properties:
-      strength: {type: number, minimum: 0, maximum: 1, default: 0.35}
-      resample: {type: string, enum: [step, episode], default: step}
+      strength:
+        description: shift strength s (the study's 0.35)
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.35
+      resample:
+        description: step (redrawn every step, as the study) or episode (one draw per episode)
+        type: string
+        enum: [step, episode]
+        default: step
   capture:
+    description: which activations the rollouts record
     type: object
     additionalProperties: false
     default: {}
     properties:
-      site: {type: string, enum: [mlp.down_proj], default: mlp.down_proj}
+      site:
+        description: the captured module of each decoder layer (its input is recorded)
+        type: string
+        enum: [mlp.down_proj]
+        default: mlp.down_proj
       layers:
+        description: decoder layers recorded and analysed (all, or a list of indices)
         oneOf:
           - {type: string, enum: [all]}
           - {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
         default: all
   disagreement:
+    description: the action-disagreement baseline (extra policy samples on noisy images, never executed)
     type: object
     additionalProperties: false
     default: {}
     properties:
-      enabled: {type: boolean, default: true}
-      samples: {type: integer, minimum: 1, default: 3}
-      sigma: {type: number, exclusiveMinimum: 0, default: 5.1}
+      enabled:
+        description: compute disagreement at every step of every collection
+        type: boolean
+        default: true
+      samples:
+        description: extra action samples per step
+        type: integer
+        minimum: 1
+        default: 3
+      sigma:
+        description: std of the Gaussian pixel noise, on uint8 pixels (0.02 * 255)
+        type: number
+        exclusiveMinimum: 0
+        default: 5.1
   labels:
+    description: step labels around the failure time tau
     type: object
     additionalProperties: false
     default: {}
     properties:
-      horizon_k: {type: integer, minimum: 1, default: 15}
-      band_factor: {type: number, minimum: 1, default: 3}
-      negative_cap: {type: number, exclusiveMinimum: 0, default: 3.0}
-      post_failure: {type: string, enum: [exclude], default: exclude}
+      horizon_k:
+        description: horizon K; a step is positive iff 0 <= tau - t <= K (one K for fitting and evaluation)
+        type: integer
+        minimum: 1
+        default: 15
+      band_factor:
+        description: fitting negatives of failed episodes lie more than band_factor * K steps before tau
+        type: number
+        minimum: 1
+        default: 3
+      negative_cap:
+        description: at most this many negatives per positive when fitting the logistic probe (seeded draw)
+        type: number
+        exclusiveMinimum: 0
+        default: 3.0
+      post_failure:
+        description: steps after tau leave fitting and evaluation alike
+        type: string
+        enum: [exclude]
+        default: exclude
       k_sweep:
+        description: horizons of the sensitivity table tab_k_sweep (each labels, fits and evaluates with its K)
         type: array
         items: {type: integer, minimum: 1}
         default: [5, 10, 15, 20, 30]
-      seed: {type: integer, minimum: 0, default: 0}
+      seed:
+        description: seed of the negative-cap draw
+        type: integer
+        minimum: 0
+        default: 0
   protocols:
+    description: >-
+      which collection fits the monitors, calibrates the warning threshold and is evaluated, per
+      protocol; heldout and task_holdout need disjoint seeds and resets
     type: object
     additionalProperties: false
     default:
       matched_reset: {fit: main, calibrate: main, evaluate: main}
     properties:
-      matched_reset: {$ref: "#/$defs/protocol"}
-      heldout: {$ref: "#/$defs/protocol"}
-      task_holdout: {$ref: "#/$defs/protocol"}
+      matched_reset:
+        description: the study's own protocol (fit, calibration and evaluation share task, reset and seed)
+        $ref: "#/$defs/protocol"
+      heldout:
+        description: fit, calibrate and evaluate on three disjoint collections
+        $ref: "#/$defs/protocol"
+      task_holdout:
+        description: as heldout, in leave-one-task-out folds
+        $ref: "#/$defs/protocol"
   fit:
+    description: fitting the monitors
     type: object
     additionalProperties: false
     default: {}
     properties:
-      shift: {type: string, enum: [occlusion, jitter, color], default: occlusion}
-      logistic_c: {type: number, exclusiveMinimum: 0, default: 1.0}
-      max_iter: {type: integer, minimum: 10, default: 1000}
-      clean_successes: {type: boolean, default: true}
+      shift:
+        description: the shift whose rollouts fit the monitors
+        type: string
+        enum: [occlusion, jitter, color]
+        default: occlusion
+      monitors:
+        description: monitors fitted (all registered ones, or a list of their kinds)
+        oneOf:
+          - {type: string, enum: [all]}
+          - {type: array, items: {type: string, enum: [direction, logistic]}, minItems: 1, uniqueItems: true}
+        default: all
+      logistic_c:
+        description: inverse L2 strength C of the logistic probe
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      max_iter:
+        description: lbfgs iterations of the logistic probe
+        type: integer
+        minimum: 10
+        default: 1000
+      clean_successes:
+        description: also fit on the fitting collection's clean successful episodes
+        type: boolean
+        default: true
   evaluate:
+    description: evaluation beyond the fit shift
     type: object
     additionalProperties: false
     default: {}
     properties:
       transfer_shifts:
+        description: shifts the fitted monitors are applied to without refitting (tab_transfer)
         type: array
         uniqueItems: true
         items: {type: string, enum: [occlusion, jitter, color]}
         default: [jitter, color]
   bootstrap:
+    description: whole-episode bootstrap intervals
     type: object
     additionalProperties: false
     default: {}
     properties:
-      draws: {type: integer, minimum: 1, default: 2000}
-      seed: {type: integer, minimum: 0, default: 0}
-      level: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1, default: 0.95}
+      draws:
+        description: bootstrap draws
+        type: integer
+        minimum: 1
+        default: 2000
+      seed:
+        description: seed of the episode draws
+        type: integer
+        minimum: 0
+        default: 0
+      level:
+        description: coverage of the percentile intervals
+        type: number
+        exclusiveMinimum: 0
+        exclusiveMaximum: 1
+        default: 0.95
   warnings:
+    description: the warning controller, its offline replay, and rollouts that run it live
     type: object
     additionalProperties: false
     default: {}
     properties:
-      percentile: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 100, default: 95}
-      consecutive: {type: integer, minimum: 1, default: 2}
-      active_steps: {type: integer, minimum: 1, default: 3}
-      cooldown: {type: integer, minimum: 0, default: 5}
-      window_factor: {type: number, exclusiveMinimum: 0, default: 3}
+      percentile:
+        description: threshold = this percentile of the clean calibration scores
+        type: number
+        exclusiveMinimum: 0
+        exclusiveMaximum: 100
+        default: 95
+      consecutive:
+        description: consecutive crossings that start a warning
+        type: integer
+        minimum: 1
+        default: 2
+      active_steps:
+        description: steps a warning stays active
+        type: integer
+        minimum: 1
+        default: 3
+      cooldown:
+        description: steps after a warning in which crossings are not counted
+        type: integer
+        minimum: 0
+        default: 5
+      window_factor:
+        description: lead-time window W = window_factor * K before tau; earlier onsets are false alarms
+        type: number
+        exclusiveMinimum: 0
+        default: 3
       online_shards:
+        description: shard directories of rollouts that ran the controller live, per response (warning tables)
         type: object
         default: {}
         additionalProperties: false
         properties:
-          noop: {type: array, items: {type: string}}
-          hold_last: {type: array, items: {type: string}}
-          abort: {type: array, items: {type: string}}
-  online_warnings:
-    type: object
-    additionalProperties: false
-    default: {}
-    description: optional monitor + warning controller during the rollout (off by default)
-    properties:
-      enabled: {type: boolean, default: false}
-      response: {type: string, enum: [none, noop, hold_last, abort], default: none}
-      monitors: {type: [string, "null"], default: null}
-      kind: {type: string, enum: [direction, logistic], default: logistic}
-      layer: {type: [integer, "null"], minimum: 0, default: null}
-      threshold: {type: [number, "null"], default: null}
+          noop:
+            description: shards run with the no-op response
+            type: array
+            items: {type: string}
+          hold_last:
+            description: shards run with the hold-last response
+            type: array
+            items: {type: string}
+          abort:
+            description: shards run with the abort response (descriptive only)
+            type: array
+            items: {type: string}
+      online:
+        description: run a fitted monitor and the controller during the rollouts (off in the study)
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          enabled:
+            description: run the controller live
+            type: boolean
+            default: false
+          response:
+            description: >-
+              executed action while a warning is active: none; noop (zero motion, gripper
+              unchanged); hold_last; abort (ends the episode; descriptive only)
+            type: string
+            enum: [none, noop, hold_last, abort]
+            default: none
+          monitors:
+            description: monitors .npz of the fit stage (results/monitors/...), needed when enabled
+            type: [string, "null"]
+            default: null
+          kind:
+            description: which monitor of that file runs
+            type: string
+            enum: [direction, logistic]
+            default: logistic
+          layer:
+            description: its layer (a captured one), needed when enabled
+            type: [integer, "null"]
+            minimum: 0
+            default: null
+          threshold:
+            description: warning threshold (e.g. the calibrated 95th percentile), needed when enabled
+            type: [number, "null"]
+            default: null
   demos:
+    description: scripted-expert demonstrations for the mini-VLA (rule demos)
     type: object
     additionalProperties: false
     default: {}
-    description: scripted-expert demonstrations for the mini-VLA (rule demos)
     properties:
-      seed: {type: integer, minimum: 0, default: 11}
+      seed:
+        description: seed of the executed-action noise
+        type: integer
+        minimum: 0
+        default: 11
       resets:
+        description: "[start, stop) of the init states demonstrated"
         type: array
         items: {type: integer, minimum: 0, maximum: 50}
         minItems: 2
         maxItems: 2
         default: [0, 50]
-      stride: {type: integer, minimum: 1, default: 1}
-      # files (= parallel jobs) per task; part k records every shards-th of the init states from the k-th
-      shards: {type: integer, minimum: 1, maximum: 50, default: 2}
-      noise: {type: number, minimum: 0, default: 0.05}
-      max_steps: {type: [integer, "null"], minimum: 1, default: 360}
+      stride:
+        description: every stride-th init state of resets
+        type: integer
+        minimum: 1
+        default: 1
+      shards:
+        description: files (= parallel jobs) per task; part k records every shards-th init state from the k-th
+        type: integer
+        minimum: 1
+        maximum: 50
+        default: 2
+      noise:
+        description: std of the Gaussian noise added to the executed expert actions
+        type: number
+        minimum: 0
+        default: 0.05
+      max_steps:
+        description: control steps per demonstration (null = env.max_steps)
+        type: [integer, "null"]
+        minimum: 1
+        default: 360
   train:
+    description: behaviour cloning of the mini-VLA (rule train_policy)
     type: object
     additionalProperties: false
     default: {}
-    description: behaviour cloning of the mini-VLA (rule train_policy)
     properties:
-      seed: {type: integer, minimum: 0, default: 0}
-      steps: {type: integer, minimum: 1, default: 3000}
-      batch: {type: integer, minimum: 1, default: 32}
-      lr: {type: number, exclusiveMinimum: 0, default: 0.001}
-      warmup: {type: integer, minimum: 1, default: 100}
-      weight_decay: {type: number, minimum: 0, default: 0.01}
-      threads: {type: integer, minimum: 1, default: 2}
-      shift_px: {type: integer, minimum: 0, default: 3}
-      only_success: {type: boolean, default: true}
+      seed:
+        description: seed of initialisation, batches and augmentation
+        type: integer
+        minimum: 0
+        default: 0
+      steps:
+        description: optimiser steps of behaviour cloning
+        type: integer
+        minimum: 1
+        default: 3000
+      batch:
+        description: batch size
+        type: integer
+        minimum: 1
+        default: 32
+      lr:
+        description: peak AdamW learning rate (cosine schedule)
+        type: number
+        exclusiveMinimum: 0
+        default: 0.001
+      warmup:
+        description: linear warm-up steps
+        type: integer
+        minimum: 1
+        default: 100
+      weight_decay:
+        description: AdamW weight decay
+        type: number
+        minimum: 0
+        default: 0.01
+      threads:
+        description: torch CPU threads (and the rule's threads)
+        type: integer
+        minimum: 1
+        default: 2
+      shift_px:
+        description: random-translation augmentation of the training images, in pixels
+        type: integer
+        minimum: 0
+        default: 3
+      only_success:
+        description: train on successful demonstrations only
+        type: boolean
+        default: true
       model:
+        description: mini-VLA architecture
         type: object
         additionalProperties: false
         default: {}
         properties:
-          image_size: {type: integer, minimum: 16, maximum: 512, default: 128}
+          image_size:
+            description: side of the policy's input image
+            type: integer
+            minimum: 16
+            maximum: 512
+            default: 128
           enc_channels:
+            description: channels of the CNN encoder's stages
             type: array
             items: {type: integer, minimum: 8}
             minItems: 1
             default: [16, 32, 64, 96, 128]
-          hidden: {type: integer, minimum: 8, default: 128}
-          intermediate: {type: integer, minimum: 8, default: 384}
-          layers: {type: integer, minimum: 1, default: 4}
-          heads: {type: integer, minimum: 1, default: 4}
-          max_positions: {type: integer, minimum: 64, default: 256}
-          # one robot-state token (eef xyz + finger joints) after the image patches; false = image only, as OpenVLA
-          proprio: {type: boolean, default: true}
+          hidden:
+            description: decoder hidden size
+            type: integer
+            minimum: 8
+            default: 128
+          intermediate:
+            description: decoder MLP intermediate size (the captured width d)
+            type: integer
+            minimum: 8
+            default: 384
+          layers:
+            description: decoder layers
+            type: integer
+            minimum: 1
+            default: 4
+          heads:
+            description: attention heads
+            type: integer
+            minimum: 1
+            default: 4
+          max_positions:
+            description: longest token sequence
+            type: integer
+            minimum: 64
+            default: 256
+          proprio:
+            description: one robot-state token (eef pose + finger joints) after the image patches; false = image only, as OpenVLA
+            type: boolean
+            default: true
       dagger:
+        description: DAgger rounds after behaviour cloning (off by default; docs/policy.md)
         type: object
         additionalProperties: false
         default: {}
         properties:
-          rounds: {type: integer, minimum: 0, default: 0}   # 2026-12-16: BC alone 7/10, after one DAgger round 0/10 (docs/policy.md)
+          rounds:
+            description: DAgger rounds (2026-12-16 BC alone 7/10, after one round 0/10)
+            type: integer
+            minimum: 0
+            default: 0
           resets:
+            description: "[start, stop) of the init states each round rolls out"
             type: array
             items: {type: integer, minimum: 0, maximum: 50}
             minItems: 2
             maxItems: 2
             default: [0, 10]
-          seed: {type: integer, minimum: 0, default: 21}
-          max_steps: {type: integer, minimum: 1, default: 300}
-          steps: {type: integer, minimum: 1, default: 1000}
+          seed:
+            description: seed of the DAgger rollouts
+            type: integer
+            minimum: 0
+            default: 21
+          max_steps:
+            description: control steps per DAgger rollout
+            type: integer
+            minimum: 1
+            default: 300
+          steps:
+            description: optimiser steps after each round
+            type: integer
+            minimum: 1
+            default: 1000
   paper:
+    description: what the paper tables and figures show
     type: object
     additionalProperties: false
     default: {}
     properties:
       layers:
+        description: layers shown (all recorded, or a list)
         oneOf:
           - {type: string, enum: [all]}
           - {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
         default: all
-      protocol: {type: string, enum: [matched_reset, heldout, task_holdout], default: matched_reset}
+      protocol:
+        description: protocol of the study-layout tables (the held-out table is separate)
+        type: string
+        enum: [matched_reset, heldout, task_holdout]
+        default: matched_reset
       transfer_layer:
+        description: layer of tab_transfer and tab_k_sweep (deepest shown, or an index)
         oneOf:
           - {type: string, enum: [deepest]}
           - {type: integer, minimum: 0}
@@ -258,6 +592,12 @@ $defs:
     additionalProperties: false
     required: [fit, calibrate, evaluate]
     properties:
-      fit: {type: string}
-      calibrate: {type: string}
-      evaluate: {type: string}
+      fit:
+        description: collection whose fit-shift rollouts fit the monitors
+        type: string
+      calibrate:
+        description: collection whose clean rollouts calibrate the warning threshold
+        type: string
+      evaluate:
+        description: collection the monitors are evaluated on
+        type: string

@@ -9,22 +9,63 @@ A rollout step is::
 
 so the shift lands where the study applies it (OpenVLA: on the 224 image before the centre
 crop); the robot state is never shifted. Activation capture hooks ``policy.decoder_layers()[i].mlp.down_proj``.
+
+Each backend is one folder ````src/earlywarn/policies/<name>/```` whose ``__init__`` registers a
+:class:`Backend` (cheap to import: no torch): how to build the policy, which files its weights
+are (inputs of the rollout rule), what a rollout job needs (memory, GPU), which module holds its
+code, and the config rules only it knows. The workflow and :func:`make_policy` read only that.
 """
 from __future__ import annotations
 
 import abc
-from typing import Callable, Dict
+import importlib
+from dataclasses import dataclass, field
+from typing import Callable, Dict, Mapping
 
 import numpy as np
 
-_BACKENDS: Dict[str, Callable[..., "Policy"]] = {}
+
+@dataclass(frozen=True)
+class Backend:
+    """A registered policy backend.
+
+    name : ``policy.backend`` value.
+    build : cfg → :class:`Policy` (imports the heavy code).
+    weights : cfg → files the weights come from (the rollout rule's inputs; [] if none exist).
+    resources : cfg → Snakemake resources of one rollout job (``mem_mb``, ``gpu``, ...).
+    code : modules whose source determines the policy's actions (rule code inputs, shard
+        fingerprints).
+    check : cfg → None, raising :class:`~earlywarn.config.ConfigError` on a value this backend
+        cannot run with (called at workflow parse time and by :func:`make_policy`).
+    """
+
+    name: str
+    build: Callable[[Mapping], "Policy"]
+    weights: Callable[[Mapping], list]
+    resources: Callable[[Mapping], dict]
+    code: tuple = ()
+    check: Callable[[Mapping], None] = field(default=lambda cfg: None)
 
 
-def register_backend(name: str):
-    def deco(factory):
-        _BACKENDS[name] = factory
-        return factory
-    return deco
+BACKENDS: Dict[str, Backend] = {}
+
+
+def register_backend(backend: Backend) -> Backend:
+    """Add ``backend`` to :data:`BACKENDS` (a backend folder's ``__init__`` calls this)."""
+    BACKENDS[backend.name] = backend
+    return backend
+
+
+def backend(name: str) -> Backend:
+    """The registered backend ``name``, importing ``earlywarn.policies.<name>`` if needed."""
+    if name not in BACKENDS:
+        try:
+            importlib.import_module(f"earlywarn.policies.{name}")
+        except ModuleNotFoundError:
+            pass
+    if name not in BACKENDS:
+        raise KeyError(f"policy.backend = {name!r} has no registered backend (allowed: {sorted(BACKENDS)})")
+    return BACKENDS[name]
 
 
 class Policy(abc.ABC):
@@ -85,13 +126,9 @@ class Policy(abc.ABC):
         return {"policy": self.policy_id, "n_layers": self.n_layers, "d": self.mlp_dim}
 
 
-def make_policy(cfg: dict) -> Policy:
-    """Build the backend ``cfg['policy']['backend']`` from a validated config."""
-    name = cfg["policy"]["backend"]
-    if name not in _BACKENDS:
-        # import lazily so a CPU-only user never imports the OpenVLA stack and vice versa
-        import importlib
-        importlib.import_module(f"earlywarn.policies.{name}")
-    if name not in _BACKENDS:
-        raise KeyError(f"policy.backend = {name!r} has no registered backend (allowed: {sorted(_BACKENDS)})")
-    return _BACKENDS[name](cfg)
+def make_policy(cfg: Mapping) -> Policy:
+    """Build the backend ``cfg['policy']['backend']`` from a validated config (its config rules
+    are checked first)."""
+    b = backend(cfg["policy"]["backend"])
+    b.check(cfg)
+    return b.build(cfg)

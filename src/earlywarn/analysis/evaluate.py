@@ -1,0 +1,157 @@
+"""Per-step scores of every monitor and AUROC/AUPRC (scikit-learn) over labelled steps.
+
+Variants
+--------
+* ``failed`` (main): the labelled steps (t ≤ τ) of failed episodes of one shift;
+* ``with_successes``: the same plus every step of that shift's successful episodes (negatives).
+
+A metric is undefined (NaN in data files, ``--`` in tables) when the rows hold only one class or
+the monitor is undefined; the positive prevalence (AUPRC's chance level) is reported beside it.
+Transfer = the monitors fitted on ``fit.shift`` scored on the other shifts without refitting.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from earlywarn.analysis.labels import eval_rows
+from earlywarn.analysis.monitors import MONITORS, Monitor
+
+log = logging.getLogger(__name__)
+
+VARIANTS = ("failed", "with_successes")
+#: scores read from the trace itself (not fitted), with their display names; layer -1
+TRACE_SCORES = {"disagreement": "Action disagreement"}
+META_COLS = ["fold", "partition", "episode_id", "shard", "row", "shift", "task_id", "seed",
+             "reset_id", "success", "t", "tau", "y", "role", "keep"]
+
+
+def score_col(kind: str, layer: int) -> str:
+    return f"{kind}_L{int(layer):02d}"
+
+
+def binary_metrics(y: np.ndarray, s: np.ndarray) -> dict:
+    """AUROC, AUPRC (average precision) and prevalence of scores ``s`` (n,) for labels ``y``
+    (n,) in {0,1}; NaN where undefined (one class only, or a non-finite score)."""
+    from sklearn.metrics import average_precision_score, roc_auc_score
+
+    y = np.asarray(y).astype(int)
+    s = np.asarray(s, dtype=float)
+    n_pos = int(y.sum())
+    n = int(len(y))
+    out = {"n_pos": n_pos, "n_neg": n - n_pos, "prevalence": n_pos / n if n else np.nan,
+           "auroc": np.nan, "auprc": np.nan}
+    if n_pos == 0 or n_pos == n or not np.all(np.isfinite(s)):
+        return out
+    out["auroc"] = float(roc_auc_score(y, s))
+    out["auprc"] = float(average_precision_score(y, s))
+    return out
+
+
+def score_rows(traces, layer: int, grows: np.ndarray, monitors: Sequence[Monitor],
+               chunk: int | None = None) -> dict[int, np.ndarray]:
+    """Scores of every monitor in ``monitors`` (all of ``layer``) on global rows ``grows``,
+    reading each activation chunk once. Returns {index in monitors: scores (len(grows),)}."""
+    for m in monitors:
+        m.check_compatible(traces.site, layer, traces.d, traces.policy)
+    out = {i: np.full(len(grows), np.nan) for i in range(len(monitors))}
+    live = [i for i, m in enumerate(monitors) if m.defined_]
+    if not live or not len(grows):
+        return out
+    for pos, block in traces.rows(layer, grows).iter_blocks(chunk):
+        for i in live:
+            out[i][pos] = monitors[i].score(block)
+    return out
+
+
+def score_split(traces, labels: pd.DataFrame, split: Mapping, monitors: Sequence[Monitor],
+                layers: Iterable[int], progress: bool = False) -> pd.DataFrame:
+    """The score table of one protocol: one row per (fold, partition, kept step), the label
+    columns, one column per monitor (``direction_L08``, ``logistic_L08``, ...) and
+    ``disagreement`` (NaN when the traces have none).
+
+    ``labels`` holds the label rows of every episode of the calibrate/evaluate partitions with
+    ``shard`` = shard path (as in :attr:`traces.paths`).
+    """
+    index = {str(p): i for i, p in enumerate(traces.paths)}
+    frames = []
+    for fold in split["folds"]:
+        for part in ("calibrate", "evaluate"):
+            lab = labels[labels["episode_id"].isin(set(fold[part])) & labels["keep"]]
+            f = lab.copy()
+            f.insert(0, "partition", part)
+            f.insert(0, "fold", fold["name"])
+            frames.append(f)
+    df = pd.concat(frames, ignore_index=True)
+    sidx = df["shard"].map(index)
+    if sidx.isna().any():
+        raise ValueError(f"evaluate: label rows of shard {df['shard'][sidx.isna()].iloc[0]!r} not in traces")
+    grows = traces.offsets[sidx.to_numpy(int)] + df["row"].to_numpy(np.int64)
+    # disagreement, read from the trace when present
+    if "disagreement" in traces.steps.columns:
+        dis = traces.steps.set_index("grow")["disagreement"].astype(float)
+        df["disagreement"] = dis.reindex(grows).to_numpy()
+    else:
+        df["disagreement"] = np.nan
+    # score each distinct row once per layer
+    uniq, inv = np.unique(grows, return_inverse=True)
+    layers = list(layers)
+    it = layers
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(layers, desc="score layers", unit="layer")
+    for layer in it:
+        mons = [m for m in monitors if int(m.meta.layer) == int(layer)]
+        scores = score_rows(traces, layer, uniq, mons)
+        for kind in dict.fromkeys(m.kind for m in mons):
+            col = np.full(len(df), np.nan)
+            for i, m in enumerate(mons):
+                if m.kind != kind:
+                    continue
+                sel = (df["fold"] == m.meta.fold).to_numpy()
+                col[sel] = scores[i][inv[sel]]
+            df[score_col(kind, layer)] = col
+    return df
+
+
+def monitor_columns(scores: pd.DataFrame) -> list[tuple[str, int, str]]:
+    """(monitor, layer, column) of every score column: the registered monitors' ``{kind}_L{layer}``
+    columns in table order, then the trace scores (:data:`TRACE_SCORES`, layer -1)."""
+    out = []
+    for c in scores.columns:
+        kind, _, layer = c.partition("_L")
+        if kind in MONITORS and layer.isdigit():
+            out.append((kind, int(layer), c))
+    out += [(name, -1, name) for name in TRACE_SCORES if name in scores.columns]
+    return out
+
+
+def metrics_table(scores: pd.DataFrame, protocol: str = "") -> pd.DataFrame:
+    """AUROC/AUPRC/prevalence of every monitor column on the evaluate partition.
+
+    One row per (fold, monitor, layer, shift, variant); ``fold = "pooled"`` pools the folds
+    (only added when there is more than one fold).
+    """
+    ev = scores[scores["partition"] == "evaluate"]
+    folds = list(dict.fromkeys(ev["fold"]))
+    groups = [(f, ev[ev["fold"] == f]) for f in folds]
+    if len(folds) > 1:
+        groups.append(("pooled", ev))
+    cols = monitor_columns(scores)
+    rows = []
+    for fold, part in groups:
+        for shift in sorted(set(part["shift"])):
+            sub = part[part["shift"] == shift]
+            for variant in VARIANTS:
+                r = eval_rows(sub, with_successes=(variant == "with_successes"))
+                n_eps = r["episode_id"].nunique()
+                n_failed = r.loc[~r["success"].astype(bool), "episode_id"].nunique()
+                for kind, layer, col in cols:
+                    m = binary_metrics(r["y"].to_numpy(), r[col].to_numpy())
+                    rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
+                                 "shift": shift, "variant": variant, "n_episodes": n_eps,
+                                 "n_failed": n_failed, **m})
+    return pd.DataFrame(rows)

@@ -1,0 +1,116 @@
+"""Step labels around the failure time τ (one horizon K for fitting and evaluation).
+
+For a failed episode with failure step τ and a step t, let ``d = τ − t``:
+
+==========  ===============================  ======  ============  ==============
+role        condition                        y       evaluation    fitting
+==========  ===============================  ======  ============  ==============
+``pos``     0 ≤ d ≤ K                        1       yes           positive
+``band``    K < d ≤ band_factor·K            0       yes           omitted
+``neg``     d > band_factor·K                0       yes           negative
+``post``    d < 0 (after τ)                  --      excluded      excluded
+==========  ===============================  ======  ============  ==============
+
+Every step of a successful episode is ``neg`` (y = 0). Post-failure steps (t > τ) are
+*excluded from fitting and evaluation alike* (``labels.post_failure: exclude``), and from the
+warning replay: the original code dropped them when fitting but scored them as negatives when
+evaluating (flaw 7). Negatives of the fitting subset are capped at ``negative_cap`` × positives
+by a seeded draw without replacement (:func:`fit_subset`).
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+import numpy as np
+import pandas as pd
+
+#: columns of the label table (one row per step)
+LABEL_COLUMNS = ["episode_id", "shard", "row", "t", "shift", "task_id", "seed", "reset_id",
+                 "success", "tau", "y", "role", "keep"]
+
+
+def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor: float = 3,
+                post_failure: str = "exclude") -> pd.DataFrame:
+    """The label table: one row per step, columns :data:`LABEL_COLUMNS`.
+
+    Parameters
+    ----------
+    episodes : episodes table (contract columns; ``failure_t`` NaN/null for successes).
+    steps : steps table with ``episode_id``, ``t``, ``row`` (and ``shard`` if several shards).
+    k : horizon K ≥ 1 (y = 1 iff 0 ≤ τ − t ≤ K).
+    band_factor : fitting negatives lie more than ``band_factor·K`` steps before τ.
+    post_failure : only ``"exclude"`` (steps after τ leave fitting and evaluation).
+
+    Returns
+    -------
+    DataFrame with ``y`` (int8; 0 for post-failure rows, which have ``keep = False``).
+    """
+    if int(k) < 1:
+        raise ValueError(f"labels: horizon_k = {k} is not allowed (must be >= 1)")
+    if post_failure != "exclude":
+        raise ValueError(f"labels: post_failure = {post_failure!r} is not allowed (allowed values: exclude)")
+    ep = episodes.set_index("episode_id")
+    missing = set(steps["episode_id"].unique()) - set(ep.index)
+    if missing:
+        raise ValueError(f"labels: steps of unknown episode {sorted(missing)[0]!r}")
+    st = steps[["episode_id", "t", "row"] + (["shard"] if "shard" in steps.columns else [])].copy()
+    if "shard" not in st.columns:
+        st["shard"] = 0
+    info = ep.loc[st["episode_id"], ["shift", "task_id", "seed", "reset_id", "success", "failure_t"]]
+    for c in ["shift", "task_id", "seed", "reset_id", "success"]:
+        st[c] = info[c].to_numpy()
+    success = st["success"].to_numpy(bool)
+    tau = pd.to_numeric(info["failure_t"], errors="coerce").to_numpy(float)
+    tau[success] = np.nan
+    # an episode ended by the online ``abort`` response before any detector fired has no τ
+    # (the monitor's own trigger is never used as τ, flaw 5): it is censored — no labels, kept
+    # out of fitting and AUROC/AUPRC; the online warning summaries still count its onsets.
+    aborted = (ep.loc[st["episode_id"], "aborted"].fillna(False).to_numpy(bool)
+               if "aborted" in ep.columns else np.zeros(len(st), bool))
+    censored = ~success & ~np.isfinite(tau) & aborted
+    bad = ~success & ~np.isfinite(tau) & ~aborted
+    if bad.any():
+        raise ValueError(f"labels: failed episode {st['episode_id'].iloc[np.argmax(bad)]!r} has no failure_t")
+    st["tau"] = tau
+    t = st["t"].to_numpy(float)
+    d = tau - t
+    role = np.full(len(st), "neg", dtype=object)
+    fail = ~success
+    role[fail & (d <= band_factor * k)] = "band"
+    role[fail & (d >= 0) & (d <= k)] = "pos"
+    role[fail & (d < 0)] = "post"
+    role[censored] = "censored"
+    st["role"] = role
+    st["y"] = (role == "pos").astype(np.int8)
+    st["keep"] = (role != "post") & (role != "censored")
+    return st[LABEL_COLUMNS].reset_index(drop=True)
+
+
+def fit_subset(labels: pd.DataFrame, episode_ids: Iterable[str] | None = None,
+               negative_cap: float = 3.0, seed: int = 0) -> pd.DataFrame:
+    """Rows used to fit the logistic probe: positives plus (capped) negatives, band omitted.
+
+    Negatives are ``neg`` steps of failed episodes (more than band_factor·K before τ) and all
+    steps of successful episodes. If there are more than ``floor(negative_cap · n_pos)`` of
+    them, that many are drawn without replacement with ``numpy.random.default_rng(seed)``.
+    Returns the selected label rows (sorted by shard, row) with their ``y``.
+    """
+    lab = labels if episode_ids is None else labels[labels["episode_id"].isin(set(episode_ids))]
+    pos = lab[lab["role"] == "pos"]
+    neg = lab[lab["role"] == "neg"]
+    cap = int(np.floor(negative_cap * len(pos)))
+    if len(neg) > cap:
+        rng = np.random.default_rng(seed)
+        pick = np.sort(rng.choice(len(neg), size=cap, replace=False))
+        neg = neg.iloc[pick]
+    out = pd.concat([pos, neg]).sort_values(["shard", "row"], kind="stable")
+    return out.reset_index(drop=True)
+
+
+def eval_rows(labels: pd.DataFrame, with_successes: bool) -> pd.DataFrame:
+    """Rows that enter AUROC/AUPRC: labelled (non-post-failure) steps of failed episodes (main),
+    plus every step of successful episodes as negatives when ``with_successes``."""
+    keep = labels["keep"].to_numpy(bool, copy=True)     # a copy: never write into ``labels``
+    if not with_successes:
+        keep &= ~labels["success"].to_numpy(bool)
+    return labels[keep]

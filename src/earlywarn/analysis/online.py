@@ -1,0 +1,142 @@
+"""Warnings during a rollout: the live monitor + controller, and summaries of such rollouts.
+
+:class:`OnlineWarnings` scores each step's captured activations with a fitted monitor and
+drives the :class:`~earlywarn.analysis.warnings.WarningController` (config ``warnings.online``);
+the rollout stage records ``warning_active`` and applies the response. :func:`online_table`
+(the ``online`` stage) summarises shards collected that way, one row per (response, monitor,
+layer): ranking metrics of the online monitor on failed episodes' labelled steps, and onsets,
+active %, lead time and false alarms from the recorded warnings.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Optional, Sequence
+
+import numpy as np
+import pandas as pd
+
+from earlywarn.analysis.evaluate import binary_metrics
+from earlywarn.analysis.labels import label_steps
+from earlywarn.analysis.monitors import find, load_monitors
+from earlywarn.analysis.warnings import WarningController, replay_frame, summarize
+
+#: responses to an active warning (none: record only)
+RESPONSES = ("none", "noop", "hold_last", "abort")
+
+
+class OnlineWarnings:
+    """Scores each step with a fitted monitor and drives the warning controller.
+
+    Parameters
+    ----------
+    monitor : a fitted :class:`~earlywarn.analysis.monitors.Monitor`.
+    controller : a :class:`~earlywarn.analysis.warnings.WarningController`.
+    slot : row of the monitor's layer in the captured (n_layers, d) activations.
+    response : none | noop | hold_last | abort.
+    """
+
+    def __init__(self, monitor, controller, slot: int, response: str, layer: int | None = None):
+        if response not in RESPONSES:
+            raise ValueError(f"warnings.online.response = {response!r} is not allowed "
+                             f"(allowed values: {', '.join(RESPONSES)})")
+        self.monitor, self.controller, self.slot = monitor, controller, int(slot)
+        self.response, self.layer = response, layer
+
+    @classmethod
+    def from_config(cls, cfg: Mapping, layers: Sequence[int]) -> Optional["OnlineWarnings"]:
+        """From ``warnings.online`` (None when it is off); errors name the key."""
+        from earlywarn.config import ConfigError
+
+        w = cfg.get("warnings", {})
+        ow = w.get("online") or {}
+        if not ow.get("enabled"):
+            return None
+        for key in ("monitors", "layer", "threshold"):
+            if ow.get(key) is None:
+                raise ConfigError(f"config: warnings.online.{key} is null but warnings.online.enabled "
+                                  f"is true (set it: monitors = a monitors .npz, layer = a captured "
+                                  f"layer, threshold = a number)")
+        layers = list(layers)
+        layer = int(ow["layer"])
+        if layer not in layers:
+            raise ConfigError(f"config: warnings.online.layer = {layer} is not captured "
+                              f"(allowed values: {', '.join(map(str, layers))})")
+        if not Path(ow["monitors"]).is_file():
+            raise ConfigError(f"config: warnings.online.monitors = {ow['monitors']!r} is not a file")
+        mon = find(load_monitors(ow["monitors"]), ow["kind"], layer)
+        ctl = WarningController(float(ow["threshold"]), consecutive=w.get("consecutive", 2),
+                                active_steps=w.get("active_steps", 3), cooldown=w.get("cooldown", 5))
+        return cls(mon, ctl, layers.index(layer), ow["response"], layer)
+
+    def reset(self) -> None:
+        self.controller.reset()
+
+    def step(self, acts: np.ndarray) -> tuple[bool, bool, float]:
+        """(n_layers, d) activations of one step → (active, onset, score)."""
+        x = np.asarray(acts[self.slot], dtype=np.float32)[None]
+        score = float(np.asarray(self.monitor.score(x)).reshape(-1)[0])
+        active, onset = self.controller.step(score)
+        return bool(active), bool(onset), score
+
+    def describe(self) -> dict:
+        """Manifest record: which monitor ran, at which layer and threshold, with what response."""
+        return {"response": self.response, "layer": self.layer,
+                "threshold": float(getattr(self.controller, "threshold", float("nan"))),
+                "kind": self.monitor.kind, "descriptive": self.response == "abort"}
+
+
+def online_summary(frame: pd.DataFrame, score: str, K: int, window_factor: float = 3) -> dict:
+    """Summary of online-response rollouts (``warning_active`` recorded by the controller that
+    ran during the rollout): AUROC/AUPRC of ``score`` on failed episodes' labelled steps plus
+    onsets, active %, lead time and false alarms from the recorded warnings."""
+    fail = ~frame["success"].astype(bool)
+    if "role" in frame.columns:                      # censored (aborted, no τ): no labels
+        fail &= frame["role"] != "censored"
+    fail = frame[fail]
+    m = binary_metrics(fail["y"].to_numpy(), fail[score].to_numpy()) if len(fail) else {
+        "auroc": np.nan, "auprc": np.nan, "prevalence": np.nan}
+    out = replay_frame(frame, score, np.nan, float(window_factor) * int(K), active_col="warning_active")
+    return {"auroc": m["auroc"], "auprc": m["auprc"], "prevalence": m["prevalence"], **summarize(out)}
+
+
+def online_monitor(manifest: Mapping) -> tuple[str, int] | None:
+    """(kind, layer) of the monitor that ran online in a shard, from its manifest (None if none)."""
+    om = manifest.get("online_warnings") or manifest.get("online_monitor")
+    if not om or om.get("layer") is None or not om.get("kind"):
+        return None
+    return str(om["kind"]), int(om["layer"])
+
+
+def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_path: str | None, K: int,
+                 band_factor: float, window_factor: float) -> pd.DataFrame:
+    """One row per (response, monitor, layer) of online-response rollouts.
+
+    ``shard_paths`` = {response: [shard dirs]} (config ``warnings.online_shards``);
+    ``traces_of(paths)`` builds a :class:`~earlywarn.traces.traceset.TraceSet`. A shard whose
+    manifest names no online monitor, or whose steps lack ``warning_active``, is skipped.
+    AUROC/AUPRC come from the monitor of that kind and layer (fold ``all``) in ``monitors_path``
+    scoring the shard's activations.
+    """
+    rows = []
+    if not shard_paths or not monitors_path:
+        return pd.DataFrame(rows)
+    mons = load_monitors(monitors_path)
+    for resp, paths in shard_paths.items():
+        groups: dict = {}
+        for p in paths:
+            ts = traces_of([p])
+            om = online_monitor(ts.manifests[0])
+            if om is None or "warning_active" not in ts.steps.columns:
+                continue
+            groups.setdefault(om, []).append(p)
+        for (kind, layer), ps in groups.items():
+            ts = traces_of(ps)
+            st = ts.steps.copy()
+            lab = label_steps(ts.episodes, st, K, band_factor)
+            lab["grow"] = st["grow"].to_numpy()
+            lab["warning_active"] = st["warning_active"].to_numpy()
+            lab = lab[lab["keep"] | (lab["role"] == "censored")]   # aborted before any event: onsets count
+            lab["score"] = find(mons, kind, layer, "all").score(ts.rows(layer, lab["grow"].to_numpy()))
+            rows.append({"response": resp, "monitor": kind, "layer": int(layer), "shards": sorted(map(str, ps)),
+                         **online_summary(lab, "score", K, window_factor)})
+    return pd.DataFrame(rows)

@@ -1,0 +1,123 @@
+"""Protocols: which episodes fit the monitors, calibrate the warning threshold, and evaluate.
+
+* ``matched_reset`` (the study's): fit, calibrate and evaluate on the same collection, so the
+  same tasks, resets and seed (a re-creation of the original evaluation, not a held-out one).
+* ``heldout``: fit on one collection, calibrate on clean episodes of a second, evaluate on a
+  third; no episode, reset or seed may be shared (checked by :func:`check_disjoint`).
+* ``task_holdout``: like ``heldout``, in leave-one-task-out folds: fold ``task{j}`` fits and
+  calibrates on the other tasks and evaluates on task ``j`` only.
+
+Partitions of one fold:
+
+* ``fit`` — the fitting collection's episodes of shift ``fit.shift`` (failed and successful),
+  plus its *clean successful* episodes when ``fit.clean_successes`` is true;
+* ``calibrate`` — clean episodes of the calibration collection;
+* ``evaluate`` — every episode (all shifts) of the evaluation collection.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+from typing import Mapping
+
+import pandas as pd
+
+from earlywarn.config import DISJOINT_PROTOCOLS as DISJOINT   # one list, checked at parse time too
+
+PARTITIONS = ("fit", "calibrate", "evaluate")
+
+
+class SplitError(ValueError):
+    """Partitions of a protocol that must be disjoint share an episode, reset or seed."""
+
+
+def make_split(protocol: str, spec: Mapping[str, str], episodes: Mapping[str, pd.DataFrame],
+               fit_shift: str, clean_successes: bool = True) -> dict:
+    """Build the split of one protocol.
+
+    Parameters
+    ----------
+    protocol : ``matched_reset`` | ``heldout`` | ``task_holdout``.
+    spec : ``{"fit": collection, "calibrate": collection, "evaluate": collection}``.
+    episodes : {collection: episodes table (episode_id, shift, task_id, seed, reset_id, success)}.
+    fit_shift : the shift the monitors are fitted on.
+    clean_successes : add the fitting collection's clean successful episodes to ``fit``.
+
+    Returns
+    -------
+    ``{"protocol", "spec", "folds": [{"name", "heldout_task", "fit", "calibrate", "evaluate"}]}``
+    with sorted episode-id lists.
+    """
+    fe = episodes[spec["fit"]]
+    fit_mask = fe["shift"] == fit_shift
+    if clean_successes:
+        fit_mask |= (fe["shift"] == "clean") & fe["success"].astype(bool)
+    fit = fe[fit_mask]
+    ce = episodes[spec["calibrate"]]
+    cal = ce[ce["shift"] == "clean"]
+    ev = episodes[spec["evaluate"]]
+
+    def ids(df):
+        return sorted(df["episode_id"].astype(str))
+
+    folds = []
+    if protocol == "task_holdout":
+        tasks = sorted(set(ev["task_id"].astype(int)))
+        for task in tasks:
+            folds.append({
+                "name": f"task{task}", "heldout_task": int(task),
+                "fit": ids(fit[fit["task_id"] != task]),
+                "calibrate": ids(cal[cal["task_id"] != task]),
+                "evaluate": ids(ev[ev["task_id"] == task]),
+            })
+    else:
+        folds.append({"name": "all", "heldout_task": None, "fit": ids(fit),
+                      "calibrate": ids(cal), "evaluate": ids(ev)})
+    return {"protocol": protocol, "spec": dict(spec), "fit_shift": fit_shift,
+            "clean_successes": bool(clean_successes), "folds": folds}
+
+
+def check_disjoint(split: Mapping, episodes: pd.DataFrame) -> None:
+    """Raise :class:`SplitError` if two partitions of a fold share an episode id, a seed or a
+    reset id (``episodes`` must cover every id in the split)."""
+    ep = episodes.drop_duplicates("episode_id").set_index("episode_id")
+    for fold in split["folds"]:
+        parts = {p: ep.loc[fold[p]] for p in PARTITIONS}
+        for a, b in itertools.combinations(PARTITIONS, 2):
+            for what, col in (("episode", None), ("seed", "seed"), ("reset", "reset_id")):
+                va = set(parts[a].index) if col is None else set(parts[a][col].astype(int))
+                vb = set(parts[b].index) if col is None else set(parts[b][col].astype(int))
+                shared = va & vb
+                if shared:
+                    raise SplitError(
+                        f"split: {split['protocol']} fold {fold['name']}: partitions {a} and {b} "
+                        f"share {what} {sorted(shared)[0]!r}")
+        if fold["heldout_task"] is not None:
+            t = fold["heldout_task"]
+            if (parts["fit"]["task_id"] == t).any() or (parts["calibrate"]["task_id"] == t).any():
+                raise SplitError(f"split: task_holdout fold {fold['name']} fits or calibrates on task {t}")
+
+
+def make_protocol_split(protocol: str, cfg: Mapping, episodes: pd.DataFrame, collections) -> dict:
+    """The split stage's call: :func:`make_split` from the config (``protocols.<protocol>``,
+    ``fit.shift``, ``fit.clean_successes``) and an episodes table with a ``collection`` column,
+    checked disjoint (:func:`check_disjoint`) for the protocols that must be."""
+    by = {c: episodes[episodes["collection"] == c] for c in collections}
+    sp = make_split(protocol, cfg["protocols"][protocol], by, cfg["fit"]["shift"], cfg["fit"]["clean_successes"])
+    if protocol in DISJOINT:
+        check_disjoint(sp, episodes)
+    return sp
+
+
+def save_split(path: str | Path, split: Mapping) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(split, fh, indent=1, sort_keys=True)
+        fh.write("\n")
+
+
+def load_split(path: str | Path) -> dict:
+    with open(path) as fh:
+        return json.load(fh)

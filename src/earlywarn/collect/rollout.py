@@ -1,0 +1,315 @@
+"""The closed loop: a frozen policy acts in a LIBERO-10 scene while a shift changes its image.
+
+Per control step ``t`` (after ``num_steps_wait`` warm-up steps)::
+
+    img    = shift(policy.prepare(obs["agentview_image"]), reset, t)   # only the policy's image
+    state  = policy.state_from_obs(obs)           # robot proprio (mini-VLA) or None (OpenVLA); never shifted
+    action = policy.act(img, instruction, state)  # capture hooks record every layer's down_proj input
+    acts   = capture.collect()                    # (n_layers, d) float16
+    disagreement = mean_dim var(policy.act_batch(noisy copies of img))  # never executed
+    executed = response(action)                   # online warnings: none | noop | hold_last | abort
+    obs, reward, done = env.step(executed)        # done = the task's success rule
+    events = detector.update(t, world state)      # wrong_object | drop | goal_drift
+
+An exception inside an episode fails the shard with a one-line :class:`RolloutError`; it is
+never recorded as a timeout (flaw 12). The shard is written by :class:`earlywarn.traces.writer.ShardWriter`
+(resumable per episode). Entry point: :func:`run_shard`, which the ``rollout`` rule runs in a
+process of its own through :mod:`earlywarn.collect.job`.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from earlywarn.collect.detectors import EventDetector, failure_time, read_state, target_predicates
+from earlywarn.collect.disagreement import disagreement_score, noisy_copies
+from earlywarn.collect.shifts import STREAM_DISAGREEMENT, Shift, shift_rng
+from earlywarn.traces import shard as trace
+
+#: config sections that reach a shard (plus the warning controller's keys when it runs online)
+CONFIG_KEYS = ("env", "shift", "capture", "disagreement", "policy")
+ONLINE_KEYS = ("warnings.online", "warnings.consecutive", "warnings.active_steps", "warnings.cooldown")
+#: modules that never change a shard's data files (bookkeeping: validation, provenance records)
+BOOKKEEPING = ("earlywarn.config", "earlywarn.provenance")
+
+log = logging.getLogger("earlywarn.collect.rollout")
+
+
+class RolloutError(RuntimeError):
+    """An episode raised: the shard fails (never a timeout)."""
+
+
+# ---------------------------------------------------------------------------------------
+# what determines a shard: config subset and code
+# ---------------------------------------------------------------------------------------
+def online(cfg: Mapping) -> bool:
+    """Whether rollouts of ``cfg`` run the warning controller live."""
+    return bool(((cfg.get("warnings") or {}).get("online") or {}).get("enabled"))
+
+
+def shard_config(cfg: Mapping) -> dict:
+    """The config subset that determines a shard's content: :data:`CONFIG_KEYS`, plus
+    :data:`ONLINE_KEYS` when warnings run online. It is what the rule passes to the job, so that
+    changing an offline key (labels, fit, ...) does not rerun the rollouts."""
+    from earlywarn.config import subset
+
+    keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
+    return subset(cfg, keys)
+
+
+def rollout_code(cfg: Mapping, pkg_dir=None) -> list[str]:
+    """Package source files whose code determines a shard's bytes under ``cfg`` (the rollout
+    rule's code inputs and the partial episodes' fingerprint): this module's imports and the
+    policy backend's code, followed through every import; the offline half counts only when
+    warnings run online."""
+    from earlywarn.policies import backend
+    from earlywarn.provenance import code_files
+
+    skip = BOOKKEEPING + (() if online(cfg) else ("earlywarn.analysis",))
+    return code_files(__name__, *backend(cfg["policy"]["backend"]).code, skip=skip, pkg_dir=pkg_dir)
+
+
+# ---------------------------------------------------------------------------------------
+# responses to an active warning
+# ---------------------------------------------------------------------------------------
+def respond(response: str, action: np.ndarray, last_executed: np.ndarray) -> np.ndarray:
+    """Executed action while a warning is active.
+
+    noop: zero arm motion, gripper command unchanged (flaw 4: never -1, which would open it);
+    hold_last: the previous executed action; none: the policy's action."""
+    a = np.asarray(action, dtype=np.float64)
+    if response == "noop":
+        out = np.zeros(7)
+        out[6] = last_executed[6]
+        return out
+    if response == "hold_last":
+        return np.array(last_executed, dtype=np.float64)
+    return a.copy()
+
+
+# ---------------------------------------------------------------------------------------
+# one episode
+# ---------------------------------------------------------------------------------------
+@dataclass
+class EpisodeResult:
+    row: dict                 # episodes.parquet fields
+    steps: pd.DataFrame       # steps.parquet fields without ``row``
+    acts: np.ndarray          # (n_steps, n_layers, d) float16
+
+
+def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int, max_steps: int,
+                disagreement: dict | None = None, warnings=None,
+                shift_name: str | None = None, on_step: Callable | None = None) -> EpisodeResult:
+    """Run one episode of ``env`` (a :class:`earlywarn.collect.env.LiberoEnv`) from init state ``reset_id``.
+
+    ``capture`` is an entered :class:`earlywarn.policies.capture.ActivationCapture` on the policy.
+    ``disagreement`` = ``{"enabled", "samples", "sigma"}``; ``warnings`` an
+    :class:`~earlywarn.analysis.online.OnlineWarnings` or None. ``on_step(t)`` is called after
+    every control step (progress bar). Raises :class:`RolloutError` if anything inside fails.
+    """
+    task = env.task
+    instruction = task.instruction
+    L, d = len(capture.layers), capture.d
+    acts = np.zeros((max_steps, L, d), dtype=np.float16)
+    cols = {k: [] for k in ("t", "reward", "done", "event")}
+    actions, executed_all, dis, warn_active, warn_onset, warn_score = [], [], [], [], [], []
+    detector = EventDetector(task.targets, task.objects)
+    preds = target_predicates(task.goal, task.targets)
+    use_dis = bool(disagreement and disagreement.get("enabled"))
+    t = -1
+    try:
+        policy.reset()
+        obs = env.reset(reset_id, seed)
+        if warnings is not None:
+            warnings.reset()
+        last_exec = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)   # the warm-up action
+        success = aborted = False
+        for t in range(max_steps):
+            img = shift(policy.prepare(obs["agentview_image"]), reset_id, t)
+            capture.reset()
+            state = policy.state_from_obs(obs)
+            action = np.asarray(policy.act(img, instruction, state), dtype=np.float64).reshape(7)
+            capture.collect(out=acts[t])
+            if use_dis:
+                rng = shift_rng(shift.seed, shift.task, reset_id, t, STREAM_DISAGREEMENT)
+                noisy = noisy_copies(img, disagreement["samples"], disagreement["sigma"], rng)
+                dis.append(disagreement_score(policy.act_batch(noisy, instruction, state)))
+            active = onset = False
+            if warnings is not None:
+                active, onset, score = warnings.step(acts[t])
+                warn_active.append(active)
+                warn_onset.append(onset)
+                warn_score.append(score)
+            if active and warnings.response == "abort":
+                aborted = True
+                executed = np.full(7, np.nan)        # nothing is executed at the abort step
+                reward, done, event = 0.0, False, None   # detector events only (abort_t marks it)
+            else:
+                executed = respond(warnings.response, action, last_exec) if active else action
+                obs, reward, done, _info = env.step(executed)
+                last_exec = executed
+                evs = detector.update(t, read_state(env, preds))
+                event = ",".join(e["kind"] for e in evs) if evs else None
+            cols["t"].append(t)
+            cols["reward"].append(float(reward))
+            cols["done"].append(bool(done))
+            cols["event"].append(event)
+            actions.append(action)
+            executed_all.append(executed)
+            if on_step:
+                on_step(t)
+            if aborted:
+                break
+            if done:
+                success = True
+                break
+    except Exception as err:
+        raise RolloutError(f"rollout: task {task.task_id} reset {reset_id} failed at step {t}: "
+                           f"{type(err).__name__}: {err}") from err
+    n = len(cols["t"])
+    timed_out = (not success) and (not aborted) and n == max_steps
+    detector.end(n - 1, success, timed_out)
+    tau, kind = failure_time(detector.events, success, n, aborted=aborted)
+    steps = pd.DataFrame({"episode_id": [None] * n, "t": np.asarray(cols["t"], np.int32)})
+    A = np.asarray(actions, dtype=np.float32).reshape(n, 7)
+    E = np.asarray(executed_all, dtype=np.float32).reshape(n, 7)
+    for i, c in enumerate(trace.ACTION_COLS):
+        steps[c] = A[:, i]
+    for i, c in enumerate(trace.EXECUTED_COLS):
+        steps[c] = E[:, i]
+    steps["reward"] = np.asarray(cols["reward"], np.float32)
+    steps["done"] = np.asarray(cols["done"], bool)
+    steps["event"] = cols["event"]
+    if use_dis:
+        steps["disagreement"] = np.asarray(dis, np.float32)
+    if warnings is not None:
+        steps["warning_active"] = np.asarray(warn_active, bool)
+        steps["warning_onset"] = np.asarray(warn_onset, bool)
+        steps["warning_score"] = np.asarray(warn_score, np.float32)
+    row = {"success": bool(success), "n_steps": int(n), "failure_t": tau, "failure_kind": kind,
+           "events": json.dumps(detector.events, sort_keys=True), "reset_id": int(reset_id),
+           "instruction": instruction, "task_id": int(task.task_id), "seed": int(seed),
+           "shift": shift_name or shift.name, "strength": float(shift.strength)}
+    if warnings is not None:
+        row["aborted"] = bool(aborted)
+        row["abort_t"] = int(n - 1) if aborted else None
+    return EpisodeResult(row, steps, acts[:n].copy())
+
+
+# ---------------------------------------------------------------------------------------
+# one shard
+# ---------------------------------------------------------------------------------------
+def _setup_logging(log_path) -> None:
+    if log_path:
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(log_path) if log_path else logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    log.handlers[:] = [handler]
+    log.setLevel(logging.INFO)
+    log.propagate = False
+
+
+def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, partial_dir,
+              log_path=None, policy=None, progress: bool = True) -> Path:
+    """Collect the episodes ``resets`` of one (policy, shift, task, seed) shard.
+
+    Parameters
+    ----------
+    cfg : validated config (sections ``env``, ``shift``, ``capture``, ``disagreement``,
+        ``policy``, ``warnings``).
+    shift : shift name; task : task id; seed : collection seed (env seed and shift RNG key).
+    resets : init-state indices, e.g. ``range(0, 20)``.
+    out_dir : final shard directory; partial_dir : staging directory outside it.
+    policy : a built :class:`~earlywarn.policies.base.Policy` (default: ``make_policy(cfg)``).
+    """
+    import torch
+    from tqdm import tqdm
+
+    from earlywarn import provenance
+    from earlywarn.analysis.online import OnlineWarnings
+    from earlywarn.collect.env import LiberoEnv
+    from earlywarn.config import config_hash
+    from earlywarn.policies import make_policy
+    from earlywarn.policies.capture import ActivationCapture, resolve_layers
+    from earlywarn.traces.writer import ShardWriter
+
+    if log_path or not log.handlers:
+        _setup_logging(log_path)
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    resets = [int(r) for r in resets]
+    t_start = time.time()
+    if policy is None:
+        policy = make_policy(cfg)
+    desc = policy.describe()
+    layers = resolve_layers(cfg["capture"]["layers"], policy.n_layers)
+    sub = shard_config(cfg)
+    spec = {"shift": shift, "task": int(task), "seed": int(seed), "resets": resets}
+    fingerprint = {"config": sub, "spec": {k: v for k, v in spec.items() if k != "resets"},
+                   "policy_sha256": desc.get("sha256"), "layers": layers,
+                   "code": provenance.code_digest(rollout_code(cfg))}
+    writer = ShardWriter(out_dir, partial_dir, fingerprint, layers, log=log.info)
+    todo = [r for r in resets if r not in set(writer.done())]
+    log.info(f"rollout: {policy.policy_id}/{shift}/task{task}/seed{seed}: {len(resets)} episodes, "
+             f"{len(resets) - len(todo)} already finished, layers {layers[0]}..{layers[-1]}")
+    sh = Shift(shift, cfg["shift"]["strength"], seed=seed, task=task, resample=cfg["shift"]["resample"])
+    warnings = OnlineWarnings.from_config(cfg, layers)
+    max_steps = int(cfg["env"]["max_steps"])
+    successes = sum(bool(writer.episode_row(r)["success"]) for r in writer.done() if r in resets)
+    bar = tqdm(total=len(resets), initial=len(resets) - len(todo), desc=f"{shift}/task{task}",
+               unit="ep", file=sys.stderr, disable=not progress, mininterval=2.0)
+    n_steps_run, t_loop = 0, time.time()
+
+    def on_step(t):
+        nonlocal n_steps_run
+        n_steps_run += 1
+        if n_steps_run % 20 == 0:
+            bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}",
+                            succ=successes, refresh=False)
+
+    eid_policy = policy.policy_id
+    if todo:
+        with LiberoEnv(cfg, task) as env, \
+                ActivationCapture(policy.decoder_layers(), layers, cfg["capture"]["site"]) as cap:
+            task_info = env.task.to_dict()
+            for r in todo:
+                t0 = time.time()
+                res = run_episode(env, policy, sh, cap, reset_id=r, seed=seed, max_steps=max_steps,
+                                  disagreement=cfg.get("disagreement"), warnings=warnings,
+                                  shift_name=shift, on_step=on_step)
+                eid = trace.episode_id(eid_policy, shift, task, seed, r)
+                res.row.update({"episode_id": eid, "policy": eid_policy})
+                res.steps["episode_id"] = eid
+                writer.add_episode(r, res.row, res.steps, res.acts)
+                successes += int(res.row["success"])
+                bar.update(1)
+                bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}",
+                                succ=successes)
+                log.info(f"rollout: reset {r}: success={res.row['success']} n_steps={res.row['n_steps']} "
+                         f"tau={res.row['failure_t']} kind={res.row['failure_kind']} ({time.time() - t0:.1f}s)")
+    else:
+        from earlywarn.collect.env import configure_rendering, load_task
+        configure_rendering(cfg["env"]["render_backend"])
+        _, t_ = load_task(cfg["env"]["suite"], task)
+        task_info = {"task_id": int(task), "name": t_.name, "instruction": t_.language}
+    bar.close()
+    ckpt = desc.get("checkpoint")
+    inputs = [ckpt] if ckpt and Path(ckpt).is_file() else []
+    manifest = provenance.collect(config_subset=sub, inputs=inputs, rule="rollout", extra={
+        "policy": eid_policy, "policy_info": desc, "checkpoint_sha256": desc.get("sha256"),
+        "site": cfg["capture"]["site"], "shift": sh.describe(), "task": task_info, "seed": int(seed),
+        "resets": resets, "fingerprint_hash": config_hash(fingerprint),
+        "online_warnings": warnings.describe() if warnings else None,   # (kind, layer) of a live monitor
+        "descriptive": bool(warnings and warnings.response == "abort"),
+        "wall_s": round(time.time() - t_start, 1)})
+    path = writer.finalize(resets, manifest)
+    log.info(f"rollout: done in {time.time() - t_start:.1f}s, {successes}/{len(resets)} successes")
+    return path

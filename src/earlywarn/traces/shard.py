@@ -1,0 +1,235 @@
+"""One rollout trace shard on disk (contract v1, see ``docs/trace_contract.md``).
+
+One shard holds the rollouts of one (policy, shift, task, seed)::
+
+    results/rollouts/{policy}/{shift}/task{task}/seed{seed}/
+        episodes.parquet        one row per episode
+        steps.parquet           one row per control step (after the warm-up steps)
+        activations/L{layer:02d}.npy   float16 (rows, d), row order of steps.parquet
+        manifest.json           layers, site, d, dtype, policy, config subset + hash,
+                                versions, git commit, sha256 of every file, creation time
+
+The online half writes shards with :func:`write_shard`; the offline half reads them with
+:func:`read_shard`. Data files are written deterministically: the same episodes give the
+same bytes (only ``manifest.json`` carries a creation time).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+TRACE_VERSION = 1
+ACTION_DIM = 7
+FAILURE_KINDS = ("wrong_object", "drop", "goal_drift", "timeout")
+
+#: episodes.parquet columns (in order) and their pyarrow types
+EPISODE_SCHEMA = pa.schema([
+    ("episode_id", pa.string()),
+    ("policy", pa.string()),
+    ("shift", pa.string()),
+    ("strength", pa.float64()),
+    ("task_id", pa.int32()),
+    ("instruction", pa.string()),
+    ("seed", pa.int64()),
+    ("reset_id", pa.int32()),
+    ("success", pa.bool_()),
+    ("n_steps", pa.int32()),
+    ("failure_t", pa.int32()),          # null for successes
+    ("failure_kind", pa.string()),      # wrong_object | drop | goal_drift | timeout | null
+    ("events", pa.string()),            # JSON list of {"kind", "t", ...}
+])
+
+ACTION_COLS = [f"action_{i}" for i in range(ACTION_DIM)]
+EXECUTED_COLS = [f"executed_{i}" for i in range(ACTION_DIM)]
+
+#: steps.parquet required columns; ``disagreement`` and ``warning_active`` are optional
+STEP_SCHEMA = pa.schema(
+    [("episode_id", pa.string()), ("t", pa.int32()), ("row", pa.int64())]
+    + [(c, pa.float32()) for c in ACTION_COLS]
+    + [(c, pa.float32()) for c in EXECUTED_COLS]
+    + [("reward", pa.float32()), ("done", pa.bool_()), ("event", pa.string())]
+)
+OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_()}
+
+
+class TraceError(ValueError):
+    """A shard is missing, incomplete, or does not match its manifest."""
+
+
+def shard_dir(root: str | Path, policy: str, shift: str, task: int, seed: int) -> Path:
+    return Path(root) / str(policy) / str(shift) / f"task{int(task)}" / f"seed{int(seed)}"
+
+
+def layer_file(layer: int) -> str:
+    return f"activations/L{int(layer):02d}.npy"
+
+
+def episode_id(policy: str, shift: str, task: int, seed: int, reset: int) -> str:
+    """Study-wide unique episode id."""
+    return f"{policy}/{shift}/t{int(task)}/s{int(seed)}/r{int(reset):02d}"
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while True:
+            b = fh.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def _table(df: pd.DataFrame, schema: pa.Schema, optional: Mapping[str, pa.DataType] = {}) -> pa.Table:
+    missing = [f.name for f in schema if f.name not in df.columns]
+    if missing:
+        raise TraceError(f"trace: missing columns {missing}")
+    fields = list(schema)
+    for name, typ in optional.items():
+        if name in df.columns:
+            fields.append(pa.field(name, typ))
+    extra = [c for c in df.columns if c not in {f.name for f in fields}]
+    for c in extra:  # extra columns are allowed (contract: may add, not drop)
+        fields.append(pa.field(c, pa.array(df[c]).type))
+    sch = pa.schema(fields)
+    arrays = [pa.array(df[f.name].tolist() if f.type == pa.string() else df[f.name].to_numpy(),
+                       type=f.type, from_pandas=True) for f in sch]
+    return pa.Table.from_arrays(arrays, schema=sch)
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    # no pandas metadata, fixed writer options: same table -> same bytes
+    table = table.replace_schema_metadata(None)
+    pq.write_table(table, path, compression="zstd", use_dictionary=True, write_statistics=True,
+                   store_schema=True)
+
+
+def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
+                activations: Mapping[int, np.ndarray], manifest: Mapping) -> Path:
+    """Write a complete shard atomically (temporary directory, then rename).
+
+    Parameters
+    ----------
+    episodes : DataFrame, one row per episode, columns of :data:`EPISODE_SCHEMA`.
+    steps : DataFrame, one row per step, columns of :data:`STEP_SCHEMA` (+ optional ones);
+        ``row`` must be ``0..n_rows-1`` in order.
+    activations : {layer: array of shape (n_rows, d)}, cast to float16.
+    manifest : extra manifest fields (policy id, checkpoint sha256, site, config subset, ...).
+    """
+    path = Path(path)
+    n = len(steps)
+    if n and not np.array_equal(steps["row"].to_numpy(), np.arange(n)):
+        raise TraceError("trace: steps.row must be 0..n-1 in order")
+    dims = set()
+    for layer, arr in activations.items():
+        if arr.shape[0] != n:
+            raise TraceError(f"trace: layer {layer} has {arr.shape[0]} rows, steps has {n}")
+        dims.add(arr.shape[1])
+    if len(dims) > 1:
+        raise TraceError(f"trace: layers disagree on d: {sorted(dims)}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        (tmp / "activations").mkdir()
+        _write_parquet(_table(episodes, EPISODE_SCHEMA), tmp / "episodes.parquet")
+        _write_parquet(_table(steps, STEP_SCHEMA, OPTIONAL_STEP_FIELDS), tmp / "steps.parquet")
+        for layer in sorted(activations):
+            np.save(tmp / layer_file(layer), np.ascontiguousarray(activations[layer], dtype=np.float16))
+        files = {}
+        for f in sorted(tmp.rglob("*")):
+            if f.is_file():
+                files[f.relative_to(tmp).as_posix()] = sha256_file(f)
+        man = dict(manifest)
+        man.update({
+            "trace_version": TRACE_VERSION,
+            "layers": sorted(int(k) for k in activations),
+            "d": int(dims.pop()) if dims else 0,
+            "dtype": "float16",
+            "n_episodes": int(len(episodes)),
+            "n_rows": int(n),
+            "files": files,
+        })
+        man.setdefault("created", pd.Timestamp.now(tz="UTC").isoformat())
+        with open(tmp / "manifest.json", "w") as fh:
+            json.dump(man, fh, indent=2, sort_keys=True, default=str)
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+@dataclass
+class Shard:
+    """A shard read back. ``activations(layer)`` is a memory map of shape (rows, d)."""
+
+    path: Path
+    manifest: dict
+    episodes: pd.DataFrame
+    steps: pd.DataFrame
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def layers(self) -> list[int]:
+        return list(self.manifest["layers"])
+
+    @property
+    def d(self) -> int:
+        return int(self.manifest["d"])
+
+    @property
+    def site(self) -> str:
+        return str(self.manifest.get("site", ""))
+
+    @property
+    def policy(self) -> str:
+        return str(self.manifest.get("policy", ""))
+
+    def activations(self, layer: int, mmap: bool = True) -> np.ndarray:
+        if int(layer) not in self.layers:
+            raise TraceError(f"trace: {self.path} holds layers {self.layers}, not {layer}")
+        return np.load(self.path / layer_file(layer), mmap_mode="r" if mmap else None)
+
+    def verify(self, files: Iterable[str] | None = None) -> None:
+        """Check the sha256 of ``files`` (default: all) against the manifest."""
+        recorded = self.manifest.get("files", {})
+        for rel in (files if files is not None else recorded):
+            if rel not in recorded:
+                raise TraceError(f"trace: {self.path}: {rel} is not in the manifest")
+            got = sha256_file(self.path / rel)
+            if got != recorded[rel]:
+                raise TraceError(f"trace: {self.path / rel} does not match its manifest checksum")
+
+
+def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
+    """Read a shard. ``verify=True`` checks every file's checksum; a list checks those files."""
+    path = Path(path)
+    mpath = path / "manifest.json"
+    if not mpath.is_file():
+        raise TraceError(f"trace: {path} is not a complete shard (no manifest.json)")
+    with open(mpath) as fh:
+        manifest = json.load(fh)
+    if manifest.get("trace_version") != TRACE_VERSION:
+        raise TraceError(f"trace: {path} has trace_version {manifest.get('trace_version')}, "
+                         f"this code reads {TRACE_VERSION}")
+    shard = Shard(path, manifest, pd.DataFrame(), pd.DataFrame())
+    if verify is True:
+        shard.verify()
+    elif verify:
+        shard.verify(list(verify))
+    shard.episodes = pq.read_table(path / "episodes.parquet").to_pandas()
+    shard.steps = pq.read_table(path / "steps.parquet").to_pandas()
+    return shard

@@ -1,0 +1,201 @@
+"""Many shards read together: concatenated episodes/steps with global row offsets.
+
+A :class:`TraceSet` holds the (small) ``episodes`` and ``steps`` tables of several shards and
+gives per-layer access to the (large) activations without ever loading a whole layer, let
+alone all layers, into memory.
+
+Global rows: shard ``i`` owns global rows ``offsets[i] .. offsets[i] + n_rows_i - 1``; the
+``steps`` table carries ``grow`` (global row), ``shard`` (index into :attr:`TraceSet.paths`)
+and ``row`` (row inside that shard's activation files).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+
+from earlywarn.traces.shard import TraceError, layer_file, read_shard
+
+#: rows read per chunk when streaming activations: at most this many rows, and at most
+#: CHUNK_BYTES of float32 per chunk (≈ 760 rows at d = 11008), so memory use does not grow with d
+DEFAULT_CHUNK = 2048
+CHUNK_BYTES = 32 << 20
+
+
+def chunk_rows(d: int, chunk: int | None = None) -> int:
+    """Rows per streamed chunk for width ``d`` (``chunk`` caps it further)."""
+    rows = max(64, CHUNK_BYTES // max(4 * int(d), 1))
+    return int(min(rows, chunk if chunk else DEFAULT_CHUNK))
+
+
+class TraceSet:
+    """Shards of one policy/site read together.
+
+    Parameters
+    ----------
+    paths : shard directories (each with ``manifest.json``).
+    verify : check the sha256 of ``episodes.parquet`` and ``steps.parquet`` (activation files
+        are checked lazily by :meth:`verify_layer`, they are large).
+
+    Attributes
+    ----------
+    episodes : DataFrame, one row per episode, plus ``shard`` (int) and ``shard_path`` (str).
+    steps : DataFrame, one row per step, plus ``shard`` (int) and ``grow`` (int64 global row).
+    offsets : int64 array (n_shards + 1,), global row offset of each shard.
+    """
+
+    def __init__(self, paths: Sequence[str | Path], verify: bool = True):
+        if not paths:
+            raise TraceError("trace: no shards given")
+        self.paths = [Path(p) for p in paths]
+        shards = [read_shard(p, verify=["episodes.parquet", "steps.parquet"] if verify else False)
+                  for p in self.paths]
+        self.manifests = [s.manifest for s in shards]
+        layers = [tuple(s.layers) for s in shards]
+        dims = {s.d for s in shards}
+        sites = {s.site for s in shards}
+        policies = {s.policy for s in shards}
+        if len(set(layers)) > 1:
+            raise TraceError(f"trace: shards record different layers: {sorted(set(layers))}")
+        if len(dims) > 1 or len(sites) > 1:
+            raise TraceError(f"trace: shards disagree on site/d: sites {sorted(sites)}, d {sorted(dims)}")
+        if len(policies) > 1:
+            raise TraceError(f"trace: shards come from different policies: {sorted(policies)}")
+        self.layers: list[int] = list(layers[0])
+        self.d: int = dims.pop()
+        self.site: str = sites.pop()
+        self.policy: str = policies.pop()
+        n_rows = [len(s.steps) for s in shards]
+        self.offsets = np.concatenate([[0], np.cumsum(n_rows)]).astype(np.int64)
+        eps, steps = [], []
+        for i, s in enumerate(shards):
+            e = s.episodes.copy()
+            e["shard"] = i
+            e["shard_path"] = str(self.paths[i])
+            eps.append(e)
+            st = s.steps.copy()
+            st["shard"] = i
+            st["grow"] = st["row"].to_numpy(np.int64) + self.offsets[i]
+            steps.append(st)
+        self.episodes = pd.concat(eps, ignore_index=True)
+        self.steps = pd.concat(steps, ignore_index=True)
+        dup = self.episodes["episode_id"].duplicated()
+        if dup.any():
+            raise TraceError(f"trace: episode id {self.episodes['episode_id'][dup].iloc[0]!r} "
+                             f"appears in more than one shard")
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def has_disagreement(self) -> bool:
+        return "disagreement" in self.steps.columns and self.steps["disagreement"].notna().any()
+
+    def _check_layer(self, layer: int) -> None:
+        if int(layer) not in self.layers:
+            raise TraceError(f"trace: shards hold layers {self.layers}, not {layer}")
+
+    def verify_layer(self, layer: int) -> None:
+        """Check every shard's activation file of ``layer`` against its manifest checksum."""
+        self._check_layer(layer)
+        for p in self.paths:
+            read_shard(p, verify=[layer_file(layer)])
+
+    def _open(self, shard: int, layer: int) -> np.ndarray:
+        return np.load(self.paths[shard] / layer_file(layer), mmap_mode="r")
+
+    def gather(self, layer: int, grows: np.ndarray, dtype=np.float32,
+               chunk: int = DEFAULT_CHUNK) -> np.ndarray:
+        """Activations of ``layer`` at global rows ``grows`` → array (len(grows), d).
+
+        Reads through short-lived memory maps in sorted order (one map per shard and chunk, so
+        resident pages are released after each chunk). Output order follows ``grows``.
+        """
+        self._check_layer(layer)
+        grows = np.asarray(grows, dtype=np.int64)
+        out = np.empty((len(grows), self.d), dtype=dtype)
+        for idx, block in self.iter_blocks(layer, grows, chunk=chunk, dtype=dtype):
+            out[idx] = block
+        return out
+
+    def iter_blocks(self, layer: int, grows: np.ndarray, chunk: int | None = None,
+                    dtype=np.float32) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Yield ``(positions, block)``: ``block`` (len(positions), d) holds the activations of
+        ``grows[positions]``. At most :func:`chunk_rows` rows are in memory at a time."""
+        self._check_layer(layer)
+        chunk = chunk_rows(self.d, chunk)
+        grows = np.asarray(grows, dtype=np.int64)
+        order = np.argsort(grows, kind="stable")
+        sorted_rows = grows[order]
+        shard_of = np.searchsorted(self.offsets, sorted_rows, side="right") - 1
+        if len(grows) and (sorted_rows[0] < 0 or sorted_rows[-1] >= self.n_rows):
+            raise TraceError("trace: global row out of range")
+        start = 0
+        while start < len(order):
+            s = shard_of[start]
+            stop = min(start + chunk, int(np.searchsorted(shard_of, s, side="right")))
+            local = sorted_rows[start:stop] - self.offsets[s]
+            mm = self._open(int(s), layer)
+            if local[-1] - local[0] + 1 == len(local):      # contiguous run: slice
+                block = np.asarray(mm[local[0]:local[-1] + 1], dtype=dtype)
+            else:
+                block = np.asarray(mm[local], dtype=dtype)
+            del mm
+            yield order[start:stop], block
+            start = stop
+
+    def rows(self, layer: int, grows: np.ndarray) -> "LayerRows":
+        """The activations of ``layer`` at global rows ``grows`` as a lazy (len(grows), d)
+        array-like (:class:`LayerRows`): monitors stream it in chunks, ``np.asarray`` gathers it."""
+        self._check_layer(layer)
+        return LayerRows(self, int(layer), np.asarray(grows, dtype=np.int64))
+
+
+def manifest_layers(paths: Iterable[str | Path]) -> tuple[list[int] | None, str]:
+    """Layers recorded by the shards among ``paths`` that already exist (reads only manifests).
+
+    Returns ``(layers, source)``; ``layers`` is None when no shard exists yet. Used at parse
+    time to check ``capture.layers``/``paper.layers`` against the traces.
+    """
+    import json
+
+    found = None
+    source = ""
+    for p in paths:
+        m = Path(p) / "manifest.json"
+        if m.is_file():
+            with open(m) as fh:
+                layers = sorted(int(x) for x in json.load(fh).get("layers", []))
+            if found is None:
+                found, source = layers, f"the traces ({p})"
+            else:
+                found = sorted(set(found) & set(layers))
+    return found, source
+
+
+class LayerRows:
+    """Rows of one layer of a :class:`TraceSet`, read on demand (an array-like for monitors).
+
+    ``shape`` is (n, d); ``iter_blocks()`` yields ``(positions, block)`` pairs in storage order
+    (at most :func:`chunk_rows` rows each); ``np.asarray(rows)`` gathers all rows as float32.
+    ``site``, ``layer``, ``d`` and ``policy`` say where the rows come from, so a monitor can
+    refuse rows of another site, layer or width.
+    """
+
+    def __init__(self, traces: TraceSet, layer: int, grows: np.ndarray):
+        self.traces, self.layer, self.grows = traces, int(layer), grows
+        self.site, self.d, self.policy = traces.site, traces.d, traces.policy
+        self.shape = (len(grows), traces.d)
+        self.ndim = 2
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def iter_blocks(self, chunk: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        return self.traces.iter_blocks(self.layer, self.grows, chunk=chunk)
+
+    def __array__(self, dtype=None, copy=None):
+        return self.traces.gather(self.layer, self.grows, dtype=dtype or np.float32)

@@ -1,0 +1,159 @@
+"""Demonstrations for the mini-VLA: scripted-expert rollouts rendered at the policy's input.
+
+``demos.shards`` files per task, ``results/policy/minivla/demos/task{t}_part{k}.npz`` (rule
+``demos``, one job each, so they record in parallel), part ``k`` holding every recorded step of
+the episodes over the init states ``range(demos.resets[0], demos.resets[1], demos.stride)[k::shards]``:
+
+``images``   (N, S, S, 3) uint8 — the agentview camera (rendered at ``env.camera_size``),
+             prepared exactly as :meth:`MiniVLA.prepare` does (180° rotation, resize to S =
+             ``train.model.image_size``)
+``actions``  (N, 7) float32 — the expert's action at that state (the training label)
+``proprio``  (N, 11) float32 — the robot state at that step (end-effector xyz, orientation, the two finger
+             joints: :func:`earlywarn.policies.minivla.policy.proprio_from_obs`), for the proprio token
+``executed`` (N, 7) float32 — what was sent to the env: the label plus Gaussian noise
+             (std ``demos.noise``) on the 6 arm dims, clipped to [-1, 1]; the gripper is never
+             perturbed. The noise drives the arm off the expert's path, so the data holds
+             recovery states, while the labels stay the expert's corrections.
+``episode``  (N,) int32 index into the per-episode arrays ``reset``, ``success``, ``steps``
+``instruction`` (str), ``task`` (int), ``seed`` (int)
+
+Noise is drawn from ``numpy.random.default_rng(SeedSequence([seed, task, reset]))`` and the env is
+seeded with ``seed``, so a file is a pure function of (config, code). Episodes are kept whether
+or not they succeed (labels are the expert's either way); ``train.only_success`` can drop the
+failed ones.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from earlywarn.collect.env import LiberoEnv, IMAGE_KEY
+from earlywarn.training.expert import ScriptedExpert
+from earlywarn.policies.minivla.policy import prepare_image, proprio_from_obs
+
+
+def noise_rng(seed: int, task: int, reset: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset)]))
+
+
+def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: float, image_size: int,
+                   max_steps: Optional[int] = None, expert: Optional[ScriptedExpert] = None) -> dict:
+    """One noisy expert episode on a rendering :class:`LiberoEnv`; returns its arrays."""
+    obs = env.reset(reset, seed)
+    ex = expert or ScriptedExpert(env.inner, task)
+    ex.reset(env.inner)
+    rng = noise_rng(seed, task, reset)
+    imgs, labels, execd, prop = [], [], [], []
+    success = False
+    for _ in range(int(max_steps or env.max_steps)):
+        imgs.append(prepare_image(obs[IMAGE_KEY], image_size))
+        prop.append(proprio_from_obs(obs))
+        a = ex.act(obs)
+        e = a.copy()
+        if noise > 0:
+            e[:6] = np.clip(e[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
+        labels.append(a)
+        execd.append(e)
+        obs, _, _, _ = env.step(e)
+        if env.check_success():
+            success = True
+            break
+    return {"images": np.stack(imgs), "actions": np.asarray(labels, np.float32),
+            "executed": np.asarray(execd, np.float32), "proprio": np.asarray(prop, np.float32),
+            "success": success, "steps": len(labels)}
+
+
+def demo_resets(dcfg: dict) -> list[int]:
+    a, b = dcfg["resets"]
+    return list(range(int(a), int(b), int(dcfg["stride"])))
+
+
+def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, part: int = 0) -> dict:
+    """Record part ``part`` (of ``demos.shards``) of the demos of one task into ``out`` (npz,
+    written atomically). Returns a summary."""
+    dcfg = cfg["demos"]
+    size = int(cfg["train"]["model"]["image_size"])
+    shards = int(dcfg.get("shards", 1))
+    if not 0 <= int(part) < shards:
+        raise ValueError(f"demos: part {part} outside 0..demos.shards-1 = {shards - 1}")
+    resets = demo_resets(dcfg)[int(part)::shards]
+    if not resets:
+        raise ValueError(f"demos: part {part} gets no init state (demos.shards = {shards} > "
+                         f"{len(demo_resets(dcfg))} init states from demos.resets/stride)")
+    eps = []
+    t0 = time.time()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(resets), desc=f"demos task {task} part {part}", unit="ep")
+    with LiberoEnv(cfg, task) as env:
+        ex = None
+        for r in resets:
+            ep = record_episode(env, task, r, int(dcfg["seed"]), float(dcfg["noise"]), size,
+                                max_steps=dcfg.get("max_steps") or None, expert=ex)
+            eps.append(ep)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(success=sum(e["success"] for e in eps), steps=ep["steps"])
+        instruction = env.task.instruction
+    if bar is not None:
+        bar.close()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp.npz")
+    np.savez(tmp,
+             images=np.concatenate([e["images"] for e in eps]),
+             actions=np.concatenate([e["actions"] for e in eps]),
+             executed=np.concatenate([e["executed"] for e in eps]),
+             proprio=np.concatenate([e["proprio"] for e in eps]),
+             episode=np.concatenate([np.full(e["steps"], i, np.int32) for i, e in enumerate(eps)]),
+             reset=np.asarray(resets, np.int32),
+             success=np.asarray([e["success"] for e in eps], bool),
+             steps=np.asarray([e["steps"] for e in eps], np.int32),
+             instruction=np.asarray(instruction), task=np.asarray(int(task)),
+             seed=np.asarray(int(dcfg["seed"])))
+    tmp.replace(out)
+    return {"task": int(task), "part": int(part), "episodes": len(eps), "successes": int(sum(e["success"] for e in eps)),
+            "frames": int(sum(e["steps"] for e in eps)), "wall_s": round(time.time() - t0, 1)}
+
+
+def load_demos(paths, only_success: bool = False) -> dict:
+    """Concatenate demo files (in the given order) → images, actions, proprio, instructions per
+    frame (``proprio`` is None if a file predates it)."""
+    imgs, acts, instr, eps, prop = [], [], [], [], []
+    for i, p in enumerate(paths):
+        with np.load(p) as z:
+            keep = np.ones(len(z["actions"]), bool)
+            if only_success:
+                keep = z["success"][z["episode"]]
+            imgs.append(z["images"][keep])
+            acts.append(z["actions"][keep])
+            prop.append(z["proprio"][keep] if "proprio" in z.files else None)
+            instr += [str(z["instruction"])] * int(keep.sum())
+            eps.append(z["episode"][keep] + 1000 * i)   # episode ids unique across files
+    proprio = None if any(p is None for p in prop) else np.concatenate(prop).astype(np.float64)
+    return {"images": np.concatenate(imgs), "actions": np.concatenate(acts).astype(np.float64),
+            "proprio": proprio, "instructions": instr, "episode": np.concatenate(eps)}
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+    from earlywarn.config import load_config
+
+    ap = argparse.ArgumentParser(description="record scripted-expert demonstrations of one task")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--task", type=int, required=True)
+    ap.add_argument("--part", type=int, default=0)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    cfg = load_config(a.config)
+    print(json.dumps(record_task(cfg, a.task, a.out, part=a.part)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

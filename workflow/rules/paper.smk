@@ -1,0 +1,28 @@
+# paper stage: ONE rule for every paper output (earlywarn.paper.registry): tables (.tex) and
+# figures (.pdf, .png), each with <file>.prov.json beside it (git state, config subset + hash,
+# sha256 of every input, versions, rule, command, trace shards per row) and its report caption
+# (workflow/report/<caption>.rst). Cheap, so it runs locally even under a cluster executor.
+
+
+rule paper:
+    input:
+        unpack(paper_inputs),
+    output:
+        out=report(f"{PAPER}/{{file}}", caption="../report/paper_output.rst", category="Paper outputs",
+                   labels={"output": "{file}"}),
+        prov=f"{PAPER}/{{file}}.prov.json",
+    params:
+        name=lambda wc: PAPER_FILES[wc.file].name,
+        cfg=lambda wc: paper_cfg(wc.file),
+        caption=lambda wc: caption_text(wc.file),
+    log:
+        f"{PAPER_LOGS}/{{file}}.log",
+    wildcard_constraints:
+        file="|".join(re.escape(f) for f in PAPER_FILES),
+    localrule: True
+    threads: 1
+    resources:
+        mem_mb=1000,
+        runtime=5,
+    run:
+        stages.paper(input, output, params, log)
