@@ -48,7 +48,7 @@ import torch
 
 from earlywarn.policies.capture import ActivationCapture  # the class rollout.run_episode uses
 from earlywarn.policies.openvla.fastdecode import FastActionDecoder, reproducible_attention
-from earlywarn import trace
+from earlywarn.traces import shard as trace
 from earlywarn.traces.writer import ShardWriter
 
 OPENVLA_4090_HZ = 6.0   # OpenVLA paper: ~6 Hz on one RTX 4090 (bf16, no quantisation)

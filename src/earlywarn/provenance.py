@@ -87,6 +87,29 @@ def write_json(path: str | Path, obj: Mapping) -> None:
 # ---------------------------------------------------------------------------------------------
 # the package code a stage runs
 # ---------------------------------------------------------------------------------------------
+_SCANS: dict = {}
+
+
+def _scan(path: Path) -> dict:
+    """Import statements of ``path`` by the top-level definition they sit in (None: module
+    level) and the names each top-level definition mentions (cached per modification time)."""
+    key = (str(path), path.stat().st_mtime_ns)
+    if key not in _SCANS:
+        tree = ast.parse(path.read_text())
+        imports, names, defs = {}, {}, set()
+        for top in tree.body:
+            owner = top.name if isinstance(top, (ast.FunctionDef, ast.ClassDef)) else None
+            if owner is not None:
+                defs.add(owner)
+            for n in ast.walk(top):
+                if isinstance(n, (ast.Import, ast.ImportFrom)):
+                    imports.setdefault(owner, []).append(n)
+                elif owner is not None and isinstance(n, ast.Name):
+                    names.setdefault(owner, set()).add(n.id)
+        _SCANS[key] = {"imports": imports, "names": names, "defs": defs}
+    return _SCANS[key]
+
+
 def _module_file(mod: str, pkg_dir: Path) -> Path | None:
     rel = mod.split(".")[1:]
     for cand in (pkg_dir.joinpath(*rel).with_suffix(".py") if rel else None,
@@ -132,19 +155,15 @@ def code_files(*entries: str, skip: Sequence[str] = (), pkg_dir: str | Path | No
     sorted paths relative to ``pkg_dir`` (``"collect/rollout.py"``, ...).
     """
     pkg_dir = Path(pkg_dir) if pkg_dir is not None else PACKAGE_DIR
-    trees: dict[str, ast.Module] = {}
-
-    def tree(mod):
-        if mod not in trees:
-            trees[mod] = ast.parse(_module_file(mod, pkg_dir).read_text())
-        return trees[mod]
 
     def skipped(mod):
         return any(mod == s or mod.startswith(s + ".") for s in skip)
 
-    def imports_in(mod, nodes):
-        is_pkg = _module_file(mod, pkg_dir).name == "__init__.py"
-        return [m for n in nodes for sub in ast.walk(n) for m in _imported(sub, mod, is_pkg, pkg_dir)]
+    def imports_in(mod, owners=None):
+        path = _module_file(mod, pkg_dir)
+        scan = _scan(path)
+        nodes = [n for o, ns in scan["imports"].items() if owners is None or o in owners for n in ns]
+        return [m for n in nodes for m in _imported(n, mod, path.name == "__init__.py", pkg_dir)]
 
     seen: set[str] = set()
     todo: list[str] = []
@@ -153,26 +172,24 @@ def code_files(*entries: str, skip: Sequence[str] = (), pkg_dir: str | Path | No
         if not func:
             todo.append(mod)
             continue
-        t = tree(mod)
-        defs = {n.name: n for n in t.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
-        top = [n for n in t.body if isinstance(n, (ast.Import, ast.ImportFrom))]
-        funcs, stack = set(), [func]
-        while stack:
-            f = stack.pop()
-            if f in funcs or f not in defs:
-                continue
-            funcs.add(f)
-            stack += [n.id for n in ast.walk(defs[f]) if isinstance(n, ast.Name) and n.id in defs]
-        if func not in defs:
+        scan = _scan(_module_file(mod, pkg_dir))
+        names, defined = scan["names"], scan["defs"]
+        if func not in defined:
             raise ValueError(f"provenance: {mod} defines no {func}")
+        funcs, stack = set(), [func]
+        while stack:                          # the module's functions that func calls, transitively
+            f = stack.pop()
+            if f not in funcs:
+                funcs.add(f)
+                stack += [n for n in names.get(f, ()) if n in defined]
         seen.add(mod)
-        todo += imports_in(mod, top + [defs[f] for f in funcs])
+        todo += imports_in(mod, funcs | {None})
     while todo:
         mod = todo.pop()
         if mod in seen or skipped(mod):
             continue
         seen.add(mod)
-        todo += imports_in(mod, [tree(mod)])
+        todo += imports_in(mod)
     files = set()
     for mod in seen:
         parts = mod.split(".")

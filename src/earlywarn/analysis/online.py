@@ -82,7 +82,7 @@ class OnlineWarnings:
         """Manifest record: which monitor ran, at which layer and threshold, with what response."""
         return {"response": self.response, "layer": self.layer,
                 "threshold": float(getattr(self.controller, "threshold", float("nan"))),
-                "kind": self.monitor.kind, "descriptive": self.response == "abort"}
+                "kind": getattr(self.monitor, "kind", None), "descriptive": self.response == "abort"}
 
 
 def online_summary(frame: pd.DataFrame, score: str, K: int, window_factor: float = 3) -> dict:

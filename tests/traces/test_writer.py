@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from earlywarn import trace
+from earlywarn.traces import shard as trace
 from earlywarn.traces.writer import ShardWriter
 
 LAYERS = [0, 1, 2]

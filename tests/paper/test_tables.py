@@ -6,8 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from earlywarn import tables
+from earlywarn.paper import latex, tables
 from earlywarn.paper.figures import layer_figure
+
+SHIFTS = {"clean": "Clean", "occlusion": "Occlusion", "jitter": "Camera jitter", "color": "Color shift"}
 
 
 def _metrics(layers, shifts=("occlusion", "jitter", "color"), fold="all"):
@@ -35,10 +37,10 @@ def _booktabs(text):
 
 
 def test_fmt_prints_dash_for_undefined():
-    assert tables.fmt(float("nan")) == "--" and tables.fmt(None) == "--" and tables.fmt(np.inf) == "--"
-    assert tables.fmt(0.9716) == "0.972" and tables.pct(2.634) == "2.63\\%"
-    assert tables.interval(0.9, np.nan, 0.95) == "0.900" and tables.interval(np.nan, 0, 1) == "--"
-    assert tables.interval(0.9, 0.8, 0.95) == "0.900 [0.800, 0.950]"
+    assert latex.fmt(float("nan")) == "--" and latex.fmt(None) == "--" and latex.fmt(np.inf) == "--"
+    assert latex.fmt(0.9716) == "0.972" and latex.pct(2.634) == "2.63\\%"
+    assert latex.interval(0.9, np.nan, 0.95) == "0.900" and latex.interval(np.nan, 0, 1) == "--"
+    assert latex.interval(0.9, 0.8, 0.95) == "0.900 [0.800, 0.950]"
 
 
 def test_layer_table_uses_the_given_layers():
@@ -57,7 +59,7 @@ def test_many_layers_go_in_rows():
 
 
 def test_undefined_colour_shift_prints_dashes():
-    t = tables.tab_transfer(_metrics([16]), 16, "occlusion", ["jitter", "color"], 15)
+    t = tables.tab_transfer(_metrics([16]), 16, "occlusion", ["jitter", "color"], 15, SHIFTS)
     _booktabs(t)
     assert "Color shift & -- & -- & -- & -- & -- \\\\" in t
     assert t.index("Occlusion fit") < t.index("Camera jitter") < t.index("Color shift")
@@ -103,7 +105,7 @@ def test_tab_success():
                         "seed": [7, 7, 7, 7, 9, 9], "task_id": 0, "success": [True, False, False, False, True, True],
                         "shard": "s"})
     src = {}
-    t = tables.tab_success(lab, ["main", "calib"], src)
+    t = tables.tab_success(lab, ["main", "calib"], src, SHIFTS)
     _booktabs(t)
     assert "main & 7 & Clean & 1/2 & 50\\%" in t and "& Occlusion & 0/2 & 0\\%" in t
     assert "calib & 9 & Clean & 2/2 & 100\\%" in t
@@ -126,8 +128,9 @@ def test_online_response_rows(tmp_path):
     """Rollouts run with an online monitor (warning_active recorded) fill the No-op rows."""
     from earlywarn.analysis.labels import fit_subset, label_steps
     from earlywarn.analysis.monitors import LogisticProbe, MonitorMeta, save_monitors
-    from earlywarn.traces.synthetic import make_shard
+    from earlywarn.analysis.online import online_table
     from earlywarn.traces.shard import write_shard
+    from earlywarn.traces.synthetic import make_shard
     from earlywarn.traces.traceset import TraceSet
 
     e, s, a = make_shard("minivla", "occlusion", 0, 7, list(range(12)), layers=(1,), d=16, signal={1: 3.0},
@@ -140,17 +143,18 @@ def test_online_response_rows(tmp_path):
     s["warning_active"] = False
     s.loc[s["t"] % 50 == 7, "warning_active"] = True          # one recorded onset per 50 steps
     man = {"policy": "minivla", "site": "mlp.down_proj",
-           "online_warnings": {"response": "noop", "layer": 1, "threshold": 0.5, "monitor": "LogisticProbe"}}
+           "online_warnings": {"response": "noop", "layer": 1, "threshold": 0.5, "kind": "logistic"}}
     p = write_shard(tmp_path / "noop", e, s, a, man)
-    onl = tables.online_summaries({"noop": [str(p)]}, str(tmp_path / "m.npz"), 5, 3, 3)
-    r = onl["logistic"]["noop"][1]
+    onl = online_table(TraceSet, {"noop": [str(p)]}, str(tmp_path / "m.npz"), 5, 3, 3)
+    assert len(onl) == 1 and (onl["response"].iloc[0], onl["monitor"].iloc[0], onl["layer"].iloc[0]) == ("noop", "logistic", 1)
+    r = onl.iloc[0]
     assert r["auroc"] > 0.8 and r["onsets_per_ep"] > 0
     kept = lab[lab["keep"]]
     onsets = s.loc[kept.index][s.loc[kept.index, "warning_active"]]
     assert r["onsets_per_ep"] == pytest.approx(len(onsets) / len(e))
     t = tables.tab_warnings("logistic", _metrics([1]), pd.DataFrame(columns=["fold", "monitor", "layer", "partition",
                                                                               "shift"]), [1], "occlusion", 5, 3,
-                            onl["logistic"])
+                            onl)
     _booktabs(t)
     assert re.search(r"No-op & L1 & 0\.\d{3} & 0\.\d{3} &", t)
 

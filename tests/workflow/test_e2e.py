@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SNAKEMAKE = Path(sys.executable).with_name("snakemake")
 
 pytestmark = [pytest.mark.libero, pytest.mark.e2e]
@@ -76,7 +76,7 @@ def test_dag_builds_every_paper_output(built):
         body = tex.read_text()
         assert "\\toprule" in body and "\\bottomrule" in body, name
         assert "nan" not in body.lower(), f"{name} prints NaN instead of --"
-        prov = json.loads((out / f"{name}.prov.json").read_text())
+        prov = json.loads((out / f"{name}.tex.prov.json").read_text())
         assert prov["inputs"], name
     for ext in ("pdf", "png"):
         assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000

@@ -7,7 +7,7 @@ import pytest
 
 from helpers_rollout import tiny_config, tiny_policy  # noqa: F401  (sets MUJOCO_GL)
 
-from earlywarn import shifts
+from earlywarn.collect import shifts
 from earlywarn.collect.shifts import STREAM_DISAGREEMENT, STREAM_SHIFT, Shift, shift_rng
 
 IMG = np.random.default_rng(0).integers(1, 256, size=(224, 224, 3), dtype=np.uint8)
@@ -85,7 +85,7 @@ def test_resample_step_vs_episode():
 
 
 def test_bad_names_fail_with_the_key():
-    with pytest.raises(ValueError, match=r"shift = 'blur' is not allowed \(allowed values: clean, color"):
+    with pytest.raises(ValueError, match=r"shift = 'blur' is not allowed \(allowed values: clean, occlusion, jitter, color"):
         Shift("blur", 0.35, 7, 0)
     with pytest.raises(ValueError, match=r"shift.resample = 'often'"):
         Shift("clean", 0.35, 7, 0, resample="often")
@@ -94,14 +94,15 @@ def test_bad_names_fail_with_the_key():
 
 
 def test_register_shift_adds_a_shift():
-    @shifts.register_shift("invert_test")
+    @shifts.register_shift("invert_test", "Inverted")
     def invert(img, strength, rng):
         return 255 - img
     try:
-        assert "invert_test" in shifts.available_shifts()
+        assert shifts.shift_labels()["invert_test"] == "Inverted"
         assert np.array_equal(Shift("invert_test", 0.35, 7, 0)(IMG, 0, 0), 255 - IMG)
+        assert Shift("invert_test", 0.35, 7, 0).describe()["label"] == "Inverted"
     finally:
-        shifts._SHIFTS.pop("invert_test")
+        shifts.SHIFTS.pop("invert_test")
 
 
 # ---------------------------------------------------------------------------------------------

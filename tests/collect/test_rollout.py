@@ -18,7 +18,7 @@ import yaml
 
 from helpers_rollout import REPO, tiny_config, tiny_policy
 
-from earlywarn import trace
+from earlywarn.traces import shard as trace
 
 SNAKEMAKE = Path(sys.executable).with_name("snakemake")
 TARGET = "results/rollouts/minivla/clean/task0/seed7"
@@ -100,7 +100,7 @@ def test_parse_time_errors_name_the_key(work, tmp_path):
 
 def test_shard_resets_mapping():
     from earlywarn.config import ConfigError
-    from earlywarn.collect.rollout import shard_resets
+    from earlywarn.collect.job import shard_resets
     cfg = tiny_config(over={"collections": {"calib": {"seed": 9, "resets": [40, 50], "shifts": ["clean"]}}})
     assert shard_resets(cfg, "occlusion", 0, 7) == [0, 1]
     assert shard_resets(cfg, "clean", 0, 9) == list(range(40, 50))
@@ -110,17 +110,16 @@ def test_shard_resets_mapping():
         shard_resets(cfg, "jitter", 0, 9)
     with pytest.raises(ConfigError, match=r"env.tasks does not have task 4"):
         shard_resets(cfg, "clean", 4, 7)
-    from earlywarn.collect.rollout import policy_inputs
-    assert policy_inputs(tiny_config("/abs/ckpt.pt")) == ["/abs/ckpt.pt"]
-    assert policy_inputs(tiny_config("nowhere/ckpt.pt")) == ["nowhere/ckpt.pt"]   # Snakemake reports it
-    assert policy_inputs(tiny_config("pyproject.toml", tasks=(0,))) in (
-        ["pyproject.toml"], [str(REPO / "pyproject.toml")])                      # cwd, else repo
-    with pytest.raises(ConfigError, match="jitter"):
-        policy_inputs(cfg, ("jitter", 0, 9))
+    from earlywarn.policies import backend
+    weights = backend("minivla").weights
+    assert weights(tiny_config("/abs/ckpt.pt")) == ["/abs/ckpt.pt"]
+    assert weights(tiny_config("nowhere/ckpt.pt")) == ["nowhere/ckpt.pt"]   # Snakemake reports it
+    assert weights(tiny_config("pyproject.toml", tasks=(0,))) in (
+        ["pyproject.toml"], [str(REPO / "pyproject.toml")])                 # cwd, else repo
 
 
 def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_path):
-    """Run the shard directly (python -m earlywarn.collect.rollout), SIGKILL it once the first episode
+    """Run the shard directly (python -m earlywarn.collect.job), SIGKILL it once the first episode
     is finished and the second is under way, rerun, and compare with the Snakemake run."""
     from earlywarn.config import deep_merge, load_config
     base = yaml.safe_load((REPO / "config.yaml").read_text())
@@ -128,7 +127,7 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
     out, partial = tmp_path / "shard", tmp_path / ".partial" / "shard"
     spec = json.dumps({"config": cfg, "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],
                        "out": str(out), "partial": str(partial)})
-    cmd = [sys.executable, "-m", "earlywarn.collect.rollout", "--spec", spec, "--no-progress"]
+    cmd = [sys.executable, "-m", "earlywarn.collect.job", "--spec", spec, "--no-progress"]
     logf = tmp_path / "killed.log"
     env = {**os.environ, **GL}
     proc = subprocess.Popen(cmd + ["--log", str(logf)], env=env, stdout=subprocess.PIPE,
@@ -231,7 +230,7 @@ class Always:
 
 def _warn(response):
     from earlywarn.analysis.warnings import WarningController
-    from earlywarn.collect.rollout import OnlineWarnings
+    from earlywarn.analysis.online import OnlineWarnings
     return OnlineWarnings(Always(), WarningController(0.5, consecutive=2, active_steps=3, cooldown=5),
                           slot=1, response=response, layer=1)
 
@@ -270,11 +269,11 @@ def test_abort_ends_the_episode_without_inventing_a_failure_time(env, pol):
 
 
 def test_online_warnings_config_errors():
+    from earlywarn.analysis.online import OnlineWarnings
     from earlywarn.config import ConfigError
-    from earlywarn.collect.rollout import OnlineWarnings
-    cfg = tiny_config(over={"online_warnings": {"enabled": True, "response": "noop"}})
-    with pytest.raises(ConfigError, match=r"online_warnings.monitors is null"):
+    cfg = tiny_config(over={"warnings": {"online": {"enabled": True, "response": "noop"}}})
+    with pytest.raises(ConfigError, match=r"warnings.online.monitors is null"):
         OnlineWarnings.from_config(cfg, [0, 1, 2])
     assert OnlineWarnings.from_config(tiny_config(), [0, 1, 2]) is None
-    with pytest.raises(ConfigError, match=r"online_warnings.response = 'stop' is not allowed"):
-        tiny_config(over={"online_warnings": {"response": "stop"}})
+    with pytest.raises(ConfigError, match=r"warnings.online.response = 'stop' is not allowed"):
+        tiny_config(over={"warnings": {"online": {"response": "stop"}}})

@@ -166,7 +166,7 @@ def test_prismatic_prefix_embeds_puts_patches_after_bos():
 
 def test_benchmark_script_runs_tiny(tmp_path):
     """benchmarks/capture_gpu.py end to end on a tiny model (no timing is checked)."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "capture_gpu.py"
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "capture_gpu.py"
     spec = importlib.util.spec_from_file_location("capture_gpu", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -45,8 +45,8 @@ def scored(tmp_path_factory):
     mons = []
     for layer in (0, 1):
         meta = lambda: MonitorMeta(policy="minivla", site="mlp.down_proj", layer=layer, d=16, K=5)
-        mons.append(MeanDirection(meta()).fit_blocks(fts.iter_blocks(layer, g(fe)), ~fe["success"].to_numpy(bool),
-                                                     fe["episode_id"].to_numpy()))
+        mons.append(MeanDirection(meta()).fit(fts.rows(layer, g(fe)), ~fe["success"].to_numpy(bool),
+                                              fe["episode_id"].to_numpy()))
         mons.append(LogisticProbe(meta()).fit(fts.gather(layer, g(sub)), sub["y"].to_numpy()))
     eps = ets.episodes
     split = {"protocol": "heldout", "folds": [{

@@ -1,4 +1,5 @@
 """Mini-VLA training: determinism (same bytes twice), loss goes down, provenance, bad input."""
+import hashlib
 import json
 
 import numpy as np
@@ -6,7 +7,8 @@ import pytest
 
 from earlywarn.config import load_config
 from earlywarn.policies.minivla.policy import MiniVLA
-from earlywarn.training.train import train_policy, train_rule
+from earlywarn import stages
+from earlywarn.training.train import train_policy
 
 INSTR = ["put both the alphabet soup and the tomato sauce in the basket",
          "put the white mug on the left plate and put the yellow and white mug on the right plate"]
@@ -47,9 +49,11 @@ def test_same_seed_same_checkpoint_bytes(demo_files, tmp_path):
     cfg = _tiny_cfg()
     a = train_policy(cfg, demo_files, tmp_path / "a.pt", tmp_path / "a.prov.json", progress=False)
     # the rule's entry point: same bytes, summary in the rule's log
-    b = train_rule(cfg, demo_files, tmp_path / "b.pt", tmp_path / "b.prov.json", tmp_path / "log" / "train.log")
+    stages.train_policy(cfg, demo_files, tmp_path / "b.pt", tmp_path / "b.prov.json", tmp_path / "log" / "train.log")
     assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
-    assert json.loads((tmp_path / "log" / "train.log").read_text())["sha256"] == b["sha256"]
+    logged = (tmp_path / "log" / "train.log").read_text()
+    b = json.loads(logged.split("train: ", 1)[1].splitlines()[0])
+    assert b["sha256"] == hashlib.sha256((tmp_path / "b.pt").read_bytes()).hexdigest()
     assert a["sha256"] == b["sha256"] and a["steps"] == 4
     cfg2 = _tiny_cfg()
     cfg2["train"]["seed"] = 1
@@ -139,7 +143,7 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
 
     import yaml
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     cfg = {"env": {"tasks": [4], "num_steps_wait": 2},
            "demos": {"resets": [0, 3], "stride": 1, "shards": 2, "max_steps": 6},
            "train": {"steps": 3, "batch": 4, "warmup": 1, "threads": 1, "dagger": {"rounds": 0}, "only_success": False,

@@ -36,8 +36,8 @@ def _meta(ts, layer, lab):
 
 def _fit_both(ts, lab, layer):
     fe = lab[lab["keep"]]
-    md = MeanDirection(_meta(ts, layer, fe)).fit_blocks(ts.iter_blocks(layer, _grows(ts, fe)),
-                                                        ~fe["success"].to_numpy(bool), fe["episode_id"].to_numpy())
+    md = MeanDirection(_meta(ts, layer, fe)).fit(ts.rows(layer, _grows(ts, fe)),
+                                                 ~fe["success"].to_numpy(bool), fe["episode_id"].to_numpy())
     sub = fit_subset(fe, None, 3.0, 0)
     lp = LogisticProbe(_meta(ts, layer, fe)).fit(ts.gather(layer, _grows(ts, sub)), sub["y"].to_numpy())
     return md, lp, sub
@@ -45,7 +45,7 @@ def _fit_both(ts, lab, layer):
 
 def _auroc(m, ts, lab):
     r = lab[lab["keep"] & ~lab["success"]]
-    return roc_auc_score(r["y"], m.score_traces(ts, _grows(ts, r)))
+    return roc_auc_score(r["y"], m.score(ts.rows(m.meta.layer, _grows(ts, r))))
 
 
 def test_planted_signal_high_null_at_chance(data):
@@ -98,13 +98,13 @@ def test_applying_to_another_layer_site_d_or_policy_raises(tmp_path, data):
     rows = np.arange(10)
     for m in (md, lp):
         with pytest.raises(MonitorError, match="layer"):
-            m.score_traces(ts, rows, layer=0)                       # another layer of the same trace
+            m.score(ts.rows(0, rows))                                # another layer of the same trace
     other_site, _ = shard_set(tmp_path / "a", [("occlusion", 0, 7, range(2))], layers=(0, 1), site="mlp.up_proj")
     other_d, _ = shard_set(tmp_path / "b", [("occlusion", 0, 7, range(2))], layers=(0, 1), d=8)
     other_pol, _ = shard_set(tmp_path / "c", [("occlusion", 0, 7, range(2))], layers=(0, 1), policy="openvla")
     for bad in (other_site, other_d, other_pol):
         with pytest.raises(MonitorError, match="fitted on"):
-            lp.score_traces(bad, rows)
+            lp.score(bad.rows(1, rows))
     with pytest.raises(MonitorError):
         lp.score(np.zeros((3, 8), np.float32))
 

@@ -26,13 +26,13 @@ import torch
 from PIL import Image
 
 from earlywarn.policies.capture import ActivationCapture
-from earlywarn.policies import openvla as ov
+from earlywarn.policies.openvla import policy as ov
 from earlywarn.policies.openvla.policy import OpenVLA, OpenVLAError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tiny_openvla.build import BASE_VOCAB, build_tiny_checkpoint, norm_stats_entry  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 INSTR = "Put both the alphabet soup and the tomato sauce in the basket"
 N_LAYERS, D_MLP = 3, 128
 
@@ -471,13 +471,14 @@ def test_make_policy_builds_the_openvla_backend(ckpt):
     pol = make_policy(_cfg(ckpt, policy={"openvla": {"decode": "fast"}}))
     assert pol.decode == "fast"
     from earlywarn.config import ConfigError
-    with pytest.raises(ConfigError) as e:                     # caught when the config loads
-        _cfg(ckpt, env={"camera_size": 128})
+    from earlywarn.policies import backend
+    with pytest.raises(ConfigError) as e:                     # the backend's own config rule
+        backend("openvla").check(_cfg(ckpt, env={"camera_size": 128}))
     assert "env.camera_size = 128" in _one_line(e)
     loose = _cfg(ckpt, env={"camera_size": 128}, policy={"openvla": {"require_camera_size": False}})
     assert isinstance(make_policy(loose), OpenVLA)
-    loose["policy"]["openvla"]["require_camera_size"] = True  # and again by the backend itself
-    with pytest.raises(OpenVLAError) as e:
+    loose["policy"]["openvla"]["require_camera_size"] = True  # make_policy checks it too
+    with pytest.raises(ConfigError) as e:
         make_policy(loose)
     assert "env.camera_size = 128" in _one_line(e)
 
@@ -496,7 +497,7 @@ def test_snakemake_rollout_with_the_openvla_backend(ckpt, tmp_path):
     under rollouts/openvla/ with every decoder layer's activations."""
     import yaml
 
-    from earlywarn import trace
+    from earlywarn.traces import shard as trace
     cfg = {"policy": {"backend": "openvla",
                       "openvla": {"checkpoint_dir": str(ckpt), "device": "cpu", "dtype": "float32"}},
            "env": {"tasks": [0], "camera_size": 256, "max_steps": 3, "num_steps_wait": 1},

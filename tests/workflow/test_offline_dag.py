@@ -59,7 +59,7 @@ def test_every_paper_target_with_provenance(work):
     for name in TARGETS:
         text = (out / f"{name}.tex").read_text()
         assert "\\toprule" in text and "\\bottomrule" in text and not re.search(r"\bnan\b", text, re.I), name
-        prov = json.loads((out / f"{name}.prov.json").read_text())
+        prov = json.loads((out / f"{name}.tex.prov.json").read_text())
         assert {"git", "config", "config_hash", "inputs", "versions", "rule", "command", "shards"} <= set(prov)
         assert set(prov["git"]) == {"commit", "dirty"}
         assert prov["config"]["labels"]["horizon_k"] == 5
@@ -68,7 +68,7 @@ def test_every_paper_target_with_provenance(work):
         assert any("rollouts" in s for s in prov["shards"])
     for ext in ("pdf", "png"):
         assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000
-    assert (out / "fig_layer_performance.prov.json").is_file()
+        assert (out / f"fig_layer_performance.{ext}.prov.json").is_file()
     # layers come from the traces (0, 1, 2), not the study's 8/10/16
     assert "Layer 0 & Layer 1 & Layer 2" in (out / "tab_layer_performance.tex").read_text()
 
@@ -97,9 +97,11 @@ def test_new_horizon_reruns_label_onward_but_no_rollout(work, how):
     _skip_if_rollout_code_edited(res)
     jobs = _jobs(res)
     print(f"\nhorizon_k=20 dry run ({how}): {jobs}")
-    for rule in ("label", "split", "fit", "score", "metrics", "bootstrap", "warnings",
-                 "tab_layer_performance", "tab_layer_performance_heldout", "tab_transfer", "tab_success"):
+    for rule in ("label", "split", "fit", "score", "metrics", "bootstrap", "warnings", "online"):
         assert jobs.get(rule, 0) >= 1, (rule, jobs)
+    assert jobs.get("paper") == len(TARGETS) + 2, jobs          # every table and both figure files
+    for name in ("tab_layer_performance", "tab_layer_performance_heldout", "tab_transfer", "tab_success"):
+        assert f"paper_outputs/{name}.tex" in res.stdout
     assert "rollout" not in jobs and "train_policy" not in jobs, jobs
     assert "results/labels/minivla/K20/main.parquet" in res.stdout
 
@@ -109,4 +111,5 @@ def test_table_only_setting_reruns_only_that_table(work):
     assert res.returncode == 0, res.stderr[-3000:]
     _skip_if_rollout_code_edited(res)
     jobs = _jobs(res)
-    assert jobs == {"tab_transfer": 1, "all": 1}, jobs
+    assert jobs == {"paper": 1, "all": 1}, jobs
+    assert re.search(r"output: paper_outputs/tab_transfer\.tex\b", res.stdout), res.stdout[-2000:]
