@@ -24,7 +24,7 @@ DISAGREEMENT_COLOR = "#3d3d3d"
 def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: int, outputs: Sequence[str],
                  variant: str = "failed") -> list[str]:
     """Draw the figure into every path of ``outputs`` (format from the suffix); returns the
-    legend's labels."""
+    legend's entries as (label, marker) pairs (marker ``"None"`` for lines)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,9 +85,10 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
+    entries = [(lab, str(h.get_marker())) for h, lab in zip(handles, labels)]
     fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), frameon=False, fontsize=7)
     fig.suptitle(f"Layer-wise discrimination on failed {shift} episodes (K={K})", fontsize=10)
     for out in outputs:
         fig.savefig(out, dpi=200, metadata={"CreationDate": None} if str(out).endswith(".pdf") else {"Software": None})
     plt.close(fig)
-    return labels
+    return entries

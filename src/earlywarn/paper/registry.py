@@ -62,7 +62,8 @@ class PaperOutput:
         return [f"{self.name}.{e}" for e in self.exts]
 
 
-_STATIC: dict[str, PaperOutput] = {}
+#: the registered outputs by name, in registration order (see :func:`outputs` for the full list)
+OUTPUTS: dict[str, PaperOutput] = {}
 
 
 def register_output(name: str, writer, inputs: Mapping[str, Input], keys: Sequence[str] = (),
@@ -70,14 +71,14 @@ def register_output(name: str, writer, inputs: Mapping[str, Input], keys: Sequen
     """Add a paper output (see :class:`PaperOutput`); returns it."""
     out = PaperOutput(name, writer, dict(inputs), tuple(keys), tuple(exts), caption,
                       when or (lambda cfg: True))
-    _STATIC[name] = out
+    OUTPUTS[name] = out
     return out
 
 
 def outputs(cfg: Mapping | None = None) -> dict[str, PaperOutput]:
     """Every registered output in registration order, then one warnings table per monitor with
     ``warning_table``; with ``cfg``, only those whose ``when`` holds under it."""
-    out = dict(_STATIC)
+    out = dict(OUTPUTS)
     for kind, cls in MONITORS.items():
         if cls.warning_table:
             name = f"tab_{kind}_warnings"

@@ -2,7 +2,8 @@
 directory on a GPU machine (:mod:`.policy`), with an optional CUDA-graph fast decode
 (:mod:`.fastdecode`).
 
-Importing this package registers the backend without importing torch or transformers.
+Importing this package registers the backend without importing torch or transformers (the
+model code in :mod:`.policy` imports them when a policy is built).
 """
 from __future__ import annotations
 
@@ -10,9 +11,7 @@ from pathlib import Path
 from typing import Mapping
 
 from earlywarn.policies.base import Backend, register_backend
-
-#: upstream renders agentview at 256 x 256
-CAMERA_SIZE = 256
+from earlywarn.policies.openvla.policy import CAMERA_SIZE
 
 
 def check_config(cfg: Mapping) -> None:

@@ -69,13 +69,13 @@ from typing import Optional
 import numpy as np
 
 from earlywarn.policies.base import Policy
-from earlywarn.policies.openvla import CAMERA_SIZE   # upstream renders agentview at 256 x 256
 
 log = logging.getLogger("earlywarn.policies.openvla.policy")
 
 PINNED_TRANSFORMERS = "4.40.1"
 BROKEN_TRANSFORMERS = (4, 50)        # first release where OpenVLA silently drops the image
 IMAGE_SIZE = 224                     # OpenVLA's input side
+CAMERA_SIZE = 256                    # upstream renders agentview at 256 x 256
 JPEG_QUALITY = 95                    # tf.image.encode_jpeg's default quality
 CROP_SCALE = 0.9                     # area of the centre crop
 N_ACTION = 7
