@@ -185,3 +185,15 @@ def test_version_names_the_commit():
                          text=True, cwd=REPO_ROOT, timeout=60).stdout
     head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=REPO_ROOT).stdout
     assert out.startswith("earlywarn 0.") and (head[:12] in out or not head)
+
+
+def test_plain_snakemake_uses_the_default_profile(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    res = subprocess.run([str(Path(sys.executable).with_name("snakemake")), "-n", "--directory", str(tmp_path)],
+                         cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)   # no --profile given
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "Using workflow specific profile profiles/default" in res.stdout + res.stderr
+    assert (REPO_ROOT / "profiles").resolve() == (REPO_ROOT / "workflow" / "profiles").resolve()
