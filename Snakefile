@@ -14,6 +14,16 @@ report: "workflow/report/workflow.rst"
 
 
 include: "workflow/rules/common.smk"
+
+wildcard_constraints:
+    k=r"\d+",
+    collection="|".join(EW["collections"]),
+    protocol="|".join(EW["protocols"]),
+    shift="[a-z_]+",
+    task=r"\d+",
+    seed=r"\d+",
+    part=r"\d+",
+
 include: "workflow/rules/policy.smk"
 include: "workflow/rules/rollout.smk"
 include: "workflow/rules/label.smk"

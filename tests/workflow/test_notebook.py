@@ -1,7 +1,6 @@
 """The notebook runs headless (nbclient, the venv's own kernel): on the synthetic study it shows a
 shard, the metric tables and the layer figure; on a checkout without results it says what to run."""
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 from earlywarn.config import REPO_ROOT

@@ -1,4 +1,4 @@
-# Shared by every rule file: the validated config, every result path, the input functions and
+# Shared by every rules file -- the validated config, every result path, the input functions and
 # get_final_output(). Rule files hold rules only; their logic is one call into earlywarn.
 import json
 import os
@@ -180,12 +180,3 @@ if _held is not None:
     except ConfigError as err:
         _die(err)
 
-
-wildcard_constraints:
-    k=r"\d+",
-    collection="|".join(EW["collections"]),
-    protocol="|".join(EW["protocols"]),
-    shift="[a-z_]+",
-    task=r"\d+",
-    seed=r"\d+",
-    part=r"\d+",

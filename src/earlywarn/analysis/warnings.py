@@ -25,7 +25,7 @@ Per-episode outcome (failed episode with failure step τ, window W = window_fact
 """
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+from typing import Iterable
 
 import numpy as np
 import pandas as pd

@@ -15,6 +15,7 @@ same bytes (only ``manifest.json`` carries a creation time).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -115,6 +116,22 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
                    store_schema=True)
 
 
+@contextlib.contextmanager
+def atomic_dir(dst: Path, prefix: str):
+    """A fresh temporary directory beside ``dst`` (named ``prefix`` + random) that replaces
+    ``dst`` when the block completes, and is removed if the block raises."""
+    dst = Path(dst)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=dst.parent))
+    try:
+        yield tmp
+        if dst.exists():
+            shutil.rmtree(dst)
+        os.replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
                 activations: Mapping[int, np.ndarray], manifest: Mapping) -> Path:
     """Write a complete shard atomically (temporary directory, then rename).
@@ -139,8 +156,7 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
     if len(dims) > 1:
         raise TraceError(f"trace: layers disagree on d: {sorted(dims)}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    try:
+    with atomic_dir(path, f".{path.name}.tmp-") as tmp:
         (tmp / "activations").mkdir()
         _write_parquet(_table(episodes, EPISODE_SCHEMA), tmp / "episodes.parquet")
         _write_parquet(_table(steps, STEP_SCHEMA, OPTIONAL_STEP_FIELDS), tmp / "steps.parquet")
@@ -163,12 +179,6 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         man.setdefault("created", pd.Timestamp.now(tz="UTC").isoformat())
         with open(tmp / "manifest.json", "w") as fh:
             json.dump(man, fh, indent=2, sort_keys=True, default=str)
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return path
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from pathlib import Path
 from typing import Mapping
@@ -131,18 +130,10 @@ class ShardWriter:
         if acts.ndim != 3 or acts.shape[0] != len(steps) or acts.shape[1] != len(self.layers):
             raise trace.TraceError(f"writer: activations of shape {acts.shape} do not match "
                                    f"{len(steps)} steps x {len(self.layers)} layers")
-        tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=self.partial_dir))
-        try:
+        with trace.atomic_dir(self.partial_dir / _episode_dirname(reset_id), ".tmp-") as tmp:
             (tmp / EP_FILE).write_text(json.dumps(dict(row), sort_keys=True, default=str))
             pq.write_table(_steps_table(steps), tmp / STEPS_FILE, compression="zstd")
             np.save(tmp / ACTS_FILE, acts)
-            dst = self.partial_dir / _episode_dirname(reset_id)
-            if dst.exists():
-                shutil.rmtree(dst)
-            os.replace(tmp, dst)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
 
     # -- final shard -------------------------------------------------------------------
     def finalize(self, resets, manifest: Mapping, keep_partial: bool = False) -> Path:
