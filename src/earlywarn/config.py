@@ -264,6 +264,37 @@ def deep_merge(base: dict, over: Mapping) -> dict:
     return out
 
 
+#: maps that an override replaces wholesale instead of merging into: their entries are named by the
+#: user (collections, protocols), so a small --configfile that lists two collections means those two
+REPLACED = ("collections", "protocols")
+
+
+def layer(base: Mapping, over: Mapping) -> dict:
+    """``over`` merged into ``base`` (nested maps merged key by key, other values replaced), except
+    the maps of :data:`REPLACED`, which ``over`` replaces wholesale when it sets them."""
+    out = deep_merge(dict(base), {k: v for k, v in over.items() if k not in REPLACED})
+    for k in REPLACED:
+        if k in over:
+            out[k] = copy.deepcopy(over[k])
+    return out
+
+
+def study_config(base: str | Path, configfiles: Iterable[str | Path] = (), cli: Mapping | None = None) -> dict:
+    """The study's config before validation: ``base`` (the workflow's config.yaml), then each
+    ``--configfile`` in order, then the ``--config`` values, layered with :func:`layer`."""
+    def read(path):
+        try:
+            with open(path) as fh:
+                return yaml.safe_load(fh) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"config: file {path} does not exist") from None
+
+    cfg = read(base)
+    for f in configfiles:
+        cfg = layer(cfg, read(f))
+    return layer(cfg, dict(cli or {}))
+
+
 def load_config(source: str | Path | Mapping | None = None, overrides: Mapping | None = None) -> dict:
     """Load and validate a config.
 

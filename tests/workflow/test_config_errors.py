@@ -33,7 +33,7 @@ def work(tmp_path_factory):
 
 def _config_lines(res):
     return [l for l in res.stderr.splitlines() + res.stdout.splitlines()
-            if l.strip() and not l.startswith("Config file ")]
+            if l.strip() and not l.startswith(("Config file ", "Using workflow specific profile"))]
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
@@ -60,3 +60,17 @@ def test_bad_value_through_command_line_config(work):
     assert res.returncode != 0 and len(lines) == 1, lines
     assert lines[0] == "config: labels.horizon_k = 0 is not allowed (must be >= 1)"
     assert tree_state(work / "results") == before
+
+
+def test_a_small_configfile_replaces_the_collections(work):
+    """config.yaml has main, test and calib; a --configfile naming one collection (and the one
+    protocol it can serve) means that one: collections and protocols are replaced, not merged."""
+    small = work / "small.yaml"
+    small.write_text("collections:\n  main: {seed: 7, resets: [0, 2], shifts: [clean, occlusion]}\n"
+                     "protocols:\n  matched_reset: {fit: main, calibrate: main, evaluate: main}\n"
+                     "env: {tasks: [0]}\n")
+    res = snakemake(work, "-n", "--forceall", configfile=small, timeout=120)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out[-2000:]
+    assert "seed7" in out and "seed8" not in out and "seed9" not in out
+    assert "tab_layer_performance_heldout" not in out and "paper_outputs/tab_success.tex" in out

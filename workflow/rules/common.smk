@@ -10,7 +10,7 @@ from earlywarn import stages
 from earlywarn.collect.job import run_job, shard_spec
 from earlywarn.collect.rollout import BOOKKEEPING, rollout_code, shard_config
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
-from earlywarn.config import ConfigError, check_layers, load_config, subset, with_k
+from earlywarn.config import ConfigError, check_layers, load_config, study_config, subset, with_k
 from earlywarn.paper import registry as paper_registry
 from earlywarn.policies import backend
 from earlywarn.provenance import code_files
@@ -24,7 +24,9 @@ def _die(err):
 
 
 try:
-    EW = load_config(dict(config))
+    # config.yaml, then each --configfile, then --config (collections/protocols replaced wholesale)
+    EW = load_config(study_config(Path(workflow.basedir) / "config.yaml", workflow.overwrite_configfiles,
+                                  workflow.config_settings.config))
     BACKEND = backend(EW["policy"]["backend"])
     BACKEND.check(EW)
 except ConfigError as err:

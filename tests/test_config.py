@@ -1,0 +1,25 @@
+"""Config layering: config.yaml, then each --configfile, then --config; nested maps merge key by
+key except collections and protocols, which an override replaces wholesale."""
+import pytest
+
+from earlywarn.config import ConfigError, layer, study_config
+
+
+def test_layer_merges_maps_but_replaces_collections_and_protocols():
+    base = {"labels": {"horizon_k": 15, "band_factor": 3},
+            "collections": {"main": {"seed": 7}, "test": {"seed": 8}}, "protocols": {"heldout": {"fit": "main"}}}
+    out = layer(base, {"labels": {"horizon_k": 20}, "collections": {"quick": {"seed": 1}}})
+    assert out["labels"] == {"horizon_k": 20, "band_factor": 3}           # merged
+    assert out["collections"] == {"quick": {"seed": 1}}                   # replaced
+    assert out["protocols"] == {"heldout": {"fit": "main"}}               # untouched: not set
+    assert base["collections"] == {"main": {"seed": 7}, "test": {"seed": 8}}   # base not modified
+
+
+def test_study_config_layers_files_then_command_line(tmp_path):
+    (tmp_path / "base.yaml").write_text("labels: {horizon_k: 15, seed: 0}\ncollections: {main: {seed: 7}}\n")
+    (tmp_path / "a.yaml").write_text("labels: {horizon_k: 20}\n")
+    (tmp_path / "b.yaml").write_text("collections: {quick: {seed: 3}}\n")
+    cfg = study_config(tmp_path / "base.yaml", [tmp_path / "a.yaml", tmp_path / "b.yaml"], {"labels": {"seed": "4"}})
+    assert cfg == {"labels": {"horizon_k": 20, "seed": "4"}, "collections": {"quick": {"seed": 3}}}
+    with pytest.raises(ConfigError, match=r"config: file .*nope.yaml does not exist"):
+        study_config(tmp_path / "base.yaml", [tmp_path / "nope.yaml"])
