@@ -68,7 +68,7 @@ def test_a_small_configfile_replaces_the_collections(work):
     small = work / "small.yaml"
     small.write_text("collections:\n  main: {seed: 7, resets: [0, 2], shifts: [clean, occlusion]}\n"
                      "protocols:\n  matched_reset: {fit: main, calibrate: main, evaluate: main}\n"
-                     "env: {tasks: [0]}\n")
+                     "env: {tasks: [0]}\nevaluate: {transfer_shifts: []}\n")
     res = snakemake(work, "-n", "--forceall", configfile=small, timeout=120)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-2000:]
