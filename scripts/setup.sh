@@ -1,10 +1,17 @@
 #!/usr/bin/env bash
 # Installs everything earlywarn needs on a fresh Debian machine: the system libraries for
 # headless MuJoCo rendering (EGL and OSMesa), then a Python 3.11 venv with pinned packages.
+#   bash scripts/setup.sh        # what `make study` runs
+#   bash scripts/setup.sh test   # `make test`: also Debian's Slurm and munge, for the single-node
+#                                # cluster tests/workflow/test_slurm.py brings up (never installed
+#                                # for a study: a cluster's login node has its own Slurm)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 apt_pkgs=(libegl1 libgl1 libgles2 libglvnd0 libegl-mesa0 libgl1-mesa-dri libosmesa6)
+if [ "${1:-}" = test ]; then
+  apt_pkgs+=(slurmctld slurmd slurm-client munge)
+fi
 missing=()
 for p in "${apt_pkgs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
