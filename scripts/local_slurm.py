@@ -107,11 +107,11 @@ class LocalSlurm:
     """One single-node Slurm cluster whose every file lives under ``root``."""
 
     def __init__(self, root: str | Path, partition: str = "main", min_job_age: int = 300,
-                 gpus: int = 0):
+                 gpu_slot: bool = False):
         self.root = Path(root).resolve()
         self.partition = partition
         self.min_job_age = min_job_age
-        self.gpus = gpus
+        self.gpu_slot = gpu_slot
         self.procs: dict[str, subprocess.Popen] = {}
         self.conf = self.root / "etc" / "slurm.conf"
         self.munge_socket = self.root / "munge" / "munge.socket.2"
@@ -119,9 +119,10 @@ class LocalSlurm:
 
     # ---- configuration ---------------------------------------------------------------------
     def write_config(self) -> Path:
-        """Write etc/slurm.conf, etc/cgroup.conf (etc/gres.conf with ``gpus``) and the munge key
-        under ``root``; returns slurm.conf. ``gpus`` > 0 declares that many GPU slots (GRES
-        ``gpu``, no device files) on the node, so that GPU requests can be scheduled here."""
+        """Write etc/slurm.conf, etc/cgroup.conf (etc/gres.conf with ``gpu_slot``) and the munge
+        key under ``root``; returns slurm.conf. ``gpu_slot`` declares one GPU on the node (GRES
+        ``gpu`` whose device file is /dev/null: there is no GPU behind it), so that a job asking
+        for a GPU is scheduled here and its request can be inspected."""
         for d in ("etc", "munge", "state", "spool", "log", "run"):
             (self.root / d).mkdir(parents=True, exist_ok=True)
         os.chmod(self.root, 0o700)
@@ -135,7 +136,7 @@ class LocalSlurm:
         self.node = host
         (self.root / "spool" / f"slurmd-{host}").mkdir(exist_ok=True)
         r = self.root
-        gres = f"Gres=gpu:{self.gpus} " if self.gpus else ""
+        gres = "Gres=gpu:1 " if self.gpu_slot else ""
         topo = " ".join(f"{k}={hw[k]}" for k in ("CPUs", "Boards", "SocketsPerBoard", "CoresPerSocket",
                                                    "ThreadsPerCore") if k in hw)
         self.conf.write_text(f"""\
@@ -175,16 +176,17 @@ InactiveLimit=0
 KillWait=10
 Waittime=0
 PlugStackConfig={r}/etc/plugstack.conf
-{"GresTypes=gpu" if self.gpus else ""}
+{"GresTypes=gpu" if self.gpu_slot else ""}
 NodeName={host} NodeAddr=127.0.0.1 {topo} RealMemory={hw['RealMemory']} {gres}State=UNKNOWN
 PartitionName={self.partition} Nodes={host} Default=YES MaxTime=INFINITE State=UP
 """)
         etc = r / "etc"
         (etc / "plugstack.conf").write_text("")
-        if self.gpus:
-            (etc / "gres.conf").write_text("".join(f"NodeName={host} Name=gpu File=/dev/null\n"
-                                                  for _ in range(self.gpus)))
-        (etc / "cgroup.conf").write_text("CgroupPlugin=cgroup/v1\nCgroupMountpoint=/sys/fs/cgroup\nConstrainCores=no\nConstrainRAMSpace=no\nConstrainDevices=no\n")
+        if self.gpu_slot:
+            (etc / "gres.conf").write_text(f"NodeName={host} Name=gpu File=/dev/null\n")
+        # slurmd 22.05 always loads a cgroup plugin; nothing is constrained through it here
+        (etc / "cgroup.conf").write_text("CgroupPlugin=autodetect\nCgroupMountpoint=/sys/fs/cgroup\n"
+                                         "ConstrainCores=no\nConstrainRAMSpace=no\nConstrainDevices=no\n")
         return self.conf
 
     def env(self, base: dict | None = None) -> dict:
@@ -259,8 +261,8 @@ PartitionName={self.partition} Nodes={host} Default=YES MaxTime=INFINITE State=U
             subprocess.run([_prog("scancel"), "--full", "--user", _user()], capture_output=True,
                            env=self.env())
             t0 = time.time()
-            while time.time() - t0 < timeout and self.squeue():
-                time.sleep(1)
+            while time.time() - t0 < timeout and self.squeue(active_only=True):
+                time.sleep(0.5)
         for name in ("slurmd", "slurmctld", "munged"):
             p = self.procs.get(name)
             if p is not None:
@@ -269,13 +271,16 @@ PartitionName={self.partition} Nodes={host} Default=YES MaxTime=INFINITE State=U
         self.procs.clear()
 
     # ---- queries ---------------------------------------------------------------------------
-    def squeue(self) -> list[dict]:
-        """Jobs slurmctld still knows about (finished ones for MinJobAge seconds):
-        [{"id", "name", "state", "exit"}]."""
-        res = subprocess.run([_prog("squeue"), "-h", "--states=all", "-o", "%i|%j|%T"],
-                             capture_output=True, text=True, env=self.env())
+    def squeue(self, active_only: bool = False) -> list[dict]:
+        """Jobs slurmctld knows about, [{"id", "name", "state"}]: finished ones too (for MinJobAge
+        seconds) unless ``active_only`` (pending, running, completing)."""
+        res = subprocess.run([_prog("squeue"), "-h", *([] if active_only else ["--states=all"]),
+                              "-o", "%i|%j|%T"], capture_output=True, text=True, env=self.env())
         rows = [line.split("|") for line in res.stdout.splitlines() if line.strip()]
         return [{"id": r[0], "name": r[1], "state": r[2]} for r in rows if len(r) == 3]
+
+    def cancel(self, *job_ids: str) -> None:
+        subprocess.run([_prog("scancel"), *map(str, job_ids)], capture_output=True, env=self.env(), check=True)
 
     def job(self, job_id: str) -> dict:
         """``scontrol show job ID`` as a dict (JobState, ExitCode, Command, WorkDir, ...)."""

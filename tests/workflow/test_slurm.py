@@ -3,15 +3,17 @@
 slurmctld, slurmd and munge, started and stopped by PID).
 
 A tiny real study (real LIBERO-10 rollouts of the committed mini-VLA: 1 task, 2 init states in the
-fitting collection, 12-step episodes) runs twice from the same frozen workflow copy: locally
-(``--cores 2``) and through Slurm. Checks: every non-local job went through the scheduler
-(each SLURM job id the executor logged is a COMPLETED, exit 0:0 job in slurmctld's records, run in
-the study's directory under the executor's run name; one per rollout shard), the paper outputs
-are local (no job of their own), and every paper table, the layer figure's PNG and the rollout
-data files equal the local run's bytes. A second check sends an OpenVLA-backend rollout to the
-cluster (whose node declares one GPU slot, GRES gpu, with no device behind it): the job Slurm
-schedules carries the GPU request (``gres/gpu=1``). Skips only when the Debian packages cannot be
-installed (or the test does not run as root, which slurmd needs).
+fitting collection, 12-step episodes) runs twice, side by side, from the same frozen workflow
+copy: locally (``--cores 2``) and through Slurm. Checks: every non-local job went through the
+scheduler (each SLURM job id the executor logged is a COMPLETED, exit 0:0 job in slurmctld's
+records, run in the study's directory under the executor's one run name; one job per rollout
+shard, the light rules grouped), the paper outputs are local (no job of their own), and every
+paper table, the layer figure's PNG and the rollout data files equal the local run's bytes. A
+second check sends an OpenVLA-backend rollout to the cluster (whose node declares one GPU slot,
+GRES gpu, with no device behind it): the job Slurm records carries the GPU request
+(``sbatch --gpus=1``). A third reads every rule's declared threads, mem_mb and runtime. Skips only
+when the Debian packages cannot be installed (or the test does not run as root, which slurmd
+needs).
 """
 from __future__ import annotations
 
@@ -72,8 +74,8 @@ def _tiny_config(ckpt: str) -> dict:
 
 
 class _Run:
-    """``snakemake --snakefile S --directory W ARGS --configfile W/tiny.yaml``, started now;
-    :meth:`wait` gives returncode, stdout (with stderr) and wall_s."""
+    """``snakemake --snakefile S --directory W ARGS --configfile W/tiny.yaml``, started now; once
+    :meth:`done`, it has returncode, stdout (stderr included) and wall_s."""
 
     def __init__(self, snakefile: Path, work: Path, *args: str, env: dict):
         cmd = [str(SNAKEMAKE), "--snakefile", str(snakefile), "--directory", str(work), *args,
@@ -82,16 +84,32 @@ class _Run:
         with open(self.out, "w") as fh:
             self.proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env, cwd=work)
 
-    def wait(self, timeout: int = 900) -> "_Run":
-        try:
-            self.returncode = self.proc.wait(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.terminate()
-                self.proc.wait()
-        self.wall_s = time.time() - self.t0
-        self.stdout, self.stderr = self.out.read_text(), ""
-        return self
+    def done(self) -> bool:
+        if self.proc.poll() is None:
+            return False
+        if not hasattr(self, "wall_s"):
+            self.wall_s, self.returncode = time.time() - self.t0, self.proc.returncode
+            self.stdout = self.out.read_text()
+        return True
+
+    def stop(self) -> None:
+        """If still running (a failed test): SIGTERM, then wait (the cluster's teardown cancels
+        any Slurm job left)."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            self.proc.wait(timeout=120)
+        self.done()
+
+
+def _wait_all(runs, timeout: float = 900) -> None:
+    t0 = time.time()
+    try:
+        while not all([r.done() for r in runs]):       # a list: every run's end time is taken
+            assert time.time() - t0 < timeout, f"snakemake runs still going after {timeout:.0f} s"
+            time.sleep(1)
+    finally:
+        for r in runs:
+            r.stop()
 
 
 def _env(extra: dict | None = None) -> dict:
@@ -114,52 +132,62 @@ def cluster(tmp_path_factory):
     if why:
         pytest.skip(f"Slurm's Debian packages cannot be installed: {why}")
     # MinJobAge 1 h: slurmctld keeps every finished job's record for the whole test (no slurmdbd)
-    c = ls.LocalSlurm(tmp_path_factory.mktemp("slurm") / "cluster", min_job_age=3600, gpus=1)
+    c = ls.LocalSlurm(tmp_path_factory.mktemp("slurm") / "cluster", min_job_age=3600, gpu_slot=True)
     c.start()
+    pids = c.pids()
     try:
         yield c
     finally:
         c.stop()
-        left = [n for n, pid in c.pids().items() if ls._alive(pid)]
+        left = [n for n, pid in pids.items() if ls._alive(pid)]
         assert not left, f"slurm daemons still running after stop: {left}"
 
 
 @pytest.fixture(scope="module")
-def study(cluster, tmp_path_factory):
+def frozen(tmp_path_factory):
+    """(base directory, Snakefile of a frozen copy of the workflow in it)."""
     base = tmp_path_factory.mktemp("slurm_study")
-    snakefile = frozen_repo(base / "_workflow")
+    return base, frozen_repo(base / "_workflow")
+
+
+def _profile(base: Path) -> str:
+    return str(base / "_workflow" / "workflow" / "profiles" / "slurm")
+
+
+@pytest.fixture(scope="module")
+def study(cluster, frozen):
+    base, snakefile = frozen
     cfg = _tiny_config(_checkpoint(base))
-    runs = {}
     for name in ("local", "slurm"):
         work = base / name
         work.mkdir()
         (work / "tiny.yaml").write_text(yaml.safe_dump(cfg))
-    # both at once: the Slurm run spends much of its time waiting (job start-up, status polls)
-    # the profile as committed; status checks start after 2 s instead of 20 (a tiny study)
-    slurm = _Run(snakefile, base / "slurm", "--profile", str(base / "_workflow" / "workflow" / "profiles" / "slurm"),
+    # both at once: the Slurm run spends much of its time waiting (job start-up, status polls).
+    # The profile as committed; status checks start after 2 s instead of 20 (a tiny study).
+    slurm = _Run(snakefile, base / "slurm", "--profile", _profile(base),
                  "--slurm-init-seconds-before-status-checks", "2", env=cluster.env(_env()))
     local = _Run(snakefile, base / "local", "--cores", "2", env=_env())
-    runs = {"local": local.wait(), "slurm": slurm.wait()}
+    _wait_all([local, slurm])
+    runs = {"local": local, "slurm": slurm}
     for name, res in runs.items():
         assert res.returncode == 0, f"{name} run failed:\n" + res.stdout[-6000:]
     print(f"\ntiny study, run side by side: local (--cores 2) {local.wall_s:.0f} s, slurm {slurm.wall_s:.0f} s")
     return base, snakefile, runs
 
 
-def _submitted(res) -> dict:
+def _submitted(text: str) -> dict:
     """{SLURM job id: executor log path} from the executor's "submitted with SLURM jobid" lines."""
-    text = res.stdout + res.stderr
     return dict(re.findall(r"submitted with SLURM jobid (\d+) \(log: (\S+?)\)", text))
 
 
 def test_jobs_went_through_slurm(study, cluster):
     base, _, runs = study
     work = base / "slurm"
-    jobs = _submitted(runs["slurm"])
+    jobs = _submitted(runs["slurm"].stdout)
     rollout_logs = [log for log in jobs.values() if "/rule_rollout/" in log]
     assert len(rollout_logs) == 4, jobs             # one Slurm job per shard
     # the light rules are grouped: far fewer jobs than rules run (paper outputs stay local)
-    text = runs["slurm"].stdout + runs["slurm"].stderr
+    text = runs["slurm"].stdout
     assert any("/group_prepare_" in log for log in jobs.values()), jobs
     assert "localrule paper:" in text and not any("rule_paper" in log for log in jobs.values())
     names = set()
@@ -187,23 +215,65 @@ def test_tables_and_traces_equal_local_bytes(study):
     assert not differ, differ
 
 
-def test_openvla_rollout_asks_slurm_for_a_gpu(study, cluster):
-    """An OpenVLA-backend shard's job is scheduled with the backend's GPU request. The checkpoint
-    directory is empty (no 7B weights here), so the job itself then fails; the request it
-    carried is what is checked."""
-    base, snakefile, _ = study
+def test_openvla_rollout_asks_slurm_for_a_gpu(frozen, cluster):
+    """An OpenVLA-backend shard's job reaches the scheduler with the backend's GPU request. The
+    checkpoint directory is empty (no 7B weights here): once the job is in Slurm's records with
+    its request, the test cancels it (scancel) and Snakemake reports the job as failed."""
+    base, snakefile = frozen
     work = base / "openvla"
     (work / "ckpt").mkdir(parents=True)
     cfg = _tiny_config(_checkpoint(base))
     cfg["policy"] = {"backend": "openvla", "openvla": {"checkpoint_dir": str(work / "ckpt")}}
     cfg["env"]["camera_size"] = 256
     (work / "tiny.yaml").write_text(yaml.safe_dump(cfg))
-    res = _Run(snakefile, work, "results/rollouts/openvla/clean/task0/seed9", "--profile",
-               str(base / "_workflow" / "workflow" / "profiles" / "slurm"),
+    before = {j["id"] for j in cluster.squeue()}
+    run = _Run(snakefile, work, "results/rollouts/openvla/clean/task0/seed9", "--profile", _profile(base),
                "--slurm-init-seconds-before-status-checks", "2", "--set-resources", "rollout:mem_mb=1000",
-               env=cluster.env(_env())).wait(timeout=600)
-    jobs = _submitted(res)
-    assert len(jobs) == 1, res.stdout[-3000:] + res.stderr[-3000:]
-    rec = cluster.job(next(iter(jobs)))
-    assert "gres/gpu=1" in rec.get("TRES", "") or "gpu:1" in rec.get("TresPerJob", ""), rec
-    assert res.returncode != 0 and rec.get("JobState") == "FAILED", rec
+               env=cluster.env(_env()))
+    t0 = time.time()
+    try:
+        while not (jobs := _submitted(run.out.read_text())):
+            assert not run.done() and time.time() - t0 < 300, "no job reached Slurm:\n" + run.out.read_text()[-3000:]
+            time.sleep(1)
+        rec = cluster.job(next(iter(jobs)))
+        cluster.cancel(*jobs)        # no weights to run; Snakemake then ends at its next status check
+        _wait_all([run], timeout=300)
+    finally:
+        run.stop()
+    assert len(jobs) == 1 and set(jobs) == {j["id"] for j in cluster.squeue()} - before, jobs
+    assert "gpu:1" in rec.get("TresPerJob", ""), rec          # sbatch --gpus=1
+    assert rec.get("MinMemoryNode") == "1000M", rec
+    assert run.returncode != 0 and "CANCELLED" in run.stdout, run.stdout[-3000:]
+
+
+def _rule_source(wf, rule) -> str:
+    """The text of ``rule``'s block in its rule file (from its ``rule`` line to the next rule)."""
+    lineno = wf.linemaps[rule.snakefile][rule.lineno]          # compiled line -> rule file line
+    lines = Path(rule.snakefile).read_text().splitlines()[lineno - 1:]
+    assert re.match(rf"rule {rule.name}\s*:", lines[0]), (rule.snakefile, lineno, lines[0])
+    end = next((i for i, line in enumerate(lines[1:], 1) if re.match(r"(rule|checkpoint)\s+\w+\s*:", line)),
+               len(lines))
+    return "\n".join(lines[:end])
+
+
+def test_every_job_rule_declares_threads_memory_and_runtime(tmp_path):
+    """What a scheduler is asked for comes from the rules: each rule that runs code declares
+    ``threads``, ``mem_mb`` and ``runtime``; the paper outputs are a local rule; every rule the
+    Slurm profile groups exists (a renamed rule would silently fall out of its group)."""
+    from snakemake.api import SnakemakeApi
+    from snakemake.settings.types import ConfigSettings, OutputSettings, ResourceSettings, StorageSettings
+
+    with SnakemakeApi(OutputSettings()) as api:
+        wf = api.workflow(resource_settings=ResourceSettings(), config_settings=ConfigSettings(),
+                          storage_settings=StorageSettings(), snakefile=ROOT / "Snakefile", workdir=tmp_path)._workflow
+        rules = {r.name: r for r in wf.rules if not r.norun}
+        local = {n for n in rules if n in wf._localrules}       # `localrule: True` or `localrules:`
+        sources = {n: _rule_source(wf, r) for n, r in rules.items()}
+    assert {"rollout", "fit", "paper"} <= set(rules), sorted(rules)
+    for name, rule in rules.items():
+        assert {"mem_mb", "runtime"} <= set(rule.resources), (name, dict(rule.resources))
+        assert re.search(r"^\s+threads:", sources[name], re.M), f"rule {name} declares no threads"
+    assert local == {"paper"}, local
+    profile = yaml.safe_load((ROOT / "workflow" / "profiles" / "slurm" / "config.yaml").read_text())
+    assert set(profile["groups"]) <= set(rules) - local, set(profile["groups"]) - set(rules)
+    assert "rollout" not in profile["groups"]
