@@ -208,10 +208,15 @@ class Shard:
     def policy(self) -> str:
         return str(self.manifest.get("policy", ""))
 
+    @property
+    def n_rows(self) -> int:
+        return int(self.manifest.get("n_rows", len(self.steps)))
+
     def activations(self, layer: int, mmap: bool = True) -> np.ndarray:
+        """Layer ``layer``'s array (rows, d) float16, checked against the manifest's shape."""
         if int(layer) not in self.layers:
             raise TraceError(f"trace: {self.path} holds layers {self.layers}, not {layer}")
-        return np.load(self.path / layer_file(layer), mmap_mode="r" if mmap else None)
+        return open_layer(self.path / layer_file(layer), self.n_rows, self.d, mmap)
 
     def verify(self, files: Iterable[str] | None = None) -> None:
         """Check the sha256 of ``files`` (default: all) against the manifest."""
@@ -224,8 +229,53 @@ class Shard:
                 raise TraceError(f"trace: {self.path / rel} does not match its manifest checksum")
 
 
+def open_layer(path: Path, n_rows: int, d: int, mmap: bool = True) -> np.ndarray:
+    """The activation file ``path`` (memory-mapped by default), refused with a one-line
+    :class:`TraceError` naming it when it cannot be read as an array or its shape is not the
+    manifest's (n_rows, d)."""
+    try:
+        arr = np.load(path, mmap_mode="r" if mmap else None)
+    except (ValueError, OSError, EOFError) as err:
+        raise TraceError(f"trace: {path} cannot be read as an activation array ({err})") from None
+    if arr.ndim != 2 or arr.shape != (int(n_rows), int(d)):
+        raise TraceError(f"trace: {path} has shape {tuple(arr.shape)}, its manifest says ({n_rows}, {d})")
+    return arr
+
+
+def check_tables(path: Path, manifest: Mapping, episodes: pd.DataFrame, steps: pd.DataFrame) -> None:
+    """Refuse (one-line :class:`TraceError` naming the shard and the episode or row) a step table
+    whose rows are not ``0..n_rows-1`` of the activations, episodes whose steps are not
+    ``t = 0..n_steps-1``, a repeated episode id, or a ``failure_t`` outside ``[0, n_steps)``
+    (or set on a successful episode)."""
+    n = int(manifest.get("n_rows", len(steps)))
+    if len(steps) != n or not np.array_equal(steps["row"].to_numpy(), np.arange(len(steps))):
+        raise TraceError(f"trace: {path}/steps.parquet has {len(steps)} rows numbered "
+                         f"{steps['row'].min() if len(steps) else '-'}..{steps['row'].max() if len(steps) else '-'}, "
+                         f"the activations have {n} rows (0..{n - 1})")
+    dup = episodes["episode_id"].duplicated()
+    if dup.any():
+        raise TraceError(f"trace: {path}/episodes.parquet lists episode {episodes['episode_id'][dup].iloc[0]!r} twice")
+    counts = steps.groupby("episode_id", sort=False)["t"].agg(["size", "min", "max"])
+    for e in episodes.itertuples():
+        c = counts.loc[e.episode_id] if e.episode_id in counts.index else None
+        if c is None or int(c["size"]) != int(e.n_steps) or int(c["min"]) != 0 or int(c["max"]) != int(e.n_steps) - 1:
+            raise TraceError(f"trace: {path}: episode {e.episode_id!r} has n_steps = {e.n_steps} but its steps "
+                             f"are not t = 0..{int(e.n_steps) - 1} in steps.parquet")
+        ft = e.failure_t
+        if pd.isna(ft):
+            if not e.success and not bool(getattr(e, "aborted", False) or False):   # aborted: censored, no tau
+                raise TraceError(f"trace: {path}: failed episode {e.episode_id!r} has no failure_t")
+            continue
+        if e.success:
+            raise TraceError(f"trace: {path}: successful episode {e.episode_id!r} has failure_t = {ft}")
+        if not 0 <= int(ft) < int(e.n_steps):
+            raise TraceError(f"trace: {path}: episode {e.episode_id!r} has failure_t = {int(ft)} outside "
+                             f"[0, {int(e.n_steps)}) (n_steps)")
+
+
 def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
-    """Read a shard. ``verify=True`` checks every file's checksum; a list checks those files."""
+    """Read a shard. ``verify=True`` checks every file's checksum; a list checks those files.
+    The tables are always checked for consistency (:func:`check_tables`)."""
     path = Path(path)
     mpath = path / "manifest.json"
     if not mpath.is_file():
@@ -242,4 +292,5 @@ def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
         shard.verify(list(verify))
     shard.episodes = pq.read_table(path / "episodes.parquet").to_pandas()
     shard.steps = pq.read_table(path / "steps.parquet").to_pandas()
+    check_tables(path, manifest, shard.episodes, shard.steps)
     return shard

@@ -16,7 +16,7 @@ from typing import Iterable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from earlywarn.traces.shard import TraceError, layer_file, read_shard
+from earlywarn.traces.shard import TraceError, layer_file, open_layer, read_shard
 
 #: rows read per chunk when streaming activations: at most this many rows, and at most
 #: CHUNK_BYTES of float32 per chunk (≈ 760 rows at d = 11008), so memory use does not grow with d
@@ -53,20 +53,16 @@ class TraceSet:
         shards = [read_shard(p, verify=["episodes.parquet", "steps.parquet"] if verify else False)
                   for p in self.paths]
         self.manifests = [s.manifest for s in shards]
-        layers = [tuple(s.layers) for s in shards]
-        dims = {s.d for s in shards}
-        sites = {s.site for s in shards}
-        policies = {s.policy for s in shards}
-        if len(set(layers)) > 1:
-            raise TraceError(f"trace: shards record different layers: {sorted(set(layers))}")
-        if len(dims) > 1 or len(sites) > 1:
-            raise TraceError(f"trace: shards disagree on site/d: sites {sorted(sites)}, d {sorted(dims)}")
-        if len(policies) > 1:
-            raise TraceError(f"trace: shards come from different policies: {sorted(policies)}")
-        self.layers: list[int] = list(layers[0])
-        self.d: int = dims.pop()
-        self.site: str = sites.pop()
-        self.policy: str = policies.pop()
+        first = shards[0]
+        for s in shards[1:]:                # every shard like the first, or a line naming the odd one
+            for what, a, b in (("layers", s.layers, first.layers), ("d", s.d, first.d),
+                               ("site", s.site, first.site), ("policy", s.policy, first.policy)):
+                if a != b:
+                    raise TraceError(f"trace: {s.path} records {what} {a}, but {first.path} records {b}")
+        self.layers: list[int] = list(first.layers)
+        self.d: int = first.d
+        self.site: str = first.site
+        self.policy: str = first.policy
         n_rows = [len(s.steps) for s in shards]
         self.offsets = np.concatenate([[0], np.cumsum(n_rows)]).astype(np.int64)
         eps, steps = [], []
@@ -81,10 +77,11 @@ class TraceSet:
             steps.append(st)
         self.episodes = pd.concat(eps, ignore_index=True)
         self.steps = pd.concat(steps, ignore_index=True)
-        dup = self.episodes["episode_id"].duplicated()
+        dup = self.episodes["episode_id"].duplicated(keep=False)
         if dup.any():
-            raise TraceError(f"trace: episode id {self.episodes['episode_id'][dup].iloc[0]!r} "
-                             f"appears in more than one shard")
+            eid = self.episodes["episode_id"][dup].iloc[0]
+            where = sorted(self.episodes.loc[self.episodes["episode_id"] == eid, "shard_path"])
+            raise TraceError(f"trace: episode id {eid!r} appears in more than one shard: {', '.join(where)}")
 
     @property
     def n_rows(self) -> int:
@@ -105,7 +102,16 @@ class TraceSet:
             read_shard(p, verify=[layer_file(layer)])
 
     def _open(self, shard: int, layer: int) -> np.ndarray:
-        return np.load(self.paths[shard] / layer_file(layer), mmap_mode="r")
+        return open_layer(self.paths[shard] / layer_file(layer), self.offsets[shard + 1] - self.offsets[shard], self.d)
+
+    def _refuse_nonfinite(self, shard: int, layer: int, local: np.ndarray, block: np.ndarray) -> None:
+        """A one-line TraceError naming the file, layer, row and episode of the first row of
+        ``block`` (rows ``local`` of ``shard``) that holds NaN or ±inf."""
+        bad = int(np.flatnonzero(~np.isfinite(block).all(axis=1))[0])
+        row = int(local[bad])
+        st = self.steps.iloc[int(self.offsets[shard]) + row]
+        raise TraceError(f"trace: {self.paths[shard] / layer_file(layer)} row {row} (layer {layer}, episode "
+                         f"{st['episode_id']!r}, t = {int(st['t'])}) holds NaN or inf")
 
     def gather(self, layer: int, grows: np.ndarray, dtype=np.float32,
                chunk: int = DEFAULT_CHUNK) -> np.ndarray:
@@ -144,6 +150,8 @@ class TraceSet:
             else:
                 block = np.asarray(mm[local], dtype=dtype)
             del mm
+            if not np.isfinite(block).all():
+                self._refuse_nonfinite(int(s), layer, local, block)
             yield order[start:stop], block
             start = stop
 
