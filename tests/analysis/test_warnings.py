@@ -92,3 +92,19 @@ def test_warning_table_calibrates_on_clean_calibrate_steps():
     r = tab[tab["partition"] == "evaluate"].iloc[0]
     assert r["threshold"] == pytest.approx(np.percentile(cal["logistic_L01"], 95))
     assert r["window"] == 15 and r["detected"] == 1.0
+
+
+def test_censored_episodes_are_not_counted_as_missed_failures():
+    """An aborted episode (no failure time: censored) is not a failure the controller missed."""
+    from earlywarn.analysis.warnings import replay_frame, summarize
+
+    rows = []
+    for eid, tau, success in (("failed", 10.0, False), ("aborted", np.nan, False), ("ok", np.nan, True)):
+        for t in range(12):
+            rows.append({"episode_id": eid, "t": t, "tau": tau, "success": success,
+                         "warning_active": eid != "ok" and t in (7, 8, 9)})
+    out = replay_frame(pd.DataFrame(rows), "warning_active", np.nan, 15, active_col="warning_active")
+    assert out.set_index("episode_id")["censored"].to_dict() == {"aborted": True, "failed": False, "ok": False}
+    s = summarize(out)
+    assert (s["n_failed"], s["n_censored"], s["detected"]) == (1, 1, 1.0)    # not 1 of 2
+    assert s["lead_mean"] == 3.0 and s["n_episodes"] == 3

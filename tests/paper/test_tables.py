@@ -157,6 +157,11 @@ def test_online_response_rows(tmp_path):
                             onl)
     _booktabs(t)
     assert re.search(r"No-op & L1 & 0\.\d{3} & 0\.\d{3} &", t)
+    f = p / "activations" / "L01.npy"                         # its activations are checksum-verified
+    f.write_bytes(f.read_bytes()[:-1] + bytes([f.read_bytes()[-1] ^ 1]))
+    from earlywarn.traces.shard import TraceError
+    with pytest.raises(TraceError, match="L01.npy does not match its manifest checksum"):
+        online_table(TraceSet, {"noop": [str(p)]}, str(tmp_path / "m.npz"), 5, 3, 3)
 
 
 def test_k_sweep_table():
@@ -167,3 +172,9 @@ def test_k_sweep_table():
     rows = [l.strip() for l in t.splitlines() if re.match(r"\s*(\\textbf\{)?\d+", l)]
     assert [r.split(" &")[0] for r in rows] == ["5", "\\textbf{15}", "30"]
     assert "30 & 0.100 & 0.620 & 0.120 & -- &" in t
+
+
+def test_success_rates_round_half_up():
+    assert [latex.rate(k, 40) for k in (5, 7, 1, 0, 40)] == ["13\\%", "18\\%", "3\\%", "0\\%", "100\\%"]
+    assert latex.rate(1, 8) == "13\\%" and latex.rate(1, 3) == "33\\%" and latex.rate(2, 3) == "67\\%"
+    assert latex.rate(0, 0) == "--"

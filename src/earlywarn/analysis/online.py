@@ -131,6 +131,7 @@ def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_p
             groups.setdefault(om, []).append(p)
         for (kind, layer), ps in groups.items():
             ts = traces_of(ps)
+            ts.verify_layer(layer)                  # the activations it scores match their checksums
             st = ts.steps.copy()
             lab = label_steps(ts.episodes, st, K, band_factor)
             lab["grow"] = st["grow"].to_numpy()

@@ -124,23 +124,28 @@ def replay_frame(frame: pd.DataFrame, score: str, threshold: float, window: floa
         else:
             active = g[active_col].fillna(False).to_numpy(bool)
             onset = active & ~np.r_[False, active[:-1]]
-        tau = float(g["tau"].iloc[0]) if not bool(g["success"].iloc[0]) else np.nan
-        rows.append({"episode_id": eid, "success": bool(g["success"].iloc[0]),
+        success = bool(g["success"].iloc[0])
+        tau = float(g["tau"].iloc[0]) if not success else np.nan
+        rows.append({"episode_id": eid, "success": success,
+                     "censored": (not success) and not np.isfinite(tau),   # aborted before any event: no tau
                      **episode_outcome(g["t"].to_numpy(), onset, active, tau, window)})
     return pd.DataFrame(rows)
 
 
 def summarize(outcomes: pd.DataFrame) -> dict:
     """Onsets/episode, % steps active, lead time (mean/median over failed episodes detected in
-    the window), detection rate, false alarms/episode (all episodes)."""
+    the window), detection rate (over failed episodes with a failure time: censored episodes,
+    aborted before any event, are neither failures nor successes), false alarms/episode (all
+    episodes)."""
     n = len(outcomes)
     if n == 0:
-        return {"n_episodes": 0, "n_failed": 0, "onsets_per_ep": np.nan, "pct_active": np.nan,
+        return {"n_episodes": 0, "n_failed": 0, "n_censored": 0, "onsets_per_ep": np.nan, "pct_active": np.nan,
                 "lead_mean": np.nan, "lead_median": np.nan, "detected": np.nan, "false_per_ep": np.nan}
-    failed = outcomes[~outcomes["success"]]
+    censored = outcomes["censored"].astype(bool) if "censored" in outcomes else pd.Series(False, outcomes.index)
+    failed = outcomes[~outcomes["success"].astype(bool) & ~censored]
     leads = failed["lead"].dropna()
     return {
-        "n_episodes": int(n), "n_failed": int(len(failed)),
+        "n_episodes": int(n), "n_failed": int(len(failed)), "n_censored": int(censored.sum()),
         "onsets_per_ep": float(outcomes["n_onsets"].mean()),
         "pct_active": float(100.0 * outcomes["n_active"].sum() / max(outcomes["n_steps"].sum(), 1)),
         "lead_mean": float(leads.mean()) if len(leads) else np.nan,

@@ -31,8 +31,12 @@ def pct(x, nd: int = 2) -> str:
 
 
 def rate(k: int, n: int) -> str:
-    """``k/n`` as a whole percentage, or ``--`` when n = 0."""
-    return f"{100.0 * k / n:.0f}\\%" if n else "--"
+    """``k/n`` as a whole percentage rounded half up (5/40 → 13%, 7/40 → 18%; Python's own
+    formatting rounds half to even), or ``--`` when n = 0. Exact: integer arithmetic."""
+    if not n:
+        return "--"
+    q, r = divmod(200 * int(k) + int(n), 2 * int(n))      # floor(100 k / n + 1/2)
+    return f"{q}\\%"
 
 
 def interval(est, lo, hi, nd: int = 3) -> str:
