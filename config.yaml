@@ -60,11 +60,11 @@ protocols:
   task_holdout:  {fit: main, calibrate: calib, evaluate: test}
 
 fit:
-  shift: occlusion            # monitors are fitted on this shift (plus clean successes)
+  shift: occlusion            # monitors are fitted on this shift's episodes (as the study did)
   monitors: all               # every registered monitor (earlywarn.analysis.monitors), or a list
   logistic_c: 1.0
   max_iter: 1000
-  clean_successes: true       # also fit on the fitting collection's clean successful episodes
+  clean_successes: false      # true: also fit on the fitting collection's clean successful episodes
 
 evaluate:
   transfer_shifts: [jitter, color]

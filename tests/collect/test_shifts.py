@@ -25,16 +25,33 @@ def test_occlusion_is_a_black_square_of_the_study_side():
     assert shifts.occlusion_side(128, 0.35) == 44
 
 
-def test_jitter_translates_with_zero_fill_within_m():
-    assert shifts.jitter_max(0.35) == 3
+def _displacement(out, size):
+    """(dx, dy) of a jittered coordinate image: each pixel of the input holds its own (x, y)."""
+    inside = out[..., 2] == 255                       # pixels that came from the image, not the fill
+    ys, xs = np.nonzero(inside)
+    y, x = ys[len(ys) // 2], xs[len(xs) // 2]
+    return int(x - out[y, x, 0]), int(y - out[y, x, 1])
+
+
+@pytest.mark.parametrize("size,m", [(128, 1), (224, 3), (256, 3)])
+def test_jitter_range_scales_with_the_image_as_the_occlusion_side(size, m):
+    """The study's m = int(8 s) + 1 = 3 px is for 224 px; at other sides it scales like the
+    occlusion square (floored): read off the shifted images themselves, every offset in [-m, m]
+    occurs and none beyond."""
+    assert shifts.jitter_max(0.35, size) == max(1, int(size * (int(8 * 0.35) + 1) / 224)) == m
+    assert shifts.occlusion_side(size, 0.35) == int(size * 0.35)
+    yy, xx = np.mgrid[0:size, 0:size]
+    coords = np.stack([xx, yy, np.full_like(xx, 255)], axis=-1).astype(np.uint8)   # x, y < 256
     seen = set()
-    for step in range(60):
-        rng = Shift("jitter", 0.35, seed=7, task=0).rng(0, step)
-        dx, dy = (int(v) for v in rng.integers(-3, 4, size=2))
+    for step in range(400):
+        out = Shift("jitter", 0.35, seed=7, task=0)(coords, reset=0, step=step)
+        dx, dy = _displacement(out, size)
+        assert np.array_equal(out, shifts.translate(coords, dx, dy))   # a pure translation, zero fill
         seen.add((dx, dy))
-        out = Shift("jitter", 0.35, seed=7, task=0)(IMG, reset=0, step=step)
-        assert np.array_equal(out, shifts.translate(IMG, dx, dy))
-    assert all(abs(dx) <= 3 and abs(dy) <= 3 for dx, dy in seen) and len(seen) > 10
+    assert {d for p in seen for d in p} == set(range(-m, m + 1))
+
+
+def test_translate_moves_content_and_zero_fills():
     moved = shifts.translate(IMG, 2, -1)
     assert np.array_equal(moved[:-1, 2:], IMG[1:, :-2])
     assert not moved[:, :2].any() and not moved[-1:].any()

@@ -109,7 +109,9 @@ def role(protocol, r):
 
 
 def fit_shifts():
-    return [EW["fit"]["shift"]] + (["clean"] if EW["fit"]["clean_successes"] else [])
+    """Shifts of the fitting collection the fit stage reads: the fit shift, and clean (its
+    successes join the fit when fit.clean_successes; the shift-offset diagnostic always)."""
+    return [EW["fit"]["shift"], "clean"]
 
 
 def rollout_spec(wc, output):

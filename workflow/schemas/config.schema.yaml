@@ -272,9 +272,11 @@ properties:
         minimum: 10
         default: 1000
       clean_successes:
-        description: also fit on the fitting collection's clean successful episodes
+        description: >-
+          also fit on the fitting collection's clean successful episodes (off: the study fitted on
+          the fit shift only; with them the mean direction mostly measures shifted vs clean)
         type: boolean
-        default: true
+        default: false
   evaluate:
     description: evaluation beyond the fit shift
     type: object

@@ -4,6 +4,12 @@ For each fold of a split the fitting episodes' kept label rows are taken once; e
 then learns from the rows its :attr:`~earlywarn.analysis.monitors.Monitor.fit_rows` names
 (every kept step with y = episode failed, or the capped label subset with y = the label), read
 lazily from the traces (:meth:`~earlywarn.traces.traceset.TraceSet.rows`).
+
+A mean direction fitted on shifted episodes may mostly measure the shift itself (a constant
+within the failed episodes it ranks) rather than failure. So for every mean direction the fit
+stage records, in ``meta.diagnostics["cosine_shift_offset"]``, its cosine with the offset
+between the fitting collection's fit-shift and clean episode means (episodes averaged first,
+as the direction does; NaN when the traces hold no clean episodes of the fold's tasks).
 """
 from __future__ import annotations
 
@@ -14,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from earlywarn.analysis.labels import fit_subset
-from earlywarn.analysis.monitors import MONITORS, Monitor, MonitorMeta
+from earlywarn.analysis.monitors import MONITORS, MeanDirection, Monitor, MonitorMeta
 
 log = logging.getLogger(__name__)
 
@@ -31,7 +37,7 @@ def config_keys() -> list[str]:
     registered monitor's own parameters."""
     own = [k for cls in MONITORS.values() for k in cls.config_keys]
     return list(dict.fromkeys(["labels.horizon_k", "labels.negative_cap", "labels.seed", "capture.layers",
-                               "fit.monitors"] + own))
+                               "fit.monitors", "fit.shift"] + own))
 
 
 def _grows(traces, rows: pd.DataFrame, index: Mapping[str, int]) -> np.ndarray:
@@ -45,7 +51,8 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
     Parameters
     ----------
     traces : :class:`~earlywarn.traces.traceset.TraceSet` of the fitting collection's shards.
-    labels : label table of the fitting collection (``shard`` = shard path).
+    labels : label table of the fitting collection (``shard`` = shard path; its clean episodes
+        serve the shift-offset diagnostic when ``traces`` holds their shards).
     split : the protocol's split (:func:`earlywarn.analysis.splits.load_split`).
     layers : decoder layers to fit.
     cfg : config subset with ``labels.horizon_k``, ``labels.negative_cap``, ``labels.seed`` and
@@ -58,9 +65,13 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
     index = {str(p): i for i, p in enumerate(traces.paths)}
     K = int(cfg["labels"]["horizon_k"])
     kinds = monitor_kinds(cfg)
+    fit_shift = cfg.get("fit", {}).get("shift")
+    held = labels[labels["keep"] & labels["shard"].isin(set(index))]
     out: list[Monitor] = []
     for fold in split["folds"]:
         fe = labels[labels["episode_id"].isin(set(fold["fit"])) & labels["keep"]]
+        offset_rows = held[(held["shift"] == "clean") & held["task_id"].isin(set(fe["task_id"]))]
+        offset_rows = pd.concat([fe[fe["shift"] == fit_shift], offset_rows]).drop_duplicates(["episode_id", "t"])
         sub = fit_subset(fe, None, cfg["labels"]["negative_cap"], cfg["labels"]["seed"])
         rows = {"episodes": (fe, (~fe["success"].to_numpy(bool)).astype(np.int8), fe["episode_id"].to_numpy()),
                 "labelled": (sub, sub["y"].to_numpy(), sub["episode_id"].to_numpy())}
@@ -82,5 +93,25 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
                 m = cls.from_config(meta, cfg).fit(traces.rows(layer, grows[cls.fit_rows]), y, groups)
                 if not m.defined_:
                     log.warning("layer %d fold %s: %s undefined: %s", layer, fold["name"], m.kind, m.reason_)
+                if isinstance(m, MeanDirection):
+                    c = shift_offset_cosine(m, traces, offset_rows, _grows(traces, offset_rows, index), fit_shift)
+                    m.meta.diagnostics["cosine_shift_offset"] = c
+                    log.info("layer %d fold %s: direction . (%s - clean offset) cosine %.3f", layer,
+                             fold["name"], fit_shift, c)
                 out.append(m)
     return out
+
+
+def shift_offset_cosine(direction: MeanDirection, traces, rows: pd.DataFrame, grows: np.ndarray,
+                        fit_shift: str) -> float:
+    """Cosine of a fitted mean direction with the unit offset (mean of the ``fit_shift``
+    episodes − mean of the clean episodes) over ``rows`` (kept label rows of both), each episode
+    averaged first; NaN when either side has no episode or the direction is undefined."""
+    shifted = (rows["shift"] == fit_shift).to_numpy()
+    if not direction.defined_ or shifted.all() or not shifted.any():
+        return float("nan")
+    meta = MonitorMeta(policy=direction.meta.policy, site=direction.meta.site, layer=direction.meta.layer,
+                       d=direction.meta.d)
+    off = MeanDirection(meta).fit(traces.rows(direction.meta.layer, grows), shifted.astype(np.int8),
+                                  rows["episode_id"].to_numpy())
+    return float(direction.direction_ @ off.direction_) if off.defined_ else float("nan")

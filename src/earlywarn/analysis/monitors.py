@@ -71,6 +71,8 @@ class MonitorMeta:
     n_fit_rows: int = 0
     n_pos: int = 0
     n_neg: int = 0
+    #: what the fit stage measured about the fitted monitor (e.g. ``cosine_shift_offset``)
+    diagnostics: dict = field(default_factory=dict)
 
 
 class Monitor:

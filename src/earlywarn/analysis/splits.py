@@ -10,7 +10,8 @@
 Partitions of one fold:
 
 * ``fit`` — the fitting collection's episodes of shift ``fit.shift`` (failed and successful),
-  plus its *clean successful* episodes when ``fit.clean_successes`` is true;
+  plus its *clean successful* episodes when ``fit.clean_successes`` is true (default false, as
+  the study);
 * ``calibrate`` — clean episodes of the calibration collection;
 * ``evaluate`` — every episode (all shifts) of the evaluation collection.
 """
@@ -33,7 +34,7 @@ class SplitError(ValueError):
 
 
 def make_split(protocol: str, spec: Mapping[str, str], episodes: Mapping[str, pd.DataFrame],
-               fit_shift: str, clean_successes: bool = True) -> dict:
+               fit_shift: str, clean_successes: bool = False) -> dict:
     """Build the split of one protocol.
 
     Parameters

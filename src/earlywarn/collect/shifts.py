@@ -10,8 +10,9 @@ With strength ``s``:
 - ``clean``      the image unchanged;
 - ``occlusion``  black square of side ``int(S * clip(s, 0.05, 0.6))`` at a uniformly random
   position (78 px for S=224, s=0.35);
-- ``jitter``     integer translation (dx, dy) in ``[-m, m]`` with ``m = int(8 s) + 1``, exposed
-  pixels zero;
+- ``jitter``     integer translation (dx, dy) in ``[-m, m]``, exposed pixels zero; the study's
+  ``m = int(8 s) + 1`` (3 px at s=0.35) is for its 224-px image, so like the occlusion side it
+  scales with the image: ``m = max(1, int(S * (int(8 s) + 1) / 224))`` (1 px at S=128, 3 at 256);
 - ``color``      per-channel gain ``U(1 - 0.7 s, 1 + 0.7 s)``, rounded and clipped to uint8.
 
 ``resample="step"`` (the study) redraws every step; ``"episode"`` draws once per episode
@@ -95,8 +96,13 @@ def occlusion(img: np.ndarray, strength: float, rng: np.random.Generator) -> np.
     return out
 
 
-def jitter_max(strength: float) -> int:
-    return int(8 * strength) + 1
+STUDY_SIZE = 224     # the side of the image the study's shift formulas were written for
+
+
+def jitter_max(strength: float, size: int = STUDY_SIZE) -> int:
+    """Largest |dx|, |dy| of the jitter on an image of side ``size``: the study's
+    ``int(8 s) + 1`` at 224 px, scaled with the side as the occlusion square is (floored, >= 1)."""
+    return max(1, int(size * (int(8 * strength) + 1) / STUDY_SIZE))
 
 
 def translate(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
@@ -112,8 +118,8 @@ def translate(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
 
 @register_shift("jitter", "Camera jitter")
 def jitter(img: np.ndarray, strength: float, rng: np.random.Generator) -> np.ndarray:
-    _check(img)
-    m = jitter_max(strength)
+    h, w, _ = _check(img).shape
+    m = jitter_max(strength, min(h, w))
     dx, dy = (int(v) for v in rng.integers(-m, m + 1, size=2))
     return translate(img, dx, dy)
 

@@ -154,6 +154,15 @@ class Context:
 
         return resolve_layers(self.cfg, sorted(set(table.loc[table["layer"] >= 0, "layer"])), "paper")
 
+    def offset_cosines(self, key: str = "monitors") -> dict[int, float]:
+        """{layer: cosine of the mean direction (fold ``all``) with the shift-vs-clean offset}
+        from the input ``key``'s monitors (the fit stage's diagnostic)."""
+        from earlywarn.analysis.monitors import load_monitors
+
+        return {int(m.meta.layer): float(m.meta.diagnostics.get("cosine_shift_offset", float("nan")))
+                for p in self.inputs.get(key, []) for m in load_monitors(p)
+                if m.kind == "direction" and m.meta.fold == "all"}
+
     def transfer_layer(self, layers: Sequence[int]) -> int:
         t = self.cfg.get("paper", {}).get("transfer_layer", "deepest")
         if t == "deepest":
@@ -176,7 +185,8 @@ def _success(ctx: Context) -> str:
 def _layer_performance(ctx: Context) -> str:
     m, labels = ctx.frame("metrics"), ctx.frame("labels")
     ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec()["evaluate"], [ctx.fit_shift])
-    return tables.tab_layer_performance(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.protocol(), shifts=ctx.shifts)
+    return tables.tab_layer_performance(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.protocol(), shifts=ctx.shifts,
+                                        cosines=ctx.offset_cosines())
 
 
 def _layer_performance_heldout(ctx: Context) -> str:
@@ -187,6 +197,7 @@ def _layer_performance_heldout(ctx: Context) -> str:
            f"episodes: fit on collection {spec['fit']}, threshold calibration on {spec['calibrate']}, "
            f"evaluation on {spec['evaluate']} (disjoint resets and seeds; $K={ctx.K}$). Brackets: "
            f"{100 * b['level']:.0f}\\% episode-bootstrap intervals ({b['draws']} draws).")
+    cap += tables.offset_note(ctx.offset_cosines(), ctx.layers(boot), ctx.fit_shift, ctx.shifts)
     return tables.tab_layer_performance(None, ctx.layers(boot), ctx.fit_shift, ctx.K, "heldout", boot=boot,
                                         label="tab:layer_performance_heldout", caption=cap, shifts=ctx.shifts)
 
@@ -236,13 +247,15 @@ WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": 
                    "labels": PAPER_LABELS}
 
 register_output("tab_success", _success, {"labels": Input("labels", "all")})
-register_output("tab_layer_performance", _layer_performance, {"metrics": METRICS, "labels": PAPER_LABELS})
+register_output("tab_layer_performance", _layer_performance,
+                {"metrics": METRICS, "labels": PAPER_LABELS, "monitors": Input("monitors")})
 register_output("tab_transfer", _transfer, {"metrics": METRICS, "labels": PAPER_LABELS},
                 keys=("paper.transfer_layer", "evaluate.transfer_shifts"))
 register_output("tab_clean_warning", _clean_warning,
                 {"metrics": METRICS, "warnings": Input("warnings"), "labels": PAPER_LABELS}, keys=("warnings",))
 register_output("tab_layer_performance_heldout", _layer_performance_heldout,
-                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout")},
+                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout"),
+                 "monitors": Input("monitors", "heldout")},
                 keys=("bootstrap",), when=lambda cfg: "heldout" in cfg["protocols"])
 register_output("tab_k_sweep", _k_sweep,
                 {"metrics": Input("metrics", "sweep", "sweep"), "labels": Input("labels", "sweep")},

@@ -93,12 +93,24 @@ def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
                  "@{}lllcc@{}", body)
 
 
+def offset_note(cosines: Mapping[int, float] | None, layers: Sequence[int], shift: str,
+                shifts: Mapping[str, str] | None = None) -> str:
+    """Caption sentence: each layer's cosine of the mean direction with the (fit shift − clean)
+    offset of episode means (empty when none is known)."""
+    if not cosines or not any(finite(cosines.get(l)) for l in layers):
+        return ""
+    vals = ", ".join(f"L{l} {fmt(cosines.get(l), 2)}" for l in layers)
+    return (f" Cosine of the mean direction with the offset between {shift_label(shifts, shift).lower()} and clean "
+            f"episode means: {vals} (near 1: the direction mostly separates the shift from clean).")
+
+
 def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], shift: str, K: int,
                           protocol: str, caption: str | None = None, boot: pd.DataFrame | None = None,
                           label: str = "tab:layer_performance",
-                          shifts: Mapping[str, str] | None = None) -> str:
+                          shifts: Mapping[str, str] | None = None, cosines: Mapping[int, float] | None = None) -> str:
     """AUROC/AUPRC per monitor and layer on failed episodes of ``shift`` (main variant).
-    With ``boot`` (bootstrap table) each entry carries its 95% interval."""
+    With ``boot`` (bootstrap table) each entry carries its 95% interval; ``cosines`` ({layer:
+    cosine of the mean direction with the shift-vs-clean offset}) adds a caption sentence."""
     src = boot if boot is not None else metrics
     where = {"shift": shift, "variant": "failed"}
     if boot is not None:
@@ -129,6 +141,7 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
         caption = (f"Ranking over steps from failed {shift_label(shifts, shift).lower()} episodes "
                    f"(protocol {protocol.replace('_', '-')}; one horizon $K={K}$ for fitting and evaluation; "
                    f"{n_fail if n_fail is not None else '--'} failed episodes). Prevalence is AUPRC's chance level.")
+    caption += offset_note(cosines, layers, shift, shifts)
     if len(layers) <= MAX_LAYER_COLUMNS:
         body = ["Monitor & Metric & " + " & ".join(f"Layer {l}" for l in layers) + " \\\\", "\\midrule"]
         for j, kind in enumerate(kinds):

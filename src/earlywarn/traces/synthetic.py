@@ -27,13 +27,18 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
                layers: Sequence[int] = (0, 1, 2), d: int = 16,
                signal: Mapping[int, float] | None = None, post_signal: float = 2.0,
                success_p: float | None = None, steps_range: tuple[int, int] = (40, 70),
-               ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35):
-    """→ (episodes, steps, activations) DataFrames/arrays for one shard."""
+               ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35,
+               shift_offset: float = 0.0):
+    """→ (episodes, steps, activations) DataFrames/arrays for one shard. ``shift_offset`` adds
+    ``shift_offset · u`` to every row (a fixed unit vector ``u``: what the shift itself does to
+    the activations, the same in failed and successful episodes)."""
     signal = dict(signal) if signal is not None else {l: (0.0 if i == 0 else 1.5 * i) for i, l in enumerate(layers)}
     p = DEFAULT_SUCCESS.get(shift, 0.5) if success_p is None else success_p
     vrng = np.random.default_rng(12345)
     v = vrng.standard_normal(d)
     v /= np.linalg.norm(v)
+    u = np.random.default_rng(54321).standard_normal(d)
+    u /= np.linalg.norm(u)
     ep_rows, step_frames, acts = [], [], {l: [] for l in layers}
     row0 = 0
     for reset in resets:
@@ -73,6 +78,8 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
             x = rng.standard_normal((n, d))
             x += signal.get(l, 0.0) * ramp[:, None] * v[None, :]
             x[post] += post_signal * v
+            if shift_offset:
+                x += shift_offset * u
             acts[l].append(x.astype(np.float16))
         row0 += n
     episodes = pd.DataFrame(ep_rows)
