@@ -40,6 +40,7 @@ shift:
 capture:
   site: mlp.down_proj
   layers: all                 # all | list of decoder layer indices
+  frames: true                # store the policy's input images (JPEG) for the label audit
 
 disagreement:
   enabled: true
@@ -53,6 +54,7 @@ labels:
   post_failure: exclude       # steps after tau: exclude (fit and eval alike)
   k_sweep: [5, 10, 15, 20, 30]
   seed: 0
+  audit_file: null            # CSV of label-audit verdicts (results/audit/... shows the sheets)
 
 protocols:
   matched_reset: {fit: main, calibrate: main, evaluate: main}

@@ -154,20 +154,40 @@ def _write_parquet(frame, path) -> None:
 # stages
 # ---------------------------------------------------------------------------------------------
 def label(input, output, params, log_files):
-    """Shards of one collection → label table (one row per step, see :mod:`earlywarn.analysis.labels`)."""
+    """Shards of one collection (+ the optional ``labels.audit_file``) → label table (one row per
+    step, see :mod:`earlywarn.analysis.labels`; verdicts applied by :mod:`earlywarn.analysis.audit`)."""
     with logging_to(log_files[0]):
+        from earlywarn.analysis.audit import apply_audit, read_audit_file
         from earlywarn.analysis.labels import label_steps
 
         c = _cfg(params)["labels"]
         ts = _traces(input.shards)
-        steps = ts.steps.copy()
+        audit_path = (input.get("audit") or [None])[0]
+        eps, audit = apply_audit(ts.episodes, read_audit_file(audit_path) if audit_path else None, audit_path or "")
+        steps = ts.steps[ts.steps["episode_id"].isin(set(eps["episode_id"]))].copy()
         steps["shard"] = [str(ts.paths[i]) for i in steps["shard"]]
-        lab = label_steps(ts.episodes, steps, c["horizon_k"], c["band_factor"], c["post_failure"])
+        lab = label_steps(eps, steps, c["horizon_k"], c["band_factor"], c["post_failure"])
+        lab["audit"] = eps.set_index("episode_id").loc[lab["episode_id"], "audit"].to_numpy()
         lab["collection"] = params.collection
         _write_parquet(lab, output.labels)
-        log.info("%d steps, roles %s", len(lab), lab["role"].value_counts().to_dict())
+        log.info("%d steps, roles %s; audit verdicts applied: %s", len(lab), lab["role"].value_counts().to_dict(),
+                 audit)
         _prov(output.labels, input, params, "label", {"shards": sorted(str(p) for p in ts.paths),
-                                                      "layers": ts.layers, "d": ts.d, "site": ts.site})
+                                                      "layers": ts.layers, "d": ts.d, "site": ts.site,
+                                                      "audit": {"file": audit_path, **audit}})
+
+
+def audit(input, output, params, log_files):
+    """Shards of one collection → contact sheets of every failed episode around τ + index page."""
+    with logging_to(log_files[0]):
+        from earlywarn.analysis.audit import audit_collection
+        from earlywarn.traces.shard import read_shard
+
+        shards = [read_shard(p, verify=["episodes.parquet", "steps.parquet"]) for p in input.shards]
+        summary = audit_collection(shards, params.collection, int(_cfg(params)["labels"]["horizon_k"]),
+                                   output.index, output.sheets)
+        log.info("audit %s: %s", params.collection, summary)
+        _prov(output.index, input, params, "audit", {"audit": summary})
 
 
 def split(input, output, params, log_files):

@@ -53,6 +53,8 @@ METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
 BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
 WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
+AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
+AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
 PAPER = "paper_outputs"
@@ -172,8 +174,10 @@ PAPER_FILES = {f: o for o in paper_registry.outputs(EW).values() for f in o.file
 
 
 def get_final_output():
-    """Every paper output the default target builds (one per file of each registry entry)."""
-    return [f"{PAPER}/{f}" for f in PAPER_FILES]
+    """Every paper output the default target builds (one per file of each registry entry), and
+    the label-audit page of every collection when the shards store frames."""
+    audit = [f"{AUDIT}/index.html".format(k=K, collection=c) for c in EW["collections"]] if EW["capture"]["frames"] else []
+    return [f"{PAPER}/{f}" for f in PAPER_FILES] + audit
 
 
 # ---- parse-time checks -----------------------------------------------------------------------

@@ -170,6 +170,12 @@ properties:
           - {type: string, enum: [all]}
           - {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
         default: all
+      frames:
+        description: >-
+          also store the policy's input image of every step in the shard (JPEG, frames.parquet):
+          the label audit's contact sheets and the image baselines read them
+        type: boolean
+        default: true
   disagreement:
     description: the action-disagreement baseline (extra policy samples on noisy images, never executed)
     type: object
@@ -226,6 +232,12 @@ properties:
         type: integer
         minimum: 0
         default: 0
+      audit_file:
+        description: >-
+          optional CSV of label-audit verdicts (episode_id, verdict ok|wrong|exclude, tau: the
+          corrected failure step for wrong), applied by the label stage and recorded in provenance
+        type: [string, "null"]
+        default: null
   protocols:
     description: >-
       which collection fits the monitors, calibrates the warning threshold and is evaluated, per

@@ -14,6 +14,7 @@ the LaTeX text, or writes its files itself (figures) and returns None; it record
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -179,7 +180,17 @@ class Context:
 # writers
 # ---------------------------------------------------------------------------------------------
 def _success(ctx: Context) -> str:
-    return tables.tab_success(ctx.frame("labels"), list(ctx.cfg["collections"]), ctx.sources, ctx.shifts)
+    labels = ctx.frame("labels")
+    eps = labels.drop_duplicates("episode_id")
+    verdicts = eps["audit"].value_counts().to_dict() if "audit" in eps.columns else {}
+    excluded = 0
+    for p in ctx.inputs["labels"]:                 # excluded episodes are gone: their count is in provenance
+        side = Path(str(p) + ".prov.json")
+        if side.is_file():
+            excluded += int(json.loads(side.read_text()).get("audit", {}).get("exclude", 0))
+    audit = {"file": ctx.cfg["labels"].get("audit_file"), "failed": int((~eps["success"].astype(bool)).sum()),
+             "ok": int(verdicts.get("ok", 0)), "wrong": int(verdicts.get("wrong", 0)), "exclude": excluded}
+    return tables.tab_success(labels, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, audit)
 
 
 def _layer_performance(ctx: Context) -> str:
@@ -246,7 +257,7 @@ PAPER_LABELS = Input("labels")
 WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": Input("online"),
                    "labels": PAPER_LABELS}
 
-register_output("tab_success", _success, {"labels": Input("labels", "all")})
+register_output("tab_success", _success, {"labels": Input("labels", "all")}, keys=("labels.audit_file",))
 register_output("tab_layer_performance", _layer_performance,
                 {"metrics": METRICS, "labels": PAPER_LABELS, "monitors": Input("monitors")})
 register_output("tab_transfer", _transfer, {"metrics": METRICS, "labels": PAPER_LABELS},

@@ -64,10 +64,22 @@ def shards_of(labels: pd.DataFrame, collection: str, shifts: Sequence[str] | Non
     return sorted(set(m["shard"].astype(str)))
 
 
+def audit_note(audit: Mapping | None) -> str:
+    """Caption sentence on the failure times: the detectors' own, or how many a person audited
+    (``audit``: {"file", "failed", "ok", "wrong", "exclude"})."""
+    if not audit or not audit.get("file"):
+        return " Failure times are the detectors' (no label audit file)."
+    looked = audit.get("ok", 0) + audit.get("wrong", 0) + audit.get("exclude", 0)
+    return (f" Label audit: {looked} of {audit.get('failed', 0) + audit.get('exclude', 0)} failed episodes "
+            f"looked at ({audit.get('ok', 0)} confirmed, {audit.get('wrong', 0)} corrected, "
+            f"{audit.get('exclude', 0)} excluded).")
+
+
 def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
-                shifts: Mapping[str, str] | None = None) -> str:
+                shifts: Mapping[str, str] | None = None, audit: Mapping | None = None) -> str:
     """Successful episodes per (collection, shift); shifts in the order of ``shifts``, then any
-    other recorded shift by name."""
+    other recorded shift by name. ``audit`` (see :func:`audit_note`) says in the caption how
+    many failure times a person checked."""
     eps = labels.drop_duplicates("episode_id")
     body = ["Collection & Seed & Condition & Successful episodes & Success rate \\\\", "\\midrule"]
     first = True
@@ -89,7 +101,7 @@ def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
             sources[f"{c}/{shift}"] = shards_of(labels, c, [shift])
     n_tasks = eps["task_id"].nunique()
     return table(f"Task success per collection and condition ({n_tasks} LIBERO-10 tasks; "
-                 "each collection has its own seed and reset range).", "tab:success",
+                 "each collection has its own seed and reset range)." + audit_note(audit), "tab:success",
                  "@{}lllcc@{}", body)
 
 

@@ -6,6 +6,7 @@ One shard holds the rollouts of one (policy, shift, task, seed)::
         episodes.parquet        one row per episode
         steps.parquet           one row per control step (after the warm-up steps)
         activations/L{layer:02d}.npy   float16 (rows, d), row order of steps.parquet
+        frames.parquet          optional: the policy's input image of every row (JPEG)
         manifest.json           layers, site, d, dtype, policy, config subset + hash,
                                 versions, git commit, sha256 of every file, creation time
 
@@ -62,6 +63,30 @@ STEP_SCHEMA = pa.schema(
     + [("reward", pa.float32()), ("done", pa.bool_()), ("event", pa.string())]
 )
 OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_()}
+#: frames.parquet: the policy's input image (after the shift) of each row, JPEG-encoded
+FRAMES_FILE = "frames.parquet"
+FRAME_SCHEMA = pa.schema([("row", pa.int64()), ("jpeg", pa.binary())])
+FRAME_QUALITY = 90
+
+
+def encode_frame(img: np.ndarray, quality: int = FRAME_QUALITY) -> bytes:
+    """(S, S, 3) uint8 → JPEG bytes (Pillow; the same image gives the same bytes)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8)).save(buf, format="JPEG", quality=int(quality))
+    return buf.getvalue()
+
+
+def decode_frame(data: bytes) -> np.ndarray:
+    """JPEG bytes → (S, S, 3) uint8."""
+    import io
+
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
 class TraceError(ValueError):
@@ -133,7 +158,8 @@ def atomic_dir(dst: Path, prefix: str):
 
 
 def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
-                activations: Mapping[int, np.ndarray], manifest: Mapping) -> Path:
+                activations: Mapping[int, np.ndarray], manifest: Mapping,
+                frames: list[bytes] | None = None) -> Path:
     """Write a complete shard atomically (temporary directory, then rename).
 
     Parameters
@@ -143,9 +169,12 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         ``row`` must be ``0..n_rows-1`` in order.
     activations : {layer: array of shape (n_rows, d)}, cast to float16.
     manifest : extra manifest fields (policy id, checkpoint sha256, site, config subset, ...).
+    frames : optional JPEG bytes of the policy's input image of every row (:func:`encode_frame`).
     """
     path = Path(path)
     n = len(steps)
+    if frames is not None and len(frames) != n:
+        raise TraceError(f"trace: {len(frames)} frames for {n} steps")
     if n and not np.array_equal(steps["row"].to_numpy(), np.arange(n)):
         raise TraceError("trace: steps.row must be 0..n-1 in order")
     dims = set()
@@ -162,6 +191,9 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         _write_parquet(_table(steps, STEP_SCHEMA, OPTIONAL_STEP_FIELDS), tmp / "steps.parquet")
         for layer in sorted(activations):
             np.save(tmp / layer_file(layer), np.ascontiguousarray(activations[layer], dtype=np.float16))
+        if frames is not None:
+            _write_parquet(pa.Table.from_arrays([pa.array(np.arange(n, dtype=np.int64)), pa.array(frames, pa.binary())],
+                                                schema=FRAME_SCHEMA), tmp / FRAMES_FILE)
         files = {}
         for f in sorted(tmp.rglob("*")):
             if f.is_file():
@@ -174,6 +206,7 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
             "dtype": "float16",
             "n_episodes": int(len(episodes)),
             "n_rows": int(n),
+            "frames": frames is not None,
             "files": files,
         })
         man.setdefault("created", pd.Timestamp.now(tz="UTC").isoformat())
@@ -217,6 +250,20 @@ class Shard:
         if int(layer) not in self.layers:
             raise TraceError(f"trace: {self.path} holds layers {self.layers}, not {layer}")
         return open_layer(self.path / layer_file(layer), self.n_rows, self.d, mmap)
+
+    @property
+    def has_frames(self) -> bool:
+        return bool(self.manifest.get("frames")) and (self.path / FRAMES_FILE).is_file()
+
+    def frames(self, rows) -> list[np.ndarray]:
+        """The policy's input images (S, S, 3) uint8 of shard rows ``rows`` (checksum-verified)."""
+        if not self.has_frames:
+            raise TraceError(f"trace: {self.path} stores no frames (it was collected with capture.frames false)")
+        if "_frames" not in self._cache:
+            self.verify([FRAMES_FILE])
+            self._cache["_frames"] = pq.read_table(self.path / FRAMES_FILE).column("jpeg").to_pylist()
+        data = self._cache["_frames"]
+        return [decode_frame(data[int(r)]) for r in rows]
 
     def verify(self, files: Iterable[str] | None = None) -> None:
         """Check the sha256 of ``files`` (default: all) against the manifest."""

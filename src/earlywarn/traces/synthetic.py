@@ -88,6 +88,20 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
     return episodes, steps, {l: np.concatenate(a) for l, a in acts.items()}
 
 
+def synthetic_frames(steps: pd.DataFrame, size: int = 32) -> list[bytes]:
+    """JPEG frames for the rows of ``steps``: a flat image whose colour encodes the step (for
+    the label audit's contact sheets on synthetic shards)."""
+    from earlywarn.traces.shard import encode_frame
+
+    out = []
+    for t in steps["t"].to_numpy():
+        img = np.zeros((size, size, 3), np.uint8)
+        img[..., 0] = (7 * int(t)) % 256
+        img[size // 4: 3 * size // 4, size // 4: 3 * size // 4, 1] = 200
+        out.append(encode_frame(img))
+    return out
+
+
 def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2), d: int = 16,
                 **kw) -> list[Path]:
     """Write one synthetic shard for every (collection, shift, task) of a validated config at
@@ -104,7 +118,8 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                 e, s, a = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw)
                 manifest = {"policy": policy, "site": cfg["capture"]["site"], "checkpoint_sha256": "synthetic",
                             "synthetic": True, "created": "1970-01-01T00:00:00+00:00"}
-                out.append(write_shard(path, e, s, a, manifest))
+                frames = synthetic_frames(s) if cfg.get("capture", {}).get("frames") else None
+                out.append(write_shard(path, e, s, a, manifest, frames=frames))
     return out
 
 

@@ -31,6 +31,7 @@ import pyarrow.parquet as pq
 from earlywarn.traces import shard as trace
 
 EP_FILE, STEPS_FILE, ACTS_FILE, FP_FILE = "episode.json", "steps.parquet", "acts.npy", "fingerprint.json"
+FRAMES_FILE = "frames.parquet"
 #: step columns beyond the contract's optional ones that the online-warning runs add
 EXTRA_STEP_FIELDS = {"warning_onset": pa.bool_(), "warning_score": pa.float32()}
 
@@ -112,20 +113,26 @@ class ShardWriter:
         """The episodes.parquet fields of one finished episode (no step data read)."""
         return json.loads((self.partial_dir / _episode_dirname(reset_id) / EP_FILE).read_text())
 
-    def load_episode(self, reset_id: int) -> tuple[dict, pd.DataFrame, np.ndarray]:
+    def load_episode(self, reset_id: int) -> tuple[dict, pd.DataFrame, np.ndarray, list | None]:
         d = self.partial_dir / _episode_dirname(reset_id)
         row = json.loads((d / EP_FILE).read_text())
         steps = pq.read_table(d / STEPS_FILE).to_pandas()
         acts = np.load(d / ACTS_FILE)
-        return row, steps, acts
+        frames = pq.read_table(d / FRAMES_FILE).column("jpeg").to_pylist() if (d / FRAMES_FILE).is_file() else None
+        return row, steps, acts, frames
 
-    def add_episode(self, reset_id: int, row: Mapping, steps: pd.DataFrame, acts: np.ndarray) -> None:
+    def add_episode(self, reset_id: int, row: Mapping, steps: pd.DataFrame, acts: np.ndarray,
+                    frames: list[bytes] | None = None) -> None:
         """Save one finished episode atomically.
 
         row : episodes.parquet fields of the episode.
         steps : its steps (columns of ``trace.STEP_SCHEMA`` without ``row``).
         acts : (n_steps, n_layers, d) float16 activations, layers in ``self.layers`` order.
+        frames : optional JPEG bytes of the policy's input image of each step
+            (:func:`earlywarn.traces.shard.encode_frame`).
         """
+        if frames is not None and len(frames) != len(steps):
+            raise trace.TraceError(f"writer: {len(frames)} frames for {len(steps)} steps")
         acts = np.ascontiguousarray(acts, dtype=np.float16)
         if acts.ndim != 3 or acts.shape[0] != len(steps) or acts.shape[1] != len(self.layers):
             raise trace.TraceError(f"writer: activations of shape {acts.shape} do not match "
@@ -134,6 +141,9 @@ class ShardWriter:
             (tmp / EP_FILE).write_text(json.dumps(dict(row), sort_keys=True, default=str))
             pq.write_table(_steps_table(steps), tmp / STEPS_FILE, compression="zstd")
             np.save(tmp / ACTS_FILE, acts)
+            if frames is not None:
+                pq.write_table(pa.Table.from_arrays([pa.array(list(frames), pa.binary())], names=["jpeg"]),
+                               tmp / FRAMES_FILE, compression="zstd")
 
     # -- final shard -------------------------------------------------------------------
     def finalize(self, resets, manifest: Mapping, keep_partial: bool = False) -> Path:
@@ -141,7 +151,7 @@ class ShardWriter:
 
         Temporary siblings left by an earlier run killed while writing the shard
         (``.{name}.tmp-*``, see :func:`earlywarn.traces.shard.write_shard`) are removed first."""
-        rows, steps_all, acts_all, n = [], [], [], 0
+        rows, steps_all, acts_all, frames_all, n = [], [], [], [], 0
         missing = [r for r in resets if r not in set(self.done())]
         if missing:
             raise trace.TraceError(f"writer: episodes {missing} are not finished, cannot write {self.out_dir}")
@@ -149,12 +159,16 @@ class ShardWriter:
             for stale in self.out_dir.parent.glob(f".{self.out_dir.name}.tmp-*"):
                 shutil.rmtree(stale, ignore_errors=True)
         for r in resets:
-            row, steps, acts = self.load_episode(r)
+            row, steps, acts, frames = self.load_episode(r)
             steps.insert(2, "row", np.arange(n, n + len(steps), dtype=np.int64))
             n += len(steps)
             rows.append(row)
             steps_all.append(steps)
             acts_all.append(acts)
+            frames_all.append(frames)
+        if any(f is None for f in frames_all) and not all(f is None for f in frames_all):
+            raise trace.TraceError(f"writer: some episodes of {self.out_dir} have frames and some do not")
+        frames = [b for f in frames_all for b in f] if frames_all and frames_all[0] is not None else None
         episodes = pd.DataFrame(rows, columns=[f.name for f in trace.EPISODE_SCHEMA] +
                                 [c for c in (rows[0] if rows else {}) if c not in trace.EPISODE_SCHEMA.names])
         steps = pd.concat(steps_all, ignore_index=True) if steps_all else pd.DataFrame(
@@ -163,7 +177,7 @@ class ShardWriter:
         stacked = np.concatenate(acts_all, axis=0) if acts_all else np.zeros((0, len(self.layers), d), np.float16)
         activations = {layer: stacked[:, i, :] for i, layer in enumerate(self.layers)}
         t0 = time.time()
-        path = trace.write_shard(self.out_dir, episodes, steps, activations, manifest)
+        path = trace.write_shard(self.out_dir, episodes, steps, activations, manifest, frames=frames)
         self.log(f"writer: wrote {path} ({len(episodes)} episodes, {n} steps, {len(self.layers)} layers) "
                  f"in {time.time() - t0:.1f}s")
         if not keep_partial:
