@@ -65,14 +65,19 @@ STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "moni
                "bootstrap": BOOTSTRAP, "online": ONLINE}
 
 
+def package_files(files):
+    """Package-relative source files as rule inputs, relative to the working directory (a
+    change to any of them reruns the rule)."""
+    return [os.path.relpath(PKG_DIR / f) for f in files]
+
+
 def code(*entries, skip=()):
-    """The package source files ``entries`` import (earlywarn.provenance.code_files), as rule
-    inputs relative to the working directory: a change to any of them reruns the rule."""
-    return [os.path.relpath(PKG_DIR / f) for f in code_files(*entries, skip=skip, pkg_dir=PKG_DIR)]
+    """The package source files ``entries`` import (earlywarn.provenance.code_files)."""
+    return package_files(code_files(*entries, skip=skip, pkg_dir=PKG_DIR))
 
 
 #: the code a shard's bytes depend on (also its partial episodes' fingerprint)
-ROLLOUT_CODE = [os.path.relpath(PKG_DIR / f) for f in rollout_code(EW, pkg_dir=PKG_DIR)]
+ROLLOUT_CODE = package_files(rollout_code(EW, pkg_dir=PKG_DIR))
 
 
 def stage_code(name):
