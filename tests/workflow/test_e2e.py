@@ -82,6 +82,25 @@ def test_dag_builds_every_paper_output(built):
         assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000
 
 
+def test_label_audit_pages_show_the_policys_frames_around_tau(built):
+    """The default target includes one audit page per collection: a contact sheet of what the
+    policy saw around τ for every failed episode of the tiny real rollouts."""
+    from earlywarn.traces.shard import read_shard
+
+    work, _ = built
+    for col, seed, shifts in (("main", 7, ("clean", "occlusion")), ("calib", 9, ("clean",))):
+        page = (work / "results" / "audit" / "minivla" / "K3" / col / "index.html").read_text()
+        failed = []
+        for shift in shifts:
+            sh = read_shard(work / "results" / "rollouts" / "minivla" / shift / "task0" / f"seed{seed}")
+            assert sh.has_frames and sh.frames([0])[0].shape == (128, 128, 3)
+            failed += list(sh.episodes.loc[~sh.episodes["success"], "episode_id"])
+        assert f"{len(failed)} failed episodes" in page
+        for eid in failed:
+            png = work / "results" / "audit" / "minivla" / "K3" / col / "sheets" / (eid.replace("/", "_") + ".png")
+            assert png.stat().st_size > 5000 and png.name in page
+
+
 def test_rollout_shards_are_real_closed_loop_traces(built):
     import numpy as np
 

@@ -103,15 +103,17 @@ class EpisodeResult:
     row: dict                 # episodes.parquet fields
     steps: pd.DataFrame       # steps.parquet fields without ``row``
     acts: np.ndarray          # (n_steps, n_layers, d) float16
+    frames: list | None = None   # JPEG bytes of the policy's input image per step (capture.frames)
 
 
 def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int, max_steps: int,
-                disagreement: dict | None = None, warnings=None,
+                disagreement: dict | None = None, warnings=None, frames: bool = False,
                 shift_name: str | None = None, on_step: Callable | None = None) -> EpisodeResult:
     """Run one episode of ``env`` (a :class:`earlywarn.collect.env.LiberoEnv`) from init state ``reset_id``.
 
     ``capture`` is an entered :class:`earlywarn.policies.capture.ActivationCapture` on the policy.
-    ``disagreement`` = ``{"enabled", "samples", "sigma"}``; ``warnings`` an
+    ``disagreement`` = ``{"enabled", "samples", "sigma"}``; ``frames``: keep the policy's input
+    image of every step (JPEG, :func:`earlywarn.traces.shard.encode_frame`); ``warnings`` an
     :class:`~earlywarn.analysis.online.OnlineWarnings` or None. ``on_step(t)`` is called after
     every control step (progress bar). Raises :class:`RolloutError` if anything inside fails.
     """
@@ -124,6 +126,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     detector = EventDetector(task.targets, task.objects)
     preds = target_predicates(task.goal, task.targets)
     use_dis = bool(disagreement and disagreement.get("enabled"))
+    jpegs = [] if frames else None
     t = -1
     try:
         policy.reset()
@@ -134,6 +137,8 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         success = aborted = False
         for t in range(max_steps):
             img = shift(policy.prepare(obs["agentview_image"]), reset_id, t)
+            if jpegs is not None:
+                jpegs.append(trace.encode_frame(img))
             capture.reset()
             state = policy.state_from_obs(obs)
             action = np.asarray(policy.act(img, instruction, state), dtype=np.float64).reshape(7)
@@ -201,7 +206,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     if warnings is not None:
         row["aborted"] = bool(aborted)
         row["abort_t"] = int(n - 1) if aborted else None
-    return EpisodeResult(row, steps, acts[:n].copy())
+    return EpisodeResult(row, steps, acts[:n].copy(), jpegs[:n] if jpegs is not None else None)
 
 
 # ---------------------------------------------------------------------------------------
@@ -284,11 +289,12 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
                 t0 = time.time()
                 res = run_episode(env, policy, sh, cap, reset_id=r, seed=seed, max_steps=max_steps,
                                   disagreement=cfg.get("disagreement"), warnings=warnings,
+                                  frames=bool(cfg["capture"].get("frames")),
                                   shift_name=shift, on_step=on_step)
                 eid = trace.episode_id(eid_policy, shift, task, seed, r)
                 res.row.update({"episode_id": eid, "policy": eid_policy})
                 res.steps["episode_id"] = eid
-                writer.add_episode(r, res.row, res.steps, res.acts)
+                writer.add_episode(r, res.row, res.steps, res.acts, res.frames)
                 successes += int(res.row["success"])
                 bar.update(1)
                 bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}",
