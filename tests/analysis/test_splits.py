@@ -20,13 +20,16 @@ ALL = pd.concat(EPS.values(), ignore_index=True)
 
 
 def test_matched_reset_fits_and_evaluates_on_the_same_episodes():
-    sp = make_split("matched_reset", {"fit": "main", "calibrate": "main", "evaluate": "main"}, EPS, "occlusion")
+    spec = {"fit": "main", "calibrate": "main", "evaluate": "main"}
+    sp = make_split("matched_reset", spec, EPS, "occlusion")
     f = sp["folds"][0]
     assert set(f["fit"]) <= set(f["evaluate"])
     fit = ALL.set_index("episode_id").loc[f["fit"]]
-    # fit = occlusion episodes + clean successes
-    assert set(fit["shift"]) == {"occlusion", "clean"}
-    assert fit.loc[fit["shift"] == "clean", "success"].all()
+    assert set(fit["shift"]) == {"occlusion"}               # the study's fitting set: the fit shift only
+    with_clean = ALL.set_index("episode_id").loc[make_split("matched_reset", spec, EPS, "occlusion",
+                                                            clean_successes=True)["folds"][0]["fit"]]
+    assert set(with_clean["shift"]) == {"occlusion", "clean"}       # the option adds clean successes
+    assert with_clean.loc[with_clean["shift"] == "clean", "success"].all()
     cal = ALL.set_index("episode_id").loc[f["calibrate"]]
     assert set(cal["shift"]) == {"clean"}
 
