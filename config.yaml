@@ -40,6 +40,7 @@ shift:
 capture:
   site: mlp.down_proj
   layers: all                 # all | list of decoder layer indices
+  frames: true                # store the policy's input images (JPEG) for the label audit
 
 disagreement:
   enabled: true
@@ -53,6 +54,7 @@ labels:
   post_failure: exclude       # steps after tau: exclude (fit and eval alike)
   k_sweep: [5, 10, 15, 20, 30]
   seed: 0
+  audit_file: null            # CSV of label-audit verdicts (results/audit/... shows the sheets)
 
 protocols:
   matched_reset: {fit: main, calibrate: main, evaluate: main}
@@ -60,11 +62,11 @@ protocols:
   task_holdout:  {fit: main, calibrate: calib, evaluate: test}
 
 fit:
-  shift: occlusion            # monitors are fitted on this shift (plus clean successes)
+  shift: occlusion            # monitors are fitted on this shift's episodes (as the study did)
   monitors: all               # every registered monitor (earlywarn.analysis.monitors), or a list
   logistic_c: 1.0
   max_iter: 1000
-  clean_successes: true       # also fit on the fitting collection's clean successful episodes
+  clean_successes: false      # true: also fit on the fitting collection's clean successful episodes
 
 evaluate:
   transfer_shifts: [jitter, color]

@@ -53,6 +53,8 @@ METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
 BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
 WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
+AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
+AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
 PAPER = "paper_outputs"
@@ -63,14 +65,19 @@ STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "moni
                "bootstrap": BOOTSTRAP, "online": ONLINE}
 
 
+def package_files(files):
+    """Package-relative source files as rule inputs, relative to the working directory (a
+    change to any of them reruns the rule)."""
+    return [os.path.relpath(PKG_DIR / f) for f in files]
+
+
 def code(*entries, skip=()):
-    """The package source files ``entries`` import (earlywarn.provenance.code_files), as rule
-    inputs relative to the working directory: a change to any of them reruns the rule."""
-    return [os.path.relpath(PKG_DIR / f) for f in code_files(*entries, skip=skip, pkg_dir=PKG_DIR)]
+    """The package source files ``entries`` import (earlywarn.provenance.code_files)."""
+    return package_files(code_files(*entries, skip=skip, pkg_dir=PKG_DIR))
 
 
 #: the code a shard's bytes depend on (also its partial episodes' fingerprint)
-ROLLOUT_CODE = [os.path.relpath(PKG_DIR / f) for f in rollout_code(EW, pkg_dir=PKG_DIR)]
+ROLLOUT_CODE = package_files(rollout_code(EW, pkg_dir=PKG_DIR))
 
 
 def stage_code(name):
@@ -109,7 +116,9 @@ def role(protocol, r):
 
 
 def fit_shifts():
-    return [EW["fit"]["shift"]] + (["clean"] if EW["fit"]["clean_successes"] else [])
+    """Shifts of the fitting collection the fit stage reads: the fit shift, and clean (its
+    successes join the fit when fit.clean_successes; the shift-offset diagnostic always)."""
+    return [EW["fit"]["shift"], "clean"]
 
 
 def rollout_spec(wc, output):
@@ -170,8 +179,10 @@ PAPER_FILES = {f: o for o in paper_registry.outputs(EW).values() for f in o.file
 
 
 def get_final_output():
-    """Every paper output the default target builds (one per file of each registry entry)."""
-    return [f"{PAPER}/{f}" for f in PAPER_FILES]
+    """Every paper output the default target builds (one per file of each registry entry), and
+    the label-audit page of every collection when the shards store frames."""
+    audit = [f"{AUDIT}/index.html".format(k=K, collection=c) for c in EW["collections"]] if EW["capture"]["frames"] else []
+    return [f"{PAPER}/{f}" for f in PAPER_FILES] + audit
 
 
 # ---- parse-time checks -----------------------------------------------------------------------

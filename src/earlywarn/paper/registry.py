@@ -14,6 +14,7 @@ the LaTeX text, or writes its files itself (figures) and returns None; it record
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -154,6 +155,15 @@ class Context:
 
         return resolve_layers(self.cfg, sorted(set(table.loc[table["layer"] >= 0, "layer"])), "paper")
 
+    def offset_cosines(self, key: str = "monitors") -> dict[int, float]:
+        """{layer: cosine of the mean direction (fold ``all``) with the shift-vs-clean offset}
+        from the input ``key``'s monitors (the fit stage's diagnostic)."""
+        from earlywarn.analysis.monitors import load_monitors
+
+        return {int(m.meta.layer): float(m.meta.diagnostics.get("cosine_shift_offset", float("nan")))
+                for p in self.inputs.get(key, []) for m in load_monitors(p)
+                if m.kind == "direction" and m.meta.fold == "all"}
+
     def transfer_layer(self, layers: Sequence[int]) -> int:
         t = self.cfg.get("paper", {}).get("transfer_layer", "deepest")
         if t == "deepest":
@@ -170,13 +180,24 @@ class Context:
 # writers
 # ---------------------------------------------------------------------------------------------
 def _success(ctx: Context) -> str:
-    return tables.tab_success(ctx.frame("labels"), list(ctx.cfg["collections"]), ctx.sources, ctx.shifts)
+    labels = ctx.frame("labels")
+    eps = labels.drop_duplicates("episode_id")
+    verdicts = eps["audit"].value_counts().to_dict() if "audit" in eps.columns else {}
+    excluded = 0
+    for p in ctx.inputs["labels"]:                 # excluded episodes are gone: their count is in provenance
+        side = Path(str(p) + ".prov.json")
+        if side.is_file():
+            excluded += int(json.loads(side.read_text()).get("audit", {}).get("exclude", 0))
+    audit = {"file": ctx.cfg["labels"].get("audit_file"), "failed": int((~eps["success"].astype(bool)).sum()),
+             "ok": int(verdicts.get("ok", 0)), "wrong": int(verdicts.get("wrong", 0)), "exclude": excluded}
+    return tables.tab_success(labels, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, audit)
 
 
 def _layer_performance(ctx: Context) -> str:
     m, labels = ctx.frame("metrics"), ctx.frame("labels")
     ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec()["evaluate"], [ctx.fit_shift])
-    return tables.tab_layer_performance(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.protocol(), shifts=ctx.shifts)
+    return tables.tab_layer_performance(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.protocol(), shifts=ctx.shifts,
+                                        cosines=ctx.offset_cosines())
 
 
 def _layer_performance_heldout(ctx: Context) -> str:
@@ -187,6 +208,7 @@ def _layer_performance_heldout(ctx: Context) -> str:
            f"episodes: fit on collection {spec['fit']}, threshold calibration on {spec['calibrate']}, "
            f"evaluation on {spec['evaluate']} (disjoint resets and seeds; $K={ctx.K}$). Brackets: "
            f"{100 * b['level']:.0f}\\% episode-bootstrap intervals ({b['draws']} draws).")
+    cap += tables.offset_note(ctx.offset_cosines(), ctx.layers(boot), ctx.fit_shift, ctx.shifts)
     return tables.tab_layer_performance(None, ctx.layers(boot), ctx.fit_shift, ctx.K, "heldout", boot=boot,
                                         label="tab:layer_performance_heldout", caption=cap, shifts=ctx.shifts)
 
@@ -235,14 +257,16 @@ PAPER_LABELS = Input("labels")
 WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": Input("online"),
                    "labels": PAPER_LABELS}
 
-register_output("tab_success", _success, {"labels": Input("labels", "all")})
-register_output("tab_layer_performance", _layer_performance, {"metrics": METRICS, "labels": PAPER_LABELS})
+register_output("tab_success", _success, {"labels": Input("labels", "all")}, keys=("labels.audit_file",))
+register_output("tab_layer_performance", _layer_performance,
+                {"metrics": METRICS, "labels": PAPER_LABELS, "monitors": Input("monitors")})
 register_output("tab_transfer", _transfer, {"metrics": METRICS, "labels": PAPER_LABELS},
                 keys=("paper.transfer_layer", "evaluate.transfer_shifts"))
 register_output("tab_clean_warning", _clean_warning,
                 {"metrics": METRICS, "warnings": Input("warnings"), "labels": PAPER_LABELS}, keys=("warnings",))
 register_output("tab_layer_performance_heldout", _layer_performance_heldout,
-                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout")},
+                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout"),
+                 "monitors": Input("monitors", "heldout")},
                 keys=("bootstrap",), when=lambda cfg: "heldout" in cfg["protocols"])
 register_output("tab_k_sweep", _k_sweep,
                 {"metrics": Input("metrics", "sweep", "sweep"), "labels": Input("labels", "sweep")},

@@ -6,6 +6,7 @@ One shard holds the rollouts of one (policy, shift, task, seed)::
         episodes.parquet        one row per episode
         steps.parquet           one row per control step (after the warm-up steps)
         activations/L{layer:02d}.npy   float16 (rows, d), row order of steps.parquet
+        frames.parquet          optional: the policy's input image of every row (JPEG)
         manifest.json           layers, site, d, dtype, policy, config subset + hash,
                                 versions, git commit, sha256 of every file, creation time
 
@@ -62,6 +63,30 @@ STEP_SCHEMA = pa.schema(
     + [("reward", pa.float32()), ("done", pa.bool_()), ("event", pa.string())]
 )
 OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_()}
+#: frames.parquet: the policy's input image (after the shift) of each row, JPEG-encoded
+FRAMES_FILE = "frames.parquet"
+FRAME_SCHEMA = pa.schema([("row", pa.int64()), ("jpeg", pa.binary())])
+FRAME_QUALITY = 90
+
+
+def encode_frame(img: np.ndarray, quality: int = FRAME_QUALITY) -> bytes:
+    """(S, S, 3) uint8 → JPEG bytes (Pillow; the same image gives the same bytes)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8)).save(buf, format="JPEG", quality=int(quality))
+    return buf.getvalue()
+
+
+def decode_frame(data: bytes) -> np.ndarray:
+    """JPEG bytes → (S, S, 3) uint8."""
+    import io
+
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
 class TraceError(ValueError):
@@ -133,7 +158,8 @@ def atomic_dir(dst: Path, prefix: str):
 
 
 def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
-                activations: Mapping[int, np.ndarray], manifest: Mapping) -> Path:
+                activations: Mapping[int, np.ndarray], manifest: Mapping,
+                frames: list[bytes] | None = None) -> Path:
     """Write a complete shard atomically (temporary directory, then rename).
 
     Parameters
@@ -143,9 +169,12 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         ``row`` must be ``0..n_rows-1`` in order.
     activations : {layer: array of shape (n_rows, d)}, cast to float16.
     manifest : extra manifest fields (policy id, checkpoint sha256, site, config subset, ...).
+    frames : optional JPEG bytes of the policy's input image of every row (:func:`encode_frame`).
     """
     path = Path(path)
     n = len(steps)
+    if frames is not None and len(frames) != n:
+        raise TraceError(f"trace: {len(frames)} frames for {n} steps")
     if n and not np.array_equal(steps["row"].to_numpy(), np.arange(n)):
         raise TraceError("trace: steps.row must be 0..n-1 in order")
     dims = set()
@@ -162,6 +191,9 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         _write_parquet(_table(steps, STEP_SCHEMA, OPTIONAL_STEP_FIELDS), tmp / "steps.parquet")
         for layer in sorted(activations):
             np.save(tmp / layer_file(layer), np.ascontiguousarray(activations[layer], dtype=np.float16))
+        if frames is not None:
+            _write_parquet(pa.Table.from_arrays([pa.array(np.arange(n, dtype=np.int64)), pa.array(frames, pa.binary())],
+                                                schema=FRAME_SCHEMA), tmp / FRAMES_FILE)
         files = {}
         for f in sorted(tmp.rglob("*")):
             if f.is_file():
@@ -174,6 +206,7 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
             "dtype": "float16",
             "n_episodes": int(len(episodes)),
             "n_rows": int(n),
+            "frames": frames is not None,
             "files": files,
         })
         man.setdefault("created", pd.Timestamp.now(tz="UTC").isoformat())
@@ -208,10 +241,29 @@ class Shard:
     def policy(self) -> str:
         return str(self.manifest.get("policy", ""))
 
+    @property
+    def n_rows(self) -> int:
+        return int(self.manifest.get("n_rows", len(self.steps)))
+
     def activations(self, layer: int, mmap: bool = True) -> np.ndarray:
+        """Layer ``layer``'s array (rows, d) float16, checked against the manifest's shape."""
         if int(layer) not in self.layers:
             raise TraceError(f"trace: {self.path} holds layers {self.layers}, not {layer}")
-        return np.load(self.path / layer_file(layer), mmap_mode="r" if mmap else None)
+        return open_layer(self.path / layer_file(layer), self.n_rows, self.d, mmap)
+
+    @property
+    def has_frames(self) -> bool:
+        return bool(self.manifest.get("frames")) and (self.path / FRAMES_FILE).is_file()
+
+    def frames(self, rows) -> list[np.ndarray]:
+        """The policy's input images (S, S, 3) uint8 of shard rows ``rows`` (checksum-verified)."""
+        if not self.has_frames:
+            raise TraceError(f"trace: {self.path} stores no frames (it was collected with capture.frames false)")
+        if "_frames" not in self._cache:
+            self.verify([FRAMES_FILE])
+            self._cache["_frames"] = pq.read_table(self.path / FRAMES_FILE).column("jpeg").to_pylist()
+        data = self._cache["_frames"]
+        return [decode_frame(data[int(r)]) for r in rows]
 
     def verify(self, files: Iterable[str] | None = None) -> None:
         """Check the sha256 of ``files`` (default: all) against the manifest."""
@@ -224,8 +276,53 @@ class Shard:
                 raise TraceError(f"trace: {self.path / rel} does not match its manifest checksum")
 
 
+def open_layer(path: Path, n_rows: int, d: int, mmap: bool = True) -> np.ndarray:
+    """The activation file ``path`` (memory-mapped by default), refused with a one-line
+    :class:`TraceError` naming it when it cannot be read as an array or its shape is not the
+    manifest's (n_rows, d)."""
+    try:
+        arr = np.load(path, mmap_mode="r" if mmap else None)
+    except (ValueError, OSError, EOFError) as err:
+        raise TraceError(f"trace: {path} cannot be read as an activation array ({err})") from None
+    if arr.ndim != 2 or arr.shape != (int(n_rows), int(d)):
+        raise TraceError(f"trace: {path} has shape {tuple(arr.shape)}, its manifest says ({n_rows}, {d})")
+    return arr
+
+
+def check_tables(path: Path, manifest: Mapping, episodes: pd.DataFrame, steps: pd.DataFrame) -> None:
+    """Refuse (one-line :class:`TraceError` naming the shard and the episode or row) a step table
+    whose rows are not ``0..n_rows-1`` of the activations, episodes whose steps are not
+    ``t = 0..n_steps-1``, a repeated episode id, or a ``failure_t`` outside ``[0, n_steps)``
+    (or set on a successful episode)."""
+    n = int(manifest.get("n_rows", len(steps)))
+    if len(steps) != n or not np.array_equal(steps["row"].to_numpy(), np.arange(len(steps))):
+        raise TraceError(f"trace: {path}/steps.parquet has {len(steps)} rows numbered "
+                         f"{steps['row'].min() if len(steps) else '-'}..{steps['row'].max() if len(steps) else '-'}, "
+                         f"the activations have {n} rows (0..{n - 1})")
+    dup = episodes["episode_id"].duplicated()
+    if dup.any():
+        raise TraceError(f"trace: {path}/episodes.parquet lists episode {episodes['episode_id'][dup].iloc[0]!r} twice")
+    counts = steps.groupby("episode_id", sort=False)["t"].agg(["size", "min", "max"])
+    for e in episodes.itertuples():
+        c = counts.loc[e.episode_id] if e.episode_id in counts.index else None
+        if c is None or int(c["size"]) != int(e.n_steps) or int(c["min"]) != 0 or int(c["max"]) != int(e.n_steps) - 1:
+            raise TraceError(f"trace: {path}: episode {e.episode_id!r} has n_steps = {e.n_steps} but its steps "
+                             f"are not t = 0..{int(e.n_steps) - 1} in steps.parquet")
+        ft = e.failure_t
+        if pd.isna(ft):
+            if not e.success and not bool(getattr(e, "aborted", False) or False):   # aborted: censored, no tau
+                raise TraceError(f"trace: {path}: failed episode {e.episode_id!r} has no failure_t")
+            continue
+        if e.success:
+            raise TraceError(f"trace: {path}: successful episode {e.episode_id!r} has failure_t = {ft}")
+        if not 0 <= int(ft) < int(e.n_steps):
+            raise TraceError(f"trace: {path}: episode {e.episode_id!r} has failure_t = {int(ft)} outside "
+                             f"[0, {int(e.n_steps)}) (n_steps)")
+
+
 def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
-    """Read a shard. ``verify=True`` checks every file's checksum; a list checks those files."""
+    """Read a shard. ``verify=True`` checks every file's checksum; a list checks those files.
+    The tables are always checked for consistency (:func:`check_tables`)."""
     path = Path(path)
     mpath = path / "manifest.json"
     if not mpath.is_file():
@@ -242,4 +339,5 @@ def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
         shard.verify(list(verify))
     shard.episodes = pq.read_table(path / "episodes.parquet").to_pandas()
     shard.steps = pq.read_table(path / "steps.parquet").to_pandas()
+    check_tables(path, manifest, shard.episodes, shard.steps)
     return shard
