@@ -80,6 +80,29 @@ def test_capture_sees_every_pass_and_same_activations(lm):
     np.testing.assert_array_equal(got, ref)
 
 
+def test_batched_rows_equal_single_rows_and_capture_splits(lm):
+    """batch_size 4: 4 rows, then 2 rows (filler rows), of one length each call; every row's
+    tokens equal its own eager generate, captured rows equal its own capture."""
+    dec = FastActionDecoder(lm, 7, max_prefix_len=32, batch_size=4)
+    assert dec.cache.key_cache[0].shape[0] == 4
+    with ActivationCapture(lm.model.layers, "all") as cap:
+        for n_rows, L, seed in ((4, 13, 0), (2, 13, 10), (3, 21, 20)):
+            emb = torch.cat([_emb(seed + i, L) for i in range(n_rows)])
+            cap.reset()
+            got = dec.generate(emb)
+            assert got.shape == (n_rows, 7) and cap.passes == 7
+            rows = cap.collect_rows(range(n_rows))
+            assert rows.shape == (n_rows, 3, 96)
+            for i in range(n_rows):
+                cap.reset()
+                ref = _eager(lm, emb[i:i + 1])
+                assert torch.equal(got[i:i + 1], ref), (n_rows, L, i)
+                np.testing.assert_allclose(rows[i].astype(np.float32), cap.collect().astype(np.float32),
+                                           rtol=2e-3, atol=2e-3)
+    with pytest.raises(ValueError, match="batch_size=4"):
+        dec.generate(torch.zeros(5, 4, HID))
+
+
 def test_shared_rotary_is_restored_and_changes_nothing(lm):
     own = [layer.self_attn.rotary_emb for layer in lm.model.layers]
     dec = FastActionDecoder(lm, 7, max_prefix_len=32)
@@ -112,7 +135,7 @@ def test_bad_inputs(lm):
     dec = FastActionDecoder(lm, 7, max_prefix_len=16)
     with pytest.raises(ValueError, match="prefix length 17"):
         dec.generate(_emb(0, 17))
-    with pytest.raises(ValueError, match=r"\(1, L, hidden\)"):
+    with pytest.raises(ValueError, match=r"\(b, L, hidden\) with 1 <= b <= batch_size=1"):
         dec.generate(torch.zeros(2, 4, HID))
     with pytest.raises(ValueError, match="all ones"):
         dec.generate(_emb(0, 4), attention_mask=torch.tensor([[1, 1, 0, 1]]))

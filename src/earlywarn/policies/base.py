@@ -20,7 +20,7 @@ from __future__ import annotations
 import abc
 import importlib
 from dataclasses import dataclass, field
-from typing import Callable, Dict, Mapping
+from typing import Callable, Dict, Mapping, Optional
 
 import numpy as np
 
@@ -104,6 +104,53 @@ class Policy(abc.ABC):
         never for the executed action)."""
         return np.stack([np.asarray(self.act(im, instruction, state), dtype=np.float64) for im in images])
 
+    def act_envs(self, images, instructions, states=None, capture=None):
+        """One decision for each of B environments: row ``i`` is its own image, instruction and
+        state (the vector rollout, :mod:`earlywarn.collect.vector`, calls this once per step
+        for all its environments).
+
+        Parameters
+        ----------
+        images : (B, S, S, 3) uint8 (or a sequence of B such images), canonical images.
+        instructions : sequence of B strings (rows may differ; prompts of different length are
+            padded inside the backend, never across rows' results).
+        states : None, or a sequence of B ``state_from_obs`` values (None entries allowed for
+            an image-only backend).
+        capture : an entered :class:`~earlywarn.policies.capture.ActivationCapture` on this
+            policy's layers, or None.
+
+        Returns
+        -------
+        (actions, acts) : (B, 7) float64 env actions, each equal to ``act`` of that row alone
+            (the same greedy tokens; batching may change float bits of the activations); and,
+            with ``capture``, (B, n_layers, d) float16: row ``i`` = what ``capture.collect()``
+            gives after ``act`` of row ``i`` alone (the final decoding pass's real positions,
+            averaged), else None.
+
+        Default: one :meth:`act` per row (any backend); minivla and openvla batch the rows in
+        one decode.
+        """
+        images, instructions, states = check_env_rows(images, instructions, states)
+        acts = None
+        actions = []
+        for i in range(len(images)):
+            if capture is not None:
+                capture.reset()
+            actions.append(np.asarray(self.act(images[i], instructions[i], states[i]), dtype=np.float64).reshape(7))
+            if capture is not None:
+                row = capture.collect()
+                if acts is None:
+                    acts = np.zeros((len(images),) + row.shape, dtype=np.float16)
+                acts[i] = row
+        return np.stack(actions), acts
+
+    def frontend(self) -> "Frontend":
+        """The picklable observation half of this policy (``prepare`` and ``state_from_obs``),
+        run by environment worker processes that hold no weights (:mod:`earlywarn.collect.vector`).
+        Backends that support ``rollout.envs > 1`` override this."""
+        raise NotImplementedError(f"policy {self.policy_id!r} has no frontend(): rollout.envs > 1 "
+                                  f"is not supported by this backend (set rollout.envs: 1)")
+
     @abc.abstractmethod
     def decoder_layers(self):
         """The ``torch.nn.ModuleList`` of decoder layers whose ``mlp.down_proj`` is hooked
@@ -124,6 +171,49 @@ class Policy(abc.ABC):
     def describe(self) -> dict:
         """Manifest fields: policy id, checkpoint path and sha256, architecture summary."""
         return {"policy": self.policy_id, "n_layers": self.n_layers, "d": self.mlp_dim}
+
+
+@dataclass(frozen=True)
+class Frontend:
+    """The half of a policy that turns an env observation into the policy's inputs, with no
+    weights: picklable, so each environment worker process of a vector rollout builds its
+    images and states itself while one policy process decodes them all.
+
+    ``prepare_fn(raw) -> (S, S, 3) uint8`` and ``state_fn(obs) -> state`` (None: image-only)
+    must be picklable (module-level functions or ``functools.partial`` of them); they are
+    the same functions the policy's own ``prepare`` / ``state_from_obs`` call."""
+
+    policy_id: str
+    image_size: int
+    prepare_fn: Callable
+    state_fn: Optional[Callable] = None
+
+    @property
+    def uses_state(self) -> bool:
+        return self.state_fn is not None
+
+    def prepare(self, raw: np.ndarray) -> np.ndarray:
+        return self.prepare_fn(raw)
+
+    def state_from_obs(self, obs: dict):
+        return None if self.state_fn is None else self.state_fn(obs)
+
+
+def check_env_rows(images, instructions, states=None):
+    """Validate the rows of :meth:`Policy.act_envs`; returns ``(images, instructions, states)``
+    with ``states`` a list of B entries (None filled in). One-line ``ValueError`` on a length
+    mismatch."""
+    images = np.asarray(images) if not isinstance(images, np.ndarray) else images
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"act_envs: images must be (B, S, S, 3), got {images.shape}")
+    B = images.shape[0]
+    instructions = [str(x) for x in instructions]
+    if len(instructions) != B:
+        raise ValueError(f"act_envs: {B} images but {len(instructions)} instructions")
+    states = [None] * B if states is None else list(states)
+    if len(states) != B:
+        raise ValueError(f"act_envs: {B} images but {len(states)} states")
+    return images, instructions, states
 
 
 def make_policy(cfg: Mapping) -> Policy:

@@ -23,6 +23,10 @@ Usage::
             cap.reset()
             action = policy.act(img, instruction)
             acts = cap.collect()          # (n_layers, d) float16 numpy, rows in `layers` order
+
+A batched decode of several environments (``Policy.act_envs``) reads the same hooks per batch
+row instead: ``cap.collect_rows(rows, valid)`` → (b, n_layers, d), each row the mean over its own
+real positions of the last pass (padding rows and positions left out).
 """
 from __future__ import annotations
 
@@ -82,7 +86,7 @@ class ActivationCapture:
         self.d = int(getattr(self._modules[0], "in_features", 0)) if self._modules else 0
         self._last: list = [None] * len(self.layers)
         self._handles: list = []
-        self._host = None  # page-locked (n_layers, d) staging buffer for CUDA collects
+        self._host: dict = {}  # page-locked staging buffers for CUDA collects, by shape
         self.passes = 0  # decoding passes seen by the first hooked layer since reset()
 
     # -- hook management -------------------------------------------------------------
@@ -125,6 +129,11 @@ class ActivationCapture:
         self._last[:] = [None] * len(self.layers)
         self.passes = 0
 
+    def _check_passes(self) -> None:
+        if any(x is None for x in self._last):
+            missing = [self.layers[i] for i, x in enumerate(self._last) if x is None]
+            raise RuntimeError(f"capture: no forward pass reached layers {missing} since reset()")
+
     def collect_tensor(self) -> torch.Tensor:
         """(n_layers, d) float16 tensor on the model's device: the last pass of each layer,
         averaged over its positions (and batch element 0).
@@ -132,9 +141,7 @@ class ActivationCapture:
         When every layer's last input has the same shape (always, in decoding) the reduction is
         one stack and one cast for all layers together (plus a float32 mean when the last pass
         had several positions)."""
-        if any(x is None for x in self._last):
-            missing = [self.layers[i] for i, x in enumerate(self._last) if x is None]
-            raise RuntimeError(f"capture: no forward pass reached layers {missing} since reset()")
+        self._check_passes()
         xs = self._last
         with torch.no_grad():
             x0 = xs[0]
@@ -146,16 +153,66 @@ class ActivationCapture:
             rows = [x[0].reshape(-1, x.shape[-1]).float().mean(0) for x in xs]
             return torch.stack(rows).to(torch.float16)
 
+    def collect_rows_tensor(self, rows=None, valid=None) -> torch.Tensor:
+        """(b, n_layers, d) float16 tensor on the model's device: per batch row of the last
+        pass, the mean over that row's REAL positions, for every hooked layer.
+
+        Parameters
+        ----------
+        rows : batch rows of the last pass to return, in this order (a sequence of ints; None:
+            all rows). A batched decode of several environments keeps its padding rows out of
+            the result this way.
+        valid : None (every position of the last pass is real: always so in a decode with the
+            KV cache, whose last pass is one token per row) or a (B, P) bool/0-1 tensor marking
+            the real positions of each row of the last pass (left padding = False). Padding
+            positions never enter the mean.
+
+        Row ``i`` of ``collect_rows_tensor([i])`` equals :meth:`collect_tensor` of a batch
+        whose element 0 is that row."""
+        self._check_passes()
+        xs = self._last
+        with torch.no_grad():
+            x0 = xs[0]
+            if not all(x.shape == x0.shape for x in xs):
+                raise RuntimeError("capture: the hooked layers saw last passes of different shapes")
+            B = x0.shape[0]
+            t = torch.stack(xs).reshape(len(xs), B, -1, x0.shape[-1])       # (n_layers, B, P, d)
+            idx = list(range(B)) if rows is None else [int(r) for r in rows]
+            if any(not 0 <= r < B for r in idx):
+                raise IndexError(f"capture: rows {idx} outside the last pass's batch of {B}")
+            sel = torch.as_tensor(idx, dtype=torch.long, device=t.device)
+            t = t.index_select(1, sel)                                      # (n_layers, b, P, d)
+            if valid is None:
+                red = t[:, :, 0] if t.shape[2] == 1 else t.float().mean(2)
+            else:
+                m = torch.as_tensor(valid, device=t.device)
+                if tuple(m.shape) != (B, t.shape[2]):
+                    raise ValueError(f"capture: valid mask of shape {tuple(m.shape)}, the last pass is "
+                                     f"(B, P) = ({B}, {t.shape[2]})")
+                m = m.index_select(0, sel).to(torch.float32)                # (b, P)
+                n = m.sum(1)
+                if bool((n == 0).any()):
+                    raise ValueError("capture: a selected row has no real position in the last pass")
+                red = (t.float() * m[None, :, :, None]).sum(2) / n[None, :, None]
+            return red.transpose(0, 1).to(torch.float16)                     # (b, n_layers, d)
+
+    def collect_rows(self, rows=None, valid=None, out: np.ndarray | None = None) -> np.ndarray:
+        """(b, n_layers, d) float16 numpy: :meth:`collect_rows_tensor` in ONE device-to-host copy
+        (through a reused page-locked buffer on CUDA); ``out`` (same shape) is filled if given."""
+        return self._to_host(self.collect_rows_tensor(rows, valid), out)
+
     def collect(self, out: np.ndarray | None = None) -> np.ndarray:
         """(n_layers, d) float16 numpy array; ``out`` (same shape) is filled if given.
 
         On CUDA this is one copy into a reused page-locked host buffer, then one stream
         synchronisation (the only one the capture adds to a policy step)."""
-        t = self.collect_tensor()
+        return self._to_host(self.collect_tensor(), out)
+
+    def _to_host(self, t: torch.Tensor, out: np.ndarray | None) -> np.ndarray:
         if t.device.type == "cuda":
-            host = self._host
-            if host is None or host.shape != t.shape:
-                host = self._host = torch.empty(t.shape, dtype=torch.float16, pin_memory=True)
+            host = self._host.get(tuple(t.shape))
+            if host is None:
+                host = self._host[tuple(t.shape)] = torch.empty(t.shape, dtype=torch.float16, pin_memory=True)
             host.copy_(t, non_blocking=True)
             torch.cuda.current_stream(t.device).synchronize()
             arr = host.numpy()

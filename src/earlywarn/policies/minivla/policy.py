@@ -136,17 +136,37 @@ class MiniVLAModel(nn.Module):
         """``<s>`` + patches [+ proprio token] + prompt words: (B, 1 + P [+ 1] + L - 1, H).
         ``prompt_ids`` (B, L) starts with ``<s>``; ``proprio`` (B, 11) float, already normalised
         (:class:`ProprioNorm`), required iff ``cfg.proprio``."""
-        emb = self.language_model.get_input_embeddings()
-        tok = emb(prompt_ids)                               # (B, L, H)
-        parts = [tok[:, :1], self.patch_embeddings(images)]
+        tok = self.language_model.get_input_embeddings()(prompt_ids)     # (B, L, H)
+        return self._assemble(tok, self.patch_embeddings(images), self._proprio_token(images.shape[0], proprio))
+
+    def _proprio_token(self, batch: int, proprio: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+        """(B, 1, H) proprio token embeddings, or None for an image-only model."""
         if self.cfg.proprio:
-            if proprio is None or tuple(proprio.shape) != (images.shape[0], PROPRIO_DIM):
+            if proprio is None or tuple(proprio.shape) != (batch, PROPRIO_DIM):
                 got = None if proprio is None else tuple(proprio.shape)
-                raise ValueError(f"minivla: this model needs proprio of shape ({images.shape[0]}, {PROPRIO_DIM}), got {got}")
-            parts.append(self.proprio_projector(proprio.float())[:, None])
-        elif proprio is not None:
+                raise ValueError(f"minivla: this model needs proprio of shape ({batch}, {PROPRIO_DIM}), got {got}")
+            return self.proprio_projector(proprio.float())[:, None]
+        if proprio is not None:
             raise ValueError("minivla: this model has no proprio token (config.proprio is false)")
+        return None
+
+    @staticmethod
+    def _assemble(tok, patches, proprio_tok) -> torch.Tensor:
+        parts = [tok[:, :1], patches] + ([] if proprio_tok is None else [proprio_tok])
         return torch.cat(parts + [tok[:, 1:]], dim=1)
+
+    def prefix_rows(self, images: torch.Tensor, prompts, proprio: Optional[torch.Tensor] = None) -> list:
+        """Per-row prefixes of B rows with their own prompts: the image encoder (and the proprio
+        MLP) run once on the whole batch, then row ``i`` is :meth:`prefix_embeddings` of
+        ``images[i]`` with ``prompts[i]`` ((1, L_i) ids starting with ``<s>``). Returns a list
+        of B tensors (1, 1 + P [+ 1] + L_i - 1, H)."""
+        if len(prompts) != images.shape[0]:
+            raise ValueError(f"minivla: {images.shape[0]} images but {len(prompts)} prompts")
+        emb = self.language_model.get_input_embeddings()
+        patches = self.patch_embeddings(images)
+        pt = self._proprio_token(images.shape[0], proprio)
+        return [self._assemble(emb(p), patches[i:i + 1], None if pt is None else pt[i:i + 1])
+                for i, p in enumerate(prompts)]
 
     def forward_train(self, images, prompt_ids, action_ids, proprio=None) -> torch.Tensor:
         """Teacher-forced logits for the 7 action tokens: (B, 7, V).
@@ -168,18 +188,37 @@ class MiniVLAModel(nn.Module):
         """Greedy 7-token decode with the KV cache: 7 passes (prefix, then one token each).
 
         Returns (B, 7) int64 token ids (and (B, 7, V) logits if asked)."""
+        return self.decode_prefix(self.prefix_embeddings(images, prompt_ids, proprio), return_logits=return_logits)
+
+    @torch.no_grad()
+    def decode_prefix(self, x: torch.Tensor, attention_mask: Optional[torch.Tensor] = None,
+                      return_logits: bool = False):
+        """The greedy 7-pass KV-cache decode after prefix embeddings ``x`` (B, L, H).
+
+        ``attention_mask`` None: every position is real (one prompt length in the batch).
+        Else (B, L) 0/1 for left-padded rows (:func:`earlywarn.policies.batching.left_pad`):
+        padding is masked in every pass and each row's position ids count its real positions
+        only, so a row decodes as it would alone. Returns (B, 7) int64 ids [, (B, 7, V) logits]."""
+        from earlywarn.policies.batching import positions
+
         lm = self.language_model
         V = self.cfg.vocab_size
-        x = self.prefix_embeddings(images, prompt_ids, proprio)
+        kw = {}
+        if attention_mask is not None:
+            mask = attention_mask.long()
+            kw = {"attention_mask": mask, "position_ids": positions(mask)}
         past, toks, logits = None, [], []
         for _ in range(N_ACTION):
-            out = lm(inputs_embeds=x, past_key_values=past, use_cache=True)
+            out = lm(inputs_embeds=x, past_key_values=past, use_cache=True, **kw)
             past = out.past_key_values
             lg = out.logits[:, -1]                          # (B, V)
             nxt = lg[:, V - N_BINS:].argmax(-1) + (V - N_BINS)
             toks.append(nxt)
             logits.append(lg)
             x = lm.get_input_embeddings()(nxt[:, None])
+            if kw:
+                mask = torch.cat([kw["attention_mask"], kw["attention_mask"].new_ones((x.shape[0], 1))], dim=1)
+                kw = {"attention_mask": mask, "position_ids": kw["position_ids"][:, -1:] + 1}
         ids = torch.stack(toks, 1)
         return (ids, torch.stack(logits, 1)) if return_logits else ids
 
@@ -414,6 +453,53 @@ class MiniVLA(Policy):
             if self.threads:
                 torch.set_num_threads(prev)
         return np.stack([self.norm.unnormalize(self.tokenizer.token_ids_to_action(r)) for r in ids])
+
+    def act_envs(self, images, instructions, states=None, capture=None):
+        """B environments' rows (own image, instruction, state) in ONE batched 7-pass decode:
+        the image encoder runs once on the batch, prompts of different length are left-padded
+        (:mod:`earlywarn.policies.batching`). See :meth:`Policy.act_envs
+        <earlywarn.policies.base.Policy.act_envs>` for the contract; with ``capture``, its
+        hooks' last pass (one token per row, no padding) is split per row."""
+        from earlywarn.policies.base import check_env_rows
+        from earlywarn.policies.batching import left_pad
+
+        images, instructions, states = check_env_rows(images, instructions, states)
+        if images.shape[1:] != (self.image_size, self.image_size, 3):
+            raise ValueError(f"minivla: images must be (B, {self.image_size}, {self.image_size}, 3), "
+                             f"got {images.shape}")
+        proprio = None
+        if self.uses_state:
+            if any(s is None for s in states):
+                raise ValueError("minivla: this checkpoint has a proprio token: act_envs() needs a state "
+                                 "for every row (policy.state_from_obs(obs))")
+            proprio = self._proprio_tensor(np.stack([np.asarray(s, dtype=np.float64).reshape(PROPRIO_DIM)
+                                                     for s in states]), len(states))
+        prev = torch.get_num_threads()
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        try:
+            img = torch.from_numpy(np.ascontiguousarray(images))
+            with torch.no_grad():
+                rows = self.model.prefix_rows(img, [self.prompt_tensor(s) for s in instructions], proprio)
+                x, mask = left_pad(rows)
+                if capture is not None:
+                    capture.reset()
+                ids = self.model.decode_prefix(x, mask).numpy()
+            acts = capture.collect_rows() if capture is not None else None
+        finally:
+            if self.threads:
+                torch.set_num_threads(prev)
+        return np.stack([self.norm.unnormalize(self.tokenizer.token_ids_to_action(r)) for r in ids]), acts
+
+    def frontend(self):
+        """Picklable ``prepare`` / ``state_from_obs`` for env worker processes
+        (:class:`~earlywarn.policies.base.Frontend`)."""
+        import functools
+
+        from earlywarn.policies.base import Frontend
+
+        return Frontend(self.policy_id, self.image_size, functools.partial(prepare_image, size=self.image_size),
+                        proprio_from_obs if self.uses_state else None)
 
     def decoder_layers(self):
         return self.model.language_model.model.layers

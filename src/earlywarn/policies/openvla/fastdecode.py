@@ -48,17 +48,23 @@ API (what ``earlywarn.policies.openvla.policy`` calls)::
 
 * ``FastActionDecoder(language_model, n_action_tokens=7, max_prefix_len=320,
   use_cuda_graphs=None, exact_layout=True, site="mlp.down_proj", max_graphs=256,
-  share_rotary=True)``: ``use_cuda_graphs=None`` means on iff the model is on CUDA; the model
-  must use SDPA attention (``ValueError`` otherwise). Building one allocates the static cache
-  (2 x layers x (1, kv_heads, max_prefix_len + n, head_dim) in the model's dtype).
-* ``generate(inputs_embeds, attention_mask=None)``: batch 1, no padding; raises ``ValueError``
-  for other shapes or a prefix longer than ``max_prefix_len``. The first call for a new
+  share_rotary=True, batch_size=1)``: ``use_cuda_graphs=None`` means on iff the model is on
+  CUDA; the model must use SDPA attention (``ValueError`` otherwise). Building one allocates
+  the static cache (2 x layers x (batch_size, kv_heads, max_prefix_len + n, head_dim) in the
+  model's dtype).
+* ``generate(inputs_embeds, attention_mask=None)``: ``(b, L, hidden)``, 1 <= b <= batch_size,
+  one prefix length, no padding (the per-environment batched act of
+  :class:`~earlywarn.policies.openvla.policy.OpenVLA` decodes rows of different lengths in
+  separate calls); raises ``ValueError`` for other shapes or a prefix longer than
+  ``max_prefix_len``. Rows b..batch_size-1 of the graphs are filled with copies of row 0, so
+  a row's kernels do not depend on how many real rows a call has. The first call for a new
   prefix length / position captures its graphs (about two eager passes each); later calls
   replay them.
 * ``n_captures`` (graphs captured so far), ``use_cuda_graphs``, ``share_rotary`` (whether
   the rotary sharing is active), ``max_prefix_len``.
-* ``prismatic_prefix_embeds(vla, input_ids, pixel_values)``: the multimodal prefix exactly as
-  ``PrismaticForConditionalGeneration.forward`` builds it.
+* ``prismatic_prefix_embeds(vla, input_ids, pixel_values, patches=None)``: the multimodal
+  prefix exactly as ``PrismaticForConditionalGeneration.forward`` builds it (``patches``: the
+  projected patches of a batched vision pass, instead of ``pixel_values``).
 
 Measured on one H100 (random Llama-2-7B-shaped weights): ``benchmarks/capture_gpu.py``,
 results in ``benchmarks/results/capture_gpu.md``.
@@ -99,7 +105,7 @@ def reproducible_attention():
 
 
 class _StaticKV(StaticCache):  # type: ignore[misc, valid-type]
-    """Preallocated per-layer K/V buffers of shape (1, H_kv, max_len, D).
+    """Preallocated per-layer K/V buffers of shape (B, H_kv, max_len, D).
 
     ``begin(start, end)`` sets the slots the next pass writes (Python ints, so a captured
     graph bakes them in). ``update`` returns what eager decoding's ``DynamicCache`` would
@@ -111,13 +117,13 @@ class _StaticKV(StaticCache):  # type: ignore[misc, valid-type]
     """
 
     def __init__(self, n_layers: int, n_kv_heads: int, head_dim: int, max_len: int,
-                 device, dtype, exact_layout: bool = True):
+                 device, dtype, exact_layout: bool = True, batch_size: int = 1):
         Cache.__init__(self)
-        shape = (1, n_kv_heads, max_len, head_dim)
+        shape = (int(batch_size), n_kv_heads, max_len, head_dim)
         self.key_cache = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(n_layers)]
         self.value_cache = [torch.zeros(shape, device=device, dtype=dtype) for _ in range(n_layers)]
         self.max_cache_len = max_len
-        self.max_batch_size = 1
+        self.max_batch_size = int(batch_size)
         self.exact_layout = exact_layout
         self.start = 0
         self.end = 0
@@ -221,9 +227,13 @@ class FastActionDecoder:
     share_rotary : compute the rotary ``(cos, sin)`` once per pass instead of once per layer
         (same values, ~6 fewer kernels per layer); off when the layers' rotary modules differ
         or do not exist (later transformers versions already share one).
+    batch_size : rows B decoded together (one static cache of B rows; graphs of B rows).
+        ``generate`` takes 1..B rows of ONE prefix length (no padding); rows past the given
+        ones are filled with copies of row 0 and dropped from the result, so every call runs
+        the same B-row kernels whatever the number of real rows.
 
-    ``generate(inputs_embeds)`` with ``inputs_embeds`` of shape (1, L, hidden) and the model's
-    dtype returns (1, n_action_tokens) int64 token ids on the model's device, equal to
+    ``generate(inputs_embeds)`` with ``inputs_embeds`` of shape (b, L, hidden), b <= B, and the
+    model's dtype returns (b, n_action_tokens) int64 token ids on the model's device, equal to
     ``language_model.generate(inputs_embeds=..., max_new_tokens=n, do_sample=False)`` (with no
     EOS stop: all n tokens are always produced).
     """
@@ -231,13 +241,14 @@ class FastActionDecoder:
     def __init__(self, language_model: torch.nn.Module, n_action_tokens: int = 7,
                  max_prefix_len: int = 320, use_cuda_graphs: Optional[bool] = None,
                  exact_layout: bool = True, site: str = SITE, max_graphs: int = 256,
-                 share_rotary: bool = True):
+                 share_rotary: bool = True, batch_size: int = 1):
         cfg = language_model.config
         impl = getattr(cfg, "_attn_implementation", "sdpa")
         if impl != "sdpa":
             raise ValueError(f"fastdecode: needs attn_implementation='sdpa', the model uses {impl!r}")
-        if n_action_tokens < 1 or max_prefix_len < 1:
-            raise ValueError("fastdecode: n_action_tokens and max_prefix_len must be >= 1")
+        if n_action_tokens < 1 or max_prefix_len < 1 or batch_size < 1:
+            raise ValueError("fastdecode: n_action_tokens, max_prefix_len and batch_size must be >= 1")
+        self.batch_size = int(batch_size)
         self.lm = language_model
         self.n = int(n_action_tokens)
         self.max_prefix_len = int(max_prefix_len)
@@ -258,9 +269,9 @@ class FastActionDecoder:
         n_kv = cfg.num_key_value_heads or n_heads
         head_dim = getattr(cfg, "head_dim", None) or cfg.hidden_size // n_heads
         self.cache = _StaticKV(len(layers), n_kv, head_dim, self.max_len, self.device, self.dtype,
-                               exact_layout=exact_layout)
-        # token of absolute position q lives at tok[q]; graphs read and write it on device
-        self.tok = torch.zeros(self.max_len + 1, dtype=torch.long, device=self.device)
+                               exact_layout=exact_layout, batch_size=self.batch_size)
+        # row b's token of absolute position q lives at tok[b, q]; graphs read and write it on device
+        self.tok = torch.zeros((self.batch_size, self.max_len + 1), dtype=torch.long, device=self.device)
         self._pos = [torch.arange(q, q + 1, device=self.device) for q in range(self.max_len)]
         self._prefix_pos: Dict[int, torch.Tensor] = {}
         self._embeds: Dict[int, torch.Tensor] = {}
@@ -296,13 +307,13 @@ class FastActionDecoder:
     def _prefill_pass(self, L: int) -> None:
         self.cache.begin(0, L)
         logits = self._run(self._prefix_pos[L], inputs_embeds=self._embeds[L])
-        self.tok[L:L + 1].copy_(logits[:, -1].argmax(-1))
+        self.tok[:, L].copy_(logits[:, -1].argmax(-1))
 
     def _decode_pass(self, q: int) -> None:
         """The token at position q in, the token at q + 1 out."""
         self.cache.begin(q, q + 1)
-        logits = self._run(self._pos[q], input_ids=self.tok[q:q + 1].view(1, 1))
-        self.tok[q + 1:q + 2].copy_(logits[:, -1].argmax(-1))
+        logits = self._run(self._pos[q], input_ids=self.tok[:, q:q + 1])
+        self.tok[:, q + 1].copy_(logits[:, -1].argmax(-1))
 
     # -- graphs ---------------------------------------------------------------------------
     def _check_foreign_hooks(self) -> None:
@@ -380,24 +391,29 @@ class FastActionDecoder:
     @torch.no_grad()
     def generate(self, inputs_embeds: torch.Tensor, attention_mask: Optional[torch.Tensor] = None
                  ) -> torch.Tensor:
-        """Greedy ids (1, n_action_tokens) int64 on the model's device.
+        """Greedy ids (b, n_action_tokens) int64 on the model's device.
 
-        ``inputs_embeds``: (1, L, hidden) with L <= max_prefix_len. ``attention_mask``: None or
-        all ones of shape (1, L) (batch 1, no padding, as OpenVLA decodes).
+        ``inputs_embeds``: (b, L, hidden) with 1 <= b <= batch_size and L <= max_prefix_len,
+        every row a real prefix of length L. ``attention_mask``: None or all ones of shape
+        (b, L) (no padding: rows of other lengths go to another call).
         """
-        if inputs_embeds.dim() != 3 or inputs_embeds.shape[0] != 1:
-            raise ValueError(f"fastdecode: inputs_embeds must be (1, L, hidden), got {tuple(inputs_embeds.shape)}")
-        L = int(inputs_embeds.shape[1])
+        B = self.batch_size
+        if inputs_embeds.dim() != 3 or not 1 <= inputs_embeds.shape[0] <= B:
+            raise ValueError(f"fastdecode: inputs_embeds must be (b, L, hidden) with 1 <= b <= batch_size={B}, "
+                             f"got {tuple(inputs_embeds.shape)}")
+        b, L = int(inputs_embeds.shape[0]), int(inputs_embeds.shape[1])
         if not 1 <= L <= self.max_prefix_len:
             raise ValueError(f"fastdecode: prefix length {L} outside 1..max_prefix_len={self.max_prefix_len}")
         if attention_mask is not None:
-            if tuple(attention_mask.shape) != (1, L) or not bool((attention_mask == 1).all()):
-                raise ValueError("fastdecode: attention_mask must be all ones of shape (1, L) (no padding)")
+            if tuple(attention_mask.shape) != (b, L) or not bool((attention_mask == 1).all()):
+                raise ValueError(f"fastdecode: attention_mask must be all ones of shape ({b}, L) (no padding)")
         buf = self._embeds.get(L)
         if buf is None:
-            buf = self._embeds[L] = torch.empty((1, L, inputs_embeds.shape[2]), device=self.device, dtype=self.dtype)
+            buf = self._embeds[L] = torch.empty((B, L, inputs_embeds.shape[2]), device=self.device, dtype=self.dtype)
             self._prefix_pos[L] = torch.arange(L, device=self.device)
-        buf.copy_(inputs_embeds)
+        buf[:b].copy_(inputs_embeds)
+        if b < B:                       # filler rows: copies of row 0, never returned
+            buf[b:].copy_(inputs_embeds[:1].expand(B - b, -1, -1))
         with reproducible_attention():  # graphs are captured here too: kernels are fixed at capture
             if not self.use_cuda_graphs:
                 self._prefill_pass(L)
@@ -407,18 +423,23 @@ class FastActionDecoder:
                 self._replay(self._prefill_graph(L))
                 for q in range(L, L + self.n - 1):
                     self._replay(self._decode_graph(q))
-        return self.tok[L:L + self.n].clone().view(1, self.n)
+        return self.tok[:b, L:L + self.n].clone()
 
 
 def prismatic_prefix_embeds(vla: torch.nn.Module, input_ids: torch.Tensor,
-                            pixel_values: torch.Tensor) -> torch.Tensor:
+                            pixel_values: Optional[torch.Tensor], patches: Optional[torch.Tensor] = None
+                            ) -> torch.Tensor:
     """OpenVLA's multimodal prefix, built as ``PrismaticForConditionalGeneration.forward`` builds
     it: token embeddings with the projected patch features inserted after BOS.
 
     input_ids : (1, T) int64 (prompt incl. BOS and the trailing 29871 token OpenVLA appends).
     pixel_values : the processor's pixel values, in the vision backbone's dtype.
+    patches : the projected patches ``vla.projector(vla.vision_backbone(pixel_values))``
+        (1, n_patches, hidden), if already computed (a batched vision pass over several
+        environments' images); ``pixel_values`` is then not read.
     Returns (1, T + n_patches, hidden) in the language model's dtype.
     """
-    patches = vla.projector(vla.vision_backbone(pixel_values))
+    if patches is None:
+        patches = vla.projector(vla.vision_backbone(pixel_values))
     emb = vla.get_input_embeddings()(input_ids)
     return torch.cat([emb[:, :1, :], patches, emb[:, 1:, :]], dim=1)

@@ -57,6 +57,7 @@ warning, as upstream's own check does.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import io
@@ -296,6 +297,22 @@ def resolve_unnorm_key(norm_stats: Optional[dict], key: str) -> str:
                        f"(allowed values: {', '.join(keys) if keys else 'none: the checkpoint has no norm_stats'})")
 
 
+@contextlib.contextmanager
+def _without_eos(model):
+    """transformers 4.40.1's greedy search falls back to the model's
+    ``generation_config.eos_token_id`` when none is passed: clear it for the call, so all 7
+    action tokens are always produced."""
+    gc = getattr(model, "generation_config", None)
+    eos = getattr(gc, "eos_token_id", None)
+    try:
+        if gc is not None:
+            gc.eos_token_id = None
+        yield
+    finally:
+        if gc is not None:
+            gc.eos_token_id = eos
+
+
 def checkpoint_digest(path: Path) -> str:
     """sha256 over the non-hidden files of a checkpoint directory (relative path, size and
     content of each, in sorted order)."""
@@ -357,6 +374,7 @@ class OpenVLA(Policy):
         self.camera_size = camera_size
         self._sha256: Optional[str] = None
         self._fast = None
+        self._fast_batch = None      # FastActionDecoder of act_envs (batch_size rows)
         self._warned_size = False
         self.last_model_image: Optional[np.ndarray] = None
 
@@ -467,19 +485,10 @@ class OpenVLA(Policy):
                 toks = self._fast_generate(x)
             else:
                 n_in = x["input_ids"].shape[1]
-                gc = getattr(self.vla, "generation_config", None)
-                eos = getattr(gc, "eos_token_id", None)
-                try:
-                    # transformers 4.40.1's greedy search falls back to the model's
-                    # generation_config.eos_token_id when none is passed: clear it for the call
-                    if gc is not None:
-                        gc.eos_token_id = None
+                with _without_eos(self.vla):
                     out = self.vla.generate(input_ids=x["input_ids"], attention_mask=x["attention_mask"],
                                             pixel_values=x["pixel_values"], max_new_tokens=N_ACTION,
                                             do_sample=False, eos_token_id=None)
-                finally:
-                    if gc is not None:
-                        gc.eos_token_id = eos
                 if out.shape[1] != n_in + N_ACTION:
                     raise RuntimeError(f"openvla: generate returned {out.shape[1] - n_in} new tokens, expected {N_ACTION}")
                 toks = out[:, n_in:]
@@ -494,6 +503,101 @@ class OpenVLA(Policy):
             self._fast = FastActionDecoder(self.vla.language_model, n_action_tokens=N_ACTION,
                                            max_prefix_len=L + 64)
         return self._fast.generate(embeds)
+
+    # -- several environments at once --------------------------------------------------------
+    def act_tokens_envs(self, images, instructions, capture=None):
+        """B rows (own canonical image and instruction each) → ``((B, 7) int64 tokens, acts)``.
+
+        Each row's crop and processor call are its own (as :meth:`inputs`); the vision backbone
+        and projector run ONCE on the B images; each row's prefix is then built as
+        :func:`~earlywarn.policies.openvla.fastdecode.prismatic_prefix_embeds` builds it, and the
+        rows are decoded together under :func:`reproducible_attention`:
+
+        * ``decode: eager``: one ``language_model.generate`` over the rows, left-padded with an
+          attention mask when their prompt lengths differ (position ids from the mask, as
+          transformers' generation computes them);
+        * ``decode: fast``: rows grouped by prefix length, each group one batched
+          :class:`~earlywarn.policies.openvla.fastdecode.FastActionDecoder` call (no padding;
+          a shard's environments share one task, hence one group).
+
+        ``acts`` (with ``capture``): (B, n_layers, d) float16, row ``i`` from batch row ``i``
+        of the final pass (one token per row), else None."""
+        import torch
+
+        from earlywarn.policies.batching import left_pad
+        from earlywarn.policies.openvla.fastdecode import prismatic_prefix_embeds, reproducible_attention
+
+        xs = [self.inputs(im, ins) for im, ins in zip(images, instructions)]
+        with torch.no_grad(), reproducible_attention():
+            patches = self.vla.projector(self.vla.vision_backbone(torch.cat([x["pixel_values"] for x in xs])))
+            rows = [prismatic_prefix_embeds(self.vla, x["input_ids"], None, patches=patches[i:i + 1])
+                    for i, x in enumerate(xs)]
+            if self.decode == "fast":
+                return self._fast_generate_rows(rows, capture)
+            x, mask = left_pad(rows)
+            if mask is None:
+                mask = torch.ones(x.shape[:2], dtype=torch.long, device=x.device)
+            lm = self.vla.language_model
+            if capture is not None:
+                capture.reset()
+            with _without_eos(lm):
+                out = lm.generate(inputs_embeds=x, attention_mask=mask, max_new_tokens=N_ACTION,
+                                  do_sample=False, eos_token_id=None,
+                                  pad_token_id=int(getattr(self.vla.config, "pad_token_id", None) or 0))
+            if out.shape[1] < N_ACTION:
+                raise RuntimeError(f"openvla: generate returned {out.shape[1]} new tokens, expected {N_ACTION}")
+            toks = out[:, -N_ACTION:].to("cpu").numpy().astype(np.int64)
+            return toks, (capture.collect_rows() if capture is not None else None)
+
+    def _fast_generate_rows(self, rows, capture):
+        """Rows grouped by prefix length, one batched fast decode per group (see
+        :meth:`act_tokens_envs`). The decoder keeps the largest batch seen (smaller groups
+        fill the rest with copies of their row 0), rebuilt when a call needs more rows or a
+        longer prefix."""
+        import torch
+
+        from earlywarn.policies.batching import length_groups
+        from earlywarn.policies.openvla.fastdecode import FastActionDecoder
+
+        groups = length_groups([r.shape[1] for r in rows])
+        need_b = max(len(idx) for _, idx in groups)
+        need_L = max(L for L, _ in groups)
+        dec = self._fast_batch
+        if dec is None or dec.batch_size < need_b or dec.max_prefix_len < need_L:
+            b = max(need_b, dec.batch_size if dec is not None else 1)
+            L = max(need_L, dec.max_prefix_len if dec is not None else 0)
+            self._fast_batch = dec = None          # free the old cache and graphs first
+            dec = self._fast_batch = FastActionDecoder(self.vla.language_model, n_action_tokens=N_ACTION,
+                                                       max_prefix_len=L + 64, batch_size=b)
+        toks = np.zeros((len(rows), N_ACTION), dtype=np.int64)
+        acts = None
+        for L, idx in groups:
+            if capture is not None:
+                capture.reset()
+            toks[idx] = dec.generate(torch.cat([rows[i] for i in idx])).to("cpu").numpy()
+            if capture is not None:
+                got = capture.collect_rows(range(len(idx)))
+                if acts is None:
+                    acts = np.zeros((len(rows),) + got.shape[1:], dtype=np.float16)
+                acts[idx] = got
+        return toks, acts
+
+    def act_envs(self, images, instructions, states=None, capture=None):
+        """B environments in one batched decode (:meth:`act_tokens_envs`); each row's action
+        equals :meth:`act` of that row alone (same greedy tokens). ``states`` are not read.
+        Contract: :meth:`Policy.act_envs <earlywarn.policies.base.Policy.act_envs>`."""
+        from earlywarn.policies.base import check_env_rows
+
+        images, instructions, _ = check_env_rows(images, instructions, states)
+        toks, acts = self.act_tokens_envs(images, instructions, capture)
+        return np.stack([self.tokens_to_action(t) for t in toks]), acts
+
+    def frontend(self):
+        """Picklable ``prepare`` for env worker processes: :func:`upstream_image` (rotation, JPEG,
+        lanczos to 224); image only, no state."""
+        from earlywarn.policies.base import Frontend
+
+        return Frontend(self.policy_id, IMAGE_SIZE, functools.partial(upstream_image, size=IMAGE_SIZE))
 
     def tokens_to_action(self, ids) -> np.ndarray:
         """(7,) token ids → env action (7,) float64 (un-normalised, gripper post-processed)."""
