@@ -46,6 +46,9 @@ disagreement:
   samples: 3
   sigma: 5.1                  # 0.02 * 255, on uint8 pixels
 
+rollout:
+  envs: 1                     # env worker processes decoded as one batch per step (1: serial, in-process)
+
 labels:
   horizon_k: 15
   band_factor: 3              # fitting negatives are > band_factor*K steps before tau

@@ -2,7 +2,8 @@
 # The seed names the collection, whose resets [start, stop) are the shard's episodes. Finished
 # episodes are kept OUTSIDE the declared output (results/rollouts/.partial/...), so a killed or
 # failed job (whose incomplete output Snakemake deletes) resumes at the next episode. Logic:
-# earlywarn.collect.rollout.run_shard, in a process of its own (earlywarn.collect.job).
+# earlywarn.collect.rollout.run_shard, in a process of its own (earlywarn.collect.job); with
+# rollout.envs = N > 1 that process decodes for N env worker processes (earlywarn.collect.vector).
 
 
 rule rollout:
@@ -16,7 +17,7 @@ rule rollout:
         spec=rollout_spec,
     log:
         f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}.log",
-    threads: 1
+    threads: EW["rollout"]["envs"]     # rollout.envs env worker processes (+ the policy's)
     resources:
         mem_mb=BACKEND.resources(EW)["mem_mb"],
         gpu=BACKEND.resources(EW)["gpu"],

@@ -190,6 +190,23 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 5.1
+  rollout:
+    description: how the rollout stage runs its episodes (never changes what an episode is)
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      envs:
+        description: >-
+          environments per rollout job: 1 steps one env in the job's own process (the serial
+          path); N > 1 starts N env worker processes whose observations the policy decodes as
+          one batch per step (a GPU box with many cores; docs/rollout.md). Batching can change
+          activation float bits, so N > 1 is part of the shard's config and fingerprint; for a
+          fixed N the shards are deterministic
+        type: integer
+        minimum: 1
+        maximum: 64
+        default: 1
   labels:
     description: step labels around the failure time tau
     type: object

@@ -57,12 +57,15 @@ def online(cfg: Mapping) -> bool:
 
 def shard_config(cfg: Mapping) -> dict:
     """The config subset that determines a shard's content: :data:`CONFIG_KEYS`, plus
-    :data:`ONLINE_KEYS` when warnings run online. It is what the rule passes to the job, so that
-    changing an offline key (labels, fit, ...) does not rerun the rollouts."""
+    :data:`ONLINE_KEYS` when warnings run online, plus ``rollout.envs`` when it is not 1 (a
+    batched decode may change float bits: :mod:`earlywarn.collect.vector`). It is what the rule
+    passes to the job, so that changing an offline key (labels, fit, ...) does not rerun the
+    rollouts."""
+    from earlywarn.collect.vector import n_envs
     from earlywarn.config import subset
 
     keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
-    return subset(cfg, keys)
+    return subset(cfg, keys + (["rollout.envs"] if n_envs(cfg) != 1 else []))
 
 
 def rollout_code(cfg: Mapping, pkg_dir=None) -> list[str]:
@@ -218,7 +221,7 @@ def _setup_logging(log_path) -> None:
 
 
 def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, partial_dir,
-              log_path=None, policy=None, progress: bool = True) -> Path:
+              log_path=None, policy=None, progress: bool = True, env_factory=None) -> Path:
     """Collect the episodes ``resets`` of one (policy, shift, task, seed) shard.
 
     Parameters
@@ -229,6 +232,11 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
     resets : init-state indices, e.g. ``range(0, 20)``.
     out_dir : final shard directory; partial_dir : staging directory outside it.
     policy : a built :class:`~earlywarn.policies.base.Policy` (default: ``make_policy(cfg)``).
+    env_factory : ``(cfg, task) -> env`` (default :class:`~earlywarn.collect.env.LiberoEnv`).
+
+    ``rollout.envs`` = N > 1 collects the episodes with N environment worker processes around
+    one batched policy (:class:`earlywarn.collect.vector.VectorRollout`); 1 is this process
+    alone, one environment.
     """
     import torch
     from tqdm import tqdm
@@ -236,6 +244,7 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
     from earlywarn import provenance
     from earlywarn.analysis.online import OnlineWarnings
     from earlywarn.collect.env import LiberoEnv
+    from earlywarn.collect.vector import VectorRollout, n_envs
     from earlywarn.config import config_hash
     from earlywarn.policies import make_policy
     from earlywarn.policies.capture import ActivationCapture, resolve_layers
@@ -268,16 +277,40 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
                unit="ep", file=sys.stderr, disable=not progress, mininterval=2.0)
     n_steps_run, t_loop = 0, time.time()
 
-    def on_step(t):
+    def on_step(t, k=1):      # k env steps done (k > 1: one batched step of several envs)
         nonlocal n_steps_run
-        n_steps_run += 1
-        if n_steps_run % 20 == 0:
+        n_steps_run += k
+        if n_steps_run % 20 < k:
             bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}",
                             succ=successes, refresh=False)
 
     eid_policy = policy.policy_id
-    if todo:
-        with LiberoEnv(cfg, task) as env, \
+    envs = n_envs(cfg)
+
+    def record(r, res, t0):
+        nonlocal successes
+        eid = trace.episode_id(eid_policy, shift, task, seed, r)
+        res.row.update({"episode_id": eid, "policy": eid_policy})
+        res.steps["episode_id"] = eid
+        writer.add_episode(r, res.row, res.steps, res.acts)
+        successes += int(res.row["success"])
+        bar.update(1)
+        bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}", succ=successes)
+        log.info(f"rollout: reset {r}: success={res.row['success']} n_steps={res.row['n_steps']} "
+                 f"tau={res.row['failure_t']} kind={res.row['failure_kind']} ({time.time() - t0:.1f}s)")
+
+    if todo and envs > 1:
+        with ActivationCapture(policy.decoder_layers(), layers, cfg["capture"]["site"]) as cap:
+            vec = VectorRollout(cfg, policy, sh, cap, task=task, seed=seed, resets=todo, n_envs=envs,
+                                shift_name=shift, env_factory=env_factory,
+                                on_step=lambda k: on_step(None, k))
+            t0 = time.time()
+            for r, res in vec:
+                record(r, res, t0)
+                t0 = time.time()
+            task_info = vec.task_info
+    elif todo:
+        with (env_factory or LiberoEnv)(cfg, task) as env, \
                 ActivationCapture(policy.decoder_layers(), layers, cfg["capture"]["site"]) as cap:
             task_info = env.task.to_dict()
             for r in todo:
@@ -285,16 +318,7 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
                 res = run_episode(env, policy, sh, cap, reset_id=r, seed=seed, max_steps=max_steps,
                                   disagreement=cfg.get("disagreement"), warnings=warnings,
                                   shift_name=shift, on_step=on_step)
-                eid = trace.episode_id(eid_policy, shift, task, seed, r)
-                res.row.update({"episode_id": eid, "policy": eid_policy})
-                res.steps["episode_id"] = eid
-                writer.add_episode(r, res.row, res.steps, res.acts)
-                successes += int(res.row["success"])
-                bar.update(1)
-                bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}",
-                                succ=successes)
-                log.info(f"rollout: reset {r}: success={res.row['success']} n_steps={res.row['n_steps']} "
-                         f"tau={res.row['failure_t']} kind={res.row['failure_kind']} ({time.time() - t0:.1f}s)")
+                record(r, res, t0)
     else:
         from earlywarn.collect.env import configure_rendering, load_task
         configure_rendering(cfg["env"]["render_backend"])
@@ -309,6 +333,7 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
         "resets": resets, "fingerprint_hash": config_hash(fingerprint),
         "online_warnings": warnings.describe() if warnings else None,   # (kind, layer) of a live monitor
         "descriptive": bool(warnings and warnings.response == "abort"),
+        "envs": envs,                 # environments decoded together per step (rollout.envs)
         "wall_s": round(time.time() - t_start, 1)})
     path = writer.finalize(resets, manifest)
     log.info(f"rollout: done in {time.time() - t_start:.1f}s, {successes}/{len(resets)} successes")

@@ -1,0 +1,495 @@
+"""Vector rollout: N environment worker processes feed ONE policy process, which decodes all
+their observations as one batch per step (``rollout.envs: N``; issue 16).
+
+::
+
+    worker w (spawned process, owns one env)          policy process (run_shard's process)
+    ─────────────────────────────────────────          ───────────────────────────────────────
+    run_episode(env, RemotePolicy, shift, ...)         each round, in worker order 0..N-1:
+      img   = frontend.prepare(obs[...])  (+ shift)      take one message from every live worker:
+      state = frontend.state_from_obs(obs)                 "ready"/"episode" → hand out the next
+      RemotePolicy.act(img, instr, state) ── pipe ──►        reset of the shard (or "stop")
+                                                           "act" / "act_batch" → a request
+      ◄── (action, captured row) ─────────────────────   policy.act_envs(all "act" rows, capture)
+      capture.collect(out=acts[t])  (the row sent)        policy.act_envs(all "act_batch" rows)
+      env.step(action), detectors, records               send each worker its rows back
+    → ("episode", reset, EpisodeResult)
+
+Each worker runs the serial path's own :func:`earlywarn.collect.rollout.run_episode` unchanged;
+only its policy and capture are proxies (:class:`RemotePolicy`, :class:`RemoteCapture`) whose
+calls go to the policy process. The policy process batches the rows of one round through
+:meth:`Policy.act_envs <earlywarn.policies.base.Policy.act_envs>` (each row its own image,
+instruction and state; minivla and openvla decode them in one batch) with the activation
+capture split back per row. The images and states are made in the workers
+(:meth:`Policy.frontend`), so JPEG/resize work is spread over the worker processes too.
+
+Determinism. A round takes exactly one request from every live worker, in worker order, and
+the next reset of the shard goes to whichever worker asks first in that order; so which rows
+share a batch is a function of the episodes themselves (their lengths), never of timing. For a
+fixed N two runs give identical tokens, actions and shard bytes. Batching may change float bits
+of the activations against the serial path (a row's matmul runs in a batch of B rows), so N is
+part of the shard's config subset and fingerprint (:func:`earlywarn.collect.rollout.shard_config`)
+whenever it is not 1. A resumed shard (``results/rollouts/.partial``) batches its remaining
+episodes differently from an uninterrupted run, so with N > 1 its activations may differ in
+float rounding from an uninterrupted run's (the serial path, N = 1, stays byte-identical).
+
+:class:`StandInEnv` stands in for :class:`earlywarn.collect.env.LiberoEnv` where LIBERO's scenes
+cannot run (the GPU benchmark ``benchmarks/vector_decode.py``, fast tests): same interface, a
+configurable step cost (sleep or busy CPU), random camera images that depend on the executed
+actions.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Mapping, Optional
+
+import numpy as np
+
+from earlywarn.policies.base import Frontend, Policy
+
+log = logging.getLogger("earlywarn.collect.vector")
+
+
+# ---------------------------------------------------------------------------------------
+# worker side: proxies of the policy and the capture
+# ---------------------------------------------------------------------------------------
+class RemoteCapture:
+    """Stands in for an entered :class:`~earlywarn.policies.capture.ActivationCapture` inside a
+    worker: ``collect`` returns the (n_layers, d) float16 row the policy process captured for
+    this worker's last policy call (for ``act_batch``: of its first image, as ``collect``
+    after a batched call reads batch element 0)."""
+
+    def __init__(self, layers, d: int):
+        self.layers = list(layers)
+        self.d = int(d)
+        self.row: Optional[np.ndarray] = None
+
+    def reset(self) -> None:
+        self.row = None
+
+    def collect(self, out: np.ndarray | None = None) -> np.ndarray:
+        if self.row is None:
+            raise RuntimeError("capture: no policy call since reset() (vector worker)")
+        if out is not None:
+            out[...] = self.row
+            return out
+        return self.row.copy()
+
+
+class RemotePolicy(Policy):
+    """The policy as a worker sees it: ``prepare`` / ``state_from_obs`` run here (the
+    policy's :class:`~earlywarn.policies.base.Frontend`), ``act`` / ``act_batch`` are requests
+    to the policy process over ``conn``, answered once per round."""
+
+    def __init__(self, conn, frontend: Frontend, capture: RemoteCapture):
+        self.conn, self.fe, self.capture = conn, frontend, capture
+        self.policy_id = frontend.policy_id
+        self.image_size = frontend.image_size
+        self.uses_state = frontend.uses_state
+
+    def prepare(self, raw):
+        return self.fe.prepare(raw)
+
+    def state_from_obs(self, obs):
+        return self.fe.state_from_obs(obs)
+
+    def _call(self, kind, images, instruction, state):
+        self.conn.send((kind, images, instruction, state))
+        reply = self.conn.recv()
+        if reply[0] != "ok":
+            raise RuntimeError(f"vector: the policy process answered {reply[0]!r}: {reply[1:]}")
+        self.capture.row = reply[2]
+        return reply[1]
+
+    def act(self, image, instruction, state=None):
+        return self._call("act", np.ascontiguousarray(image), instruction, state)
+
+    def act_batch(self, images, instruction, state=None):
+        return self._call("act_batch", np.ascontiguousarray(images), instruction, state)
+
+    def decoder_layers(self):
+        raise RuntimeError("vector: the policy's layers live in the policy process")
+
+    @property
+    def n_layers(self) -> int:
+        return len(self.capture.layers)
+
+    @property
+    def mlp_dim(self) -> int:
+        return self.capture.d
+
+
+def _worker_main(conn, spec: dict) -> None:
+    """Entry point of one environment worker process (spawned)."""
+    from earlywarn.collect.rollout import RolloutError, run_episode
+
+    env = None
+    w = spec["worker"]
+    try:
+        try:
+            import torch
+            torch.set_num_threads(1)
+        except ImportError:  # pragma: no cover - torch is a project dependency
+            pass
+        from earlywarn.collect.rollout import online
+        from earlywarn.collect.shifts import Shift
+
+        cfg = spec["cfg"]
+        env = spec["env_factory"](cfg, spec["task"])
+        sh = Shift(**spec["shift"])
+        warnings = None
+        if online(cfg):        # (the offline half is imported only when warnings run live)
+            from earlywarn.analysis.online import OnlineWarnings
+            warnings = OnlineWarnings.from_config(cfg, spec["layers"])
+        cap = RemoteCapture(spec["layers"], spec["d"])
+        pol = RemotePolicy(conn, spec["frontend"], cap)
+        conn.send(("ready", env.task.to_dict()))
+        while True:
+            msg = conn.recv()
+            if msg[0] != "reset":
+                break
+            r = int(msg[1])
+            res = run_episode(env, pol, sh, cap, reset_id=r, seed=spec["seed"], max_steps=spec["max_steps"],
+                              disagreement=spec["disagreement"], warnings=warnings,
+                              shift_name=spec["shift_name"])
+            conn.send(("episode", r, res))
+    except RolloutError as err:
+        _send_error(conn, str(err))
+    except BaseException as err:  # one line for the policy process; never a silent death
+        _send_error(conn, f"rollout: env worker {w}: {type(err).__name__}: {err}")
+    finally:
+        if env is not None:
+            try:
+                env.close()
+            except Exception:
+                pass
+        conn.close()
+
+
+def _send_error(conn, msg: str) -> None:
+    try:
+        conn.send(("error", msg))
+    except (OSError, EOFError, BrokenPipeError):
+        pass
+
+
+# ---------------------------------------------------------------------------------------
+# policy side
+# ---------------------------------------------------------------------------------------
+@dataclass
+class VectorStats:
+    """What the policy process did: per served batch ``(kind, rows, t_start, t_end)`` (wall
+    clock, ``time.perf_counter``); ``env_steps`` = rows of ``act`` batches (one per env step)."""
+
+    batches: list = field(default_factory=list)
+    env_steps: int = 0
+    t_start: float = 0.0
+
+    def rate(self, skip: int = 0) -> float:
+        """Env steps per second over the ``act`` batches after the first ``skip`` (from the end
+        of batch ``skip - 1`` to the end of the last one; ``skip = 0``: from ``t_start``)."""
+        acts = [b for b in self.batches if b[0] == "act"]
+        if len(acts) <= skip:
+            return float("nan")
+        t0 = self.t_start if skip == 0 else acts[skip - 1][3]
+        steps = sum(b[1] for b in acts[skip:])
+        return steps / max(acts[-1][3] - t0, 1e-12)
+
+
+class VectorRollout:
+    """Iterate ``(reset_id, EpisodeResult)`` of ``resets`` collected by ``n_envs`` worker
+    processes around one batched policy (see the module docstring).
+
+    Parameters
+    ----------
+    cfg : validated config (``env``, ``disagreement``, ``warnings`` are read; the workers get it).
+    policy : a built :class:`~earlywarn.policies.base.Policy` with ``frontend()`` and
+        ``act_envs`` (minivla, openvla).
+    shift : the shard's :class:`~earlywarn.collect.shifts.Shift` (rebuilt in each worker).
+    capture : an entered :class:`~earlywarn.policies.capture.ActivationCapture` on the policy.
+    task, seed : the shard's task id and collection seed.
+    resets : init states to run, handed out in this order.
+    n_envs : worker processes (at most ``len(resets)`` are started).
+    shift_name : name recorded in the episode rows.
+    env_factory : ``(cfg, task) -> env`` run in each worker, picklable (default
+        :class:`earlywarn.collect.env.LiberoEnv`; :class:`StandInEnv` for benchmarks).
+    on_step : called with the number of env steps after each ``act`` batch (progress).
+    on_batch : called as ``on_batch(kind, workers, actions, acts)`` after each served batch.
+
+    After iteration, ``task_info`` holds the first worker's ``env.task.to_dict()`` and
+    ``stats`` a :class:`VectorStats`. Any worker error ends all workers and raises
+    :class:`~earlywarn.collect.rollout.RolloutError` with its one line.
+    """
+
+    def __init__(self, cfg: Mapping, policy: Policy, shift, capture, *, task: int, seed: int, resets,
+                 n_envs: int, shift_name: Optional[str] = None, env_factory: Optional[Callable] = None,
+                 on_step: Optional[Callable] = None, on_batch: Optional[Callable] = None):
+        if int(n_envs) < 1:
+            raise ValueError(f"rollout.envs = {n_envs} must be >= 1")
+        self.cfg, self.policy, self.shift, self.capture = cfg, policy, shift, capture
+        self.task, self.seed = int(task), int(seed)
+        self.resets = [int(r) for r in resets]
+        self.n_envs = int(n_envs)
+        self.shift_name = shift_name or shift.name
+        if env_factory is None:
+            from earlywarn.collect.env import LiberoEnv
+            env_factory = LiberoEnv
+        self.env_factory = env_factory
+        self.on_step, self.on_batch = on_step, on_batch
+        self.task_info: Optional[dict] = None
+        self.stats = VectorStats()
+
+    def _spec(self, w: int) -> dict:
+        sh = self.shift
+        return {"worker": w, "cfg": dict(self.cfg), "task": self.task, "seed": self.seed,
+                "shift": {"name": sh.name, "strength": sh.strength, "seed": sh.seed, "task": sh.task,
+                          "resample": sh.resample},
+                "shift_name": self.shift_name, "max_steps": int(self.cfg["env"]["max_steps"]),
+                "disagreement": self.cfg.get("disagreement"), "layers": list(self.capture.layers),
+                "d": int(self.capture.d), "frontend": self.policy.frontend(), "env_factory": self.env_factory}
+
+    def __iter__(self) -> Iterator:
+        import multiprocessing as mp
+
+        from earlywarn.collect.rollout import RolloutError
+
+        queue = list(self.resets)
+        n = min(self.n_envs, len(queue))
+        if n == 0:
+            return
+        ctx = mp.get_context("spawn")
+        procs, conns = [], []
+        try:
+            for w in range(n):
+                parent, child = ctx.Pipe(duplex=True)
+                p = ctx.Process(target=_worker_main, args=(child, self._spec(w)), daemon=True,
+                                name=f"earlywarn-env-{w}")
+                p.start()
+                child.close()
+                procs.append(p)
+                conns.append(parent)
+            live = list(range(n))
+            self.stats.t_start = time.perf_counter()
+            while live:
+                requests = []
+                for w in list(live):
+                    while True:
+                        msg = self._recv(w, conns[w], procs[w], RolloutError)
+                        kind = msg[0]
+                        if kind == "error":
+                            raise RolloutError(msg[1])
+                        if kind in ("ready", "episode"):
+                            if kind == "ready":
+                                if self.task_info is None:
+                                    self.task_info = msg[1]
+                            else:
+                                yield msg[1], msg[2]
+                            if queue:
+                                conns[w].send(("reset", queue.pop(0)))
+                                continue
+                            conns[w].send(("stop",))
+                            live.remove(w)
+                            break
+                        if kind not in ("act", "act_batch"):
+                            raise RolloutError(f"rollout: env worker {w} sent an unknown message {kind!r}")
+                        requests.append((w, msg))
+                        break
+                self._serve(requests, conns)
+        finally:
+            for c in conns:
+                try:
+                    c.close()
+                except OSError:
+                    pass
+            for p in procs:
+                p.join(timeout=10)
+                if p.is_alive():
+                    p.terminate()
+                    p.join(timeout=5)
+
+    @staticmethod
+    def _recv(w, conn, proc, err_cls):
+        try:
+            return conn.recv()
+        except (EOFError, OSError):
+            proc.join(timeout=5)
+            raise err_cls(f"rollout: env worker {w} died (exit code {proc.exitcode})") from None
+
+    def _serve(self, requests, conns) -> None:
+        """One batched ``act_envs`` for the round's ``act`` rows, one for its ``act_batch`` rows
+        (each worker's images in order), replies in worker order."""
+        for kind in ("act", "act_batch"):
+            reqs = [(w, m) for w, m in requests if m[0] == kind]
+            if not reqs:
+                continue
+            t0 = time.perf_counter()
+            if kind == "act":
+                counts = [1] * len(reqs)
+                images = np.stack([m[1] for _, m in reqs])
+            else:
+                counts = [len(m[1]) for _, m in reqs]
+                images = np.concatenate([m[1] for _, m in reqs])
+            instrs = [m[2] for (_, m), c in zip(reqs, counts) for _ in range(c)]
+            states = [m[3] for (_, m), c in zip(reqs, counts) for _ in range(c)]
+            actions, acts = self.policy.act_envs(images, instrs, states, capture=self.capture)
+            start = np.cumsum([0] + counts)
+            for k, (w, _) in enumerate(reqs):
+                a = actions[start[k]] if kind == "act" else actions[start[k]:start[k + 1]]
+                conns[w].send(("ok", a, acts[start[k]]))
+            t1 = time.perf_counter()
+            self.stats.batches.append((kind, len(images), t0, t1))
+            if kind == "act":
+                self.stats.env_steps += len(images)
+                if self.on_step:
+                    self.on_step(len(images))
+            if self.on_batch:
+                self.on_batch(kind, [w for w, _ in reqs], actions, acts)
+
+
+# ---------------------------------------------------------------------------------------
+# a stand-in environment
+# ---------------------------------------------------------------------------------------
+#: instructions of LIBERO-10 tasks 0-4, for the stand-in's task ids
+STANDIN_INSTRUCTIONS = (
+    "put both the alphabet soup and the tomato sauce in the basket",
+    "put both the cream cheese box and the butter in the basket",
+    "turn on the stove and put the moka pot on it",
+    "put the black bowl in the bottom drawer of the cabinet and close it",
+    "put the white mug on the left plate and put the yellow and white mug on the right plate",
+)
+
+
+class StandInEnv:
+    """A stand-in for :class:`earlywarn.collect.env.LiberoEnv` with LIBERO's interface (what
+    ``run_episode`` and the detectors read) and a configurable cost per step, for machines
+    without LIBERO's scenes (the GPU benchmark) and fast tests.
+
+    Parameters
+    ----------
+    cfg : validated config (``env.camera_size``, ``env.num_steps_wait`` are read).
+    task_id : task; its instruction is ``STANDIN_INSTRUCTIONS[task_id % 5]``.
+    step_cost : seconds each ``step`` (and each warm-up step) costs (LIBERO's rendered step:
+        ~0.1 s on a CPU, ``docs/rollout.md``).
+    cost_mode : ``spin`` (busy CPU, as software rendering) or ``sleep``.
+    reset_cost : seconds a ``reset`` costs before the warm-up steps.
+    success_every : episodes of odd reset ids succeed after ``3 + (7 * reset_id) % success_every``
+        steps (episodes of different lengths); 0: no episode ends early.
+
+    Dynamics: the end effector moves 0.02 m per unit of the action's first three dims; the
+    camera image (``camera_size`` square, uint8) is noise drawn from (seed, task, reset, t)
+    plus a bright square where the end effector is, so the images depend on the actions
+    executed. One target object (``block_1``) and one distractor, never grasped.
+    """
+
+    def __init__(self, cfg: Mapping, task_id: int, step_cost: float = 0.1, cost_mode: str = "spin",
+                 reset_cost: float = 0.0, success_every: int = 0):
+        from earlywarn.collect.env import TaskInfo
+
+        if cost_mode not in ("spin", "sleep"):
+            raise ValueError(f"StandInEnv: cost_mode = {cost_mode!r} is not allowed (allowed values: spin, sleep)")
+        ecfg = cfg["env"]
+        self.task_id = int(task_id)
+        self.camera_size = int(ecfg["camera_size"])
+        self.num_steps_wait = int(ecfg["num_steps_wait"])
+        self.step_cost, self.cost_mode, self.reset_cost = float(step_cost), cost_mode, float(reset_cost)
+        self.success_every = int(success_every)
+        goal = [["on", "block_1", "plate_1_region"]]
+        self.task = TaskInfo(suite="standin", task_id=self.task_id, name=f"standin_task{self.task_id}",
+                             instruction=STANDIN_INSTRUCTIONS[self.task_id % len(STANDIN_INSTRUCTIONS)],
+                             bddl_file="", goal=goal, objects=["block_1", "bowl_1"], fixtures=["table"],
+                             regions=["plate_1_region"], targets=["block_1"],
+                             goal_regions={"block_1": ["plate_1_region"]}, n_init_states=50)
+        self._closed = False
+
+    def __enter__(self) -> "StandInEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._closed = True
+
+    def _spend(self, seconds: float) -> None:
+        if seconds <= 0:
+            return
+        if self.cost_mode == "sleep":
+            time.sleep(seconds)
+            return
+        end = time.perf_counter() + seconds
+        x = 0.0
+        while time.perf_counter() < end:
+            for i in range(200):
+                x += i * 1e-9
+
+    def _obs(self) -> dict:
+        S = self.camera_size
+        rng = np.random.default_rng([self.seed, self.task_id, self.reset_id, self.t])
+        img = rng.integers(0, 96, (S, S, 3), dtype=np.uint8)
+        c = np.clip(((self.eef[:2] + 0.5) * S).astype(int), 0, S - 1)
+        h = max(S // 16, 1)
+        img[max(c[1] - h, 0):c[1] + h, max(c[0] - h, 0):c[0] + h] = (255, 220, 40)
+        return {"agentview_image": img[::-1, ::-1].copy(), "robot0_eef_pos": self.eef.copy(),
+                "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+                "robot0_gripper_qpos": np.array([0.02, -0.02]) * (1.0 - self.grip) / 2}
+
+    def reset(self, reset_id: int, seed: int, warmup: bool = True) -> dict:
+        if self._closed:
+            raise RuntimeError("env: used after close()")
+        self.reset_id, self.seed, self.t = int(reset_id), int(seed), 0
+        rng = np.random.default_rng([int(seed), self.task_id, int(reset_id)])
+        self.eef = np.array([0.0, 0.0, 0.9]) + rng.normal(0, 0.05, 3)
+        self.objects = {"block_1": rng.uniform(-0.2, 0.2, 3) + [0, 0, 0.85],
+                        "bowl_1": rng.uniform(-0.2, 0.2, 3) + [0, 0, 0.85]}
+        self.grip = -1.0
+        self._spend(self.reset_cost)
+        obs = self._obs()
+        if warmup:
+            for _ in range(self.num_steps_wait):
+                self._spend(self.step_cost)
+        return obs
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,):
+            raise ValueError(f"env: action has shape {a.shape}, expected (7,)")
+        self._spend(self.step_cost)
+        self.eef = self.eef + 0.02 * np.clip(a[:3], -1, 1)
+        self.grip = float(np.sign(a[6]) or -1.0)
+        self.t += 1
+        done = bool(self.success_every and self.reset_id % 2 == 1
+                    and self.t >= 3 + (7 * self.reset_id) % self.success_every)
+        return self._obs(), float(done), done, {}
+
+    # -- privileged state (detectors) ---------------------------------------------------
+    def object_positions(self) -> dict:
+        return {k: v.copy() for k, v in self.objects.items()}
+
+    def eef_pos(self) -> np.ndarray:
+        return self.eef.copy()
+
+    def grasped(self) -> list:
+        return []
+
+    def eval_predicate(self, pred) -> bool:
+        return False
+
+    def check_success(self) -> bool:
+        return False
+
+
+def standin_factory(step_cost: float = 0.1, cost_mode: str = "spin", reset_cost: float = 0.0,
+                    success_every: int = 0) -> Callable:
+    """A picklable ``env_factory`` building :class:`StandInEnv` with these settings."""
+    import functools
+
+    return functools.partial(StandInEnv, step_cost=step_cost, cost_mode=cost_mode, reset_cost=reset_cost,
+                             success_every=success_every)
+
+
+def n_envs(cfg: Mapping) -> int:
+    """``rollout.envs`` of a validated config (1 when the section is absent)."""
+    return int((cfg.get("rollout") or {}).get("envs", 1))
+
