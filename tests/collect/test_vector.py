@@ -122,6 +122,40 @@ def test_each_act_batch_holds_every_live_worker_in_order(pol):
     assert vec.stats.env_steps == sum(r.row["n_steps"] for r in got.values()) == sum(sizes)
 
 
+def test_tiny_openvla_two_envs_equal_the_serial_path(tmp_path):
+    """The openvla backend's workers encode the model inputs (crop + processor, reloaded from
+    the checkpoint in each worker); 2 workers give the serial path's actions."""
+    import sys
+
+    import torch
+
+    sys.path.insert(0, str(REPO / "tests" / "policies"))
+    from tiny_openvla.build import build_tiny_checkpoint
+
+    from earlywarn.policies.openvla.policy import OpenVLA
+
+    torch.set_num_threads(1)
+    ckpt = build_tiny_checkpoint(tmp_path / "tiny_openvla", seed=1, layers=2, intermediate=64)
+    ov = OpenVLA.load(ckpt, device="cpu", dtype="float32", decode="eager")
+    shards = {}
+    for envs in (2, 1):
+        cfg = tiny_config(CKPT, resets=(0, 3), max_steps=5, over={
+            "rollout": {"envs": envs}, "env": {"camera_size": 256}, "disagreement": {"enabled": False},
+            "policy": {"backend": "openvla", "openvla": {"checkpoint_dir": str(ckpt), "device": "cpu",
+                                                          "dtype": "float32"}}})
+        p = run_shard(cfg, "jitter", 0, 7, [0, 1, 2], tmp_path / f"o{envs}", tmp_path / f"p{envs}", policy=ov,
+                      progress=False, env_factory=standin_factory(step_cost=0.0, success_every=4))
+        shards[envs] = trace.read_shard(p, verify=True)
+    a, s = shards[2], shards[1]
+    assert a.episodes["n_steps"].tolist() == s.episodes["n_steps"].tolist()
+    for c in list(trace.ACTION_COLS) + list(trace.EXECUTED_COLS) + ["event"]:
+        assert a.steps[c].equals(s.steps[c]), c
+    assert len({tuple(r) for r in a.steps[list(trace.ACTION_COLS)].to_numpy()}) > 1
+    for layer in a.manifest["layers"]:
+        np.testing.assert_allclose(np.asarray(a.activations(layer), np.float32),
+                                   np.asarray(s.activations(layer), np.float32), rtol=0, atol=2e-3)
+
+
 def test_a_failing_worker_is_a_one_line_rollout_error(pol, tmp_path):
     with pytest.raises(RolloutError, match=r"rollout: env worker \d: ValueError: StandInEnv: cost_mode = 'bogus'"):
         run_shard(_cfg(2), "clean", 0, 7, RESETS, tmp_path / "out", tmp_path / "partial", policy=pol,

@@ -228,7 +228,16 @@ def test_openvla_act_envs_equals_per_row_act_and_capture(ovla_ckpt, decode):
     assert len({tuple(t) for t in toks}) > 1
     if decode == "fast":     # 3 prompt lengths → 3 groups, the largest of 2 rows
         assert pol._fast_batch.batch_size == 2
-    fe = pickle.loads(pickle.dumps(pol.frontend()))
+    # the frontend (what env workers run): prepare, and encode = crop + processor; the policy
+    # decodes encoded rows to the same tokens (the pickled encoder reloads the processor)
+    blob = pickle.dumps(pol.frontend())
+    assert len(blob) < 20_000        # the processor is not pickled: the worker loads it from the checkpoint
+    fe = pickle.loads(blob)
     raw = np.random.default_rng(11).integers(0, 256, (256, 256, 3), dtype=np.uint8)
     np.testing.assert_array_equal(fe.prepare(raw), pol.prepare(raw))
-    assert not fe.uses_state
+    assert not fe.uses_state and fe.encode_fn is not None
+    enc = [fe.encode_fn(images[i], instrs[i], None) for i in range(B)]
+    assert all(set(e) == {"input_ids", "attention_mask", "pixel_values"} for e in enc)
+    a2, _ = pol.act_encoded(enc)
+    np.testing.assert_array_equal(pol.last_tokens, toks)
+    np.testing.assert_array_equal(a2, actions)

@@ -8,7 +8,8 @@ their observations as one batch per step (``rollout.envs: N``; issue 16).
     run_episode(env, RemotePolicy, shift, ...)         each round, in worker order 0..N-1:
       img   = frontend.prepare(obs[...])  (+ shift)      take one message from every live worker:
       state = frontend.state_from_obs(obs)                 "ready"/"episode" → hand out the next
-      RemotePolicy.act(img, instr, state) ── pipe ──►        reset of the shard (or "stop")
+      [row = frontend.encode(img, instr, state)]             reset of the shard (or "stop")
+      RemotePolicy.act(img, instr, state) ── pipe ──►
                                                            "act" / "act_batch" → a request
       ◄── (action, captured row) ─────────────────────   policy.act_envs(all "act" rows, capture)
       capture.collect(out=acts[t])  (the row sent)        policy.act_envs(all "act_batch" rows)
@@ -21,7 +22,9 @@ calls go to the policy process. The policy process batches the rows of one round
 :meth:`Policy.act_envs <earlywarn.policies.base.Policy.act_envs>` (each row its own image,
 instruction and state; minivla and openvla decode them in one batch) with the activation
 capture split back per row. The images and states are made in the workers
-(:meth:`Policy.frontend`), so JPEG/resize work is spread over the worker processes too.
+(:meth:`Policy.frontend`), and, where the frontend has an ``encode_fn`` (openvla: centre crop
++ processor), the model inputs too (decoded by :meth:`Policy.act_encoded`), so the per-env CPU
+work is spread over the worker processes and the policy process only decodes.
 
 Determinism. A round takes exactly one request from every live worker, in worker order, and
 the next reset of the shard goes to whichever worker asks first in that order; so which rows
@@ -96,7 +99,14 @@ class RemotePolicy(Policy):
         return self.fe.state_from_obs(obs)
 
     def _call(self, kind, images, instruction, state):
-        self.conn.send((kind, images, instruction, state))
+        """One request of ``len(images)`` rows; with the frontend's ``encode_fn`` the rows are
+        the encoded model inputs (openvla: crop + processor run here, not in the policy)."""
+        if self.fe.encode_fn is not None:
+            rows = [{"encoded": self.fe.encode_fn(im, instruction, state)} for im in images]
+        else:
+            rows = [{"image": np.ascontiguousarray(im), "instruction": instruction, "state": state}
+                    for im in images]
+        self.conn.send((kind, rows))
         reply = self.conn.recv()
         if reply[0] != "ok":
             raise RuntimeError(f"vector: the policy process answered {reply[0]!r}: {reply[1:]}")
@@ -104,10 +114,10 @@ class RemotePolicy(Policy):
         return reply[1]
 
     def act(self, image, instruction, state=None):
-        return self._call("act", np.ascontiguousarray(image), instruction, state)
+        return self._call("act", [image], instruction, state)[0]
 
     def act_batch(self, images, instruction, state=None):
-        return self._call("act_batch", np.ascontiguousarray(images), instruction, state)
+        return self._call("act_batch", list(images), instruction, state)
 
     def decoder_layers(self):
         raise RuntimeError("vector: the policy's layers live in the policy process")
@@ -325,25 +335,23 @@ class VectorRollout:
             if not reqs:
                 continue
             t0 = time.perf_counter()
-            if kind == "act":
-                counts = [1] * len(reqs)
-                images = np.stack([m[1] for _, m in reqs])
+            counts = [len(m[1]) for _, m in reqs]
+            rows = [r for _, m in reqs for r in m[1]]
+            if "encoded" in rows[0]:
+                actions, acts = self.policy.act_encoded([r["encoded"] for r in rows], capture=self.capture)
             else:
-                counts = [len(m[1]) for _, m in reqs]
-                images = np.concatenate([m[1] for _, m in reqs])
-            instrs = [m[2] for (_, m), c in zip(reqs, counts) for _ in range(c)]
-            states = [m[3] for (_, m), c in zip(reqs, counts) for _ in range(c)]
-            actions, acts = self.policy.act_envs(images, instrs, states, capture=self.capture)
+                actions, acts = self.policy.act_envs(np.stack([r["image"] for r in rows]),
+                                                     [r["instruction"] for r in rows],
+                                                     [r["state"] for r in rows], capture=self.capture)
             start = np.cumsum([0] + counts)
             for k, (w, _) in enumerate(reqs):
-                a = actions[start[k]] if kind == "act" else actions[start[k]:start[k + 1]]
-                conns[w].send(("ok", a, acts[start[k]]))
+                conns[w].send(("ok", actions[start[k]:start[k + 1]], acts[start[k]]))
             t1 = time.perf_counter()
-            self.stats.batches.append((kind, len(images), t0, t1))
+            self.stats.batches.append((kind, len(rows), t0, t1))
             if kind == "act":
-                self.stats.env_steps += len(images)
+                self.stats.env_steps += len(rows)
                 if self.on_step:
-                    self.on_step(len(images))
+                    self.on_step(len(rows))
             if self.on_batch:
                 self.on_batch(kind, [w for w, _ in reqs], actions, acts)
 
@@ -378,9 +386,10 @@ class StandInEnv:
         steps (episodes of different lengths); 0: no episode ends early.
 
     Dynamics: the end effector moves 0.02 m per unit of the action's first three dims; the
-    camera image (``camera_size`` square, uint8) is noise drawn from (seed, task, reset, t)
-    plus a bright square where the end effector is, so the images depend on the actions
-    executed. One target object (``block_1``) and one distractor, never grasped.
+    camera image (``camera_size`` square, uint8) is a background colour plus noise, both drawn
+    from (seed, task, reset, t), and a bright square where the end effector is, so the images
+    change from step to step and depend on the actions executed. One target object
+    (``block_1``) and one distractor, never grasped.
     """
 
     def __init__(self, cfg: Mapping, task_id: int, step_cost: float = 0.1, cost_mode: str = "spin",
@@ -427,7 +436,7 @@ class StandInEnv:
     def _obs(self) -> dict:
         S = self.camera_size
         rng = np.random.default_rng([self.seed, self.task_id, self.reset_id, self.t])
-        img = rng.integers(0, 96, (S, S, 3), dtype=np.uint8)
+        img = (rng.integers(0, 40, (S, S, 3)) + rng.integers(0, 216, 3)).astype(np.uint8)
         c = np.clip(((self.eef[:2] + 0.5) * S).astype(int), 0, S - 1)
         h = max(S // 16, 1)
         img[max(c[1] - h, 0):c[1] + h, max(c[0] - h, 0):c[0] + h] = (255, 220, 40)

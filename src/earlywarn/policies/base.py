@@ -144,6 +144,11 @@ class Policy(abc.ABC):
                 acts[i] = row
         return np.stack(actions), acts
 
+    def act_encoded(self, rows, capture=None):
+        """:meth:`act_envs` of rows made by this policy's ``frontend().encode_fn`` (only backends
+        whose frontend has one)."""
+        raise NotImplementedError(f"policy {self.policy_id!r} has no act_encoded() (its frontend encodes nothing)")
+
     def frontend(self) -> "Frontend":
         """The picklable observation half of this policy (``prepare`` and ``state_from_obs``),
         run by environment worker processes that hold no weights (:mod:`earlywarn.collect.vector`).
@@ -181,12 +186,16 @@ class Frontend:
 
     ``prepare_fn(raw) -> (S, S, 3) uint8`` and ``state_fn(obs) -> state`` (None: image-only)
     must be picklable (module-level functions or ``functools.partial`` of them); they are
-    the same functions the policy's own ``prepare`` / ``state_from_obs`` call."""
+    the same functions the policy's own ``prepare`` / ``state_from_obs`` call.
+    ``encode_fn(image, instruction, state) -> row`` (optional, picklable) turns the shifted
+    image into the policy's model inputs in the worker too (openvla: crop + processor), and the
+    policy process decodes such rows with :meth:`Policy.act_encoded`."""
 
     policy_id: str
     image_size: int
     prepare_fn: Callable
     state_fn: Optional[Callable] = None
+    encode_fn: Optional[Callable] = None
 
     @property
     def uses_state(self) -> bool:

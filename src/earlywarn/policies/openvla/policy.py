@@ -256,6 +256,64 @@ def prompt_for(instruction: str) -> str:
     return PROMPT.format(instruction.lower())
 
 
+def model_crop(image: np.ndarray) -> np.ndarray:
+    """Canonical (224, 224, 3) uint8 → the image the model sees: centre crop 0.9 resized to 224."""
+    image = _check_rgb(image, "image")
+    if image.shape[:2] != (IMAGE_SIZE, IMAGE_SIZE):
+        raise ValueError(f"openvla: image must be ({IMAGE_SIZE}, {IMAGE_SIZE}, 3), got {image.shape}")
+    return center_crop_resize(image, CROP_SCALE, IMAGE_SIZE)
+
+
+def encode_row(processor, empty_token_id: int, image: np.ndarray, instruction: str) -> dict:
+    """One step's model inputs on the CPU, as numpy: the centre crop of the canonical (224, 224,
+    3) image (``crop``), then ``processor(prompt, crop)`` with the "▁" token appended to
+    ``input_ids`` (1, T) int64 (and ``attention_mask``) when the prompt does not end in it, as
+    ``predict_action`` does; ``pixel_values`` (1, C, 224, 224) float32 as the processor gives
+    them (cast to the model dtype on the device)."""
+    from PIL import Image
+
+    crop = model_crop(image)
+    enc = processor(prompt_for(instruction), Image.fromarray(crop).convert("RGB"))
+    ids = np.asarray(enc["input_ids"], dtype=np.int64)
+    mask = enc.get("attention_mask")
+    mask = None if mask is None else np.asarray(mask, dtype=np.int64)
+    if not bool((ids[:, -1] == empty_token_id).all()):
+        ids = np.concatenate([ids, np.full((ids.shape[0], 1), empty_token_id, dtype=np.int64)], axis=1)
+        if mask is not None:
+            mask = np.concatenate([mask, np.ones_like(mask[:, :1])], axis=1)
+    return {"input_ids": ids, "attention_mask": mask, "crop": crop,
+            "pixel_values": np.asarray(enc["pixel_values"], dtype=np.float32)}
+
+
+class RowEncoder:
+    """Picklable :func:`encode_row` for env worker processes (``Frontend.encode_fn``): holds the
+    processor, or the checkpoint directory to load it from again in the worker (remote-code
+    classes are not pickled); returns the row without its ``crop``."""
+
+    def __init__(self, empty_token_id: int, checkpoint_dir: Optional[str] = None, processor=None):
+        if processor is None and checkpoint_dir is None:
+            raise ValueError("openvla: RowEncoder needs a processor or a checkpoint directory")
+        self.empty_token_id = int(empty_token_id)
+        self.checkpoint_dir = checkpoint_dir
+        self.processor = processor
+
+    def __getstate__(self):
+        st = dict(self.__dict__)
+        if self.checkpoint_dir is not None:
+            st["processor"] = None
+        return st
+
+    def __call__(self, image: np.ndarray, instruction: str, state=None) -> dict:
+        if self.processor is None:
+            from transformers import AutoProcessor
+
+            self.processor = AutoProcessor.from_pretrained(self.checkpoint_dir, trust_remote_code=True,
+                                                           local_files_only=True)
+        enc = encode_row(self.processor, self.empty_token_id, image, instruction)
+        enc.pop("crop")
+        return enc
+
+
 # ---------------------------------------------------------------------------------------
 # actions
 # ---------------------------------------------------------------------------------------
@@ -337,7 +395,8 @@ class OpenVLA(Policy):
     """OpenVLA behind the :class:`~earlywarn.policies.base.Policy` interface.
 
     Build it with :meth:`load` (or ``make_policy(cfg)`` with ``policy.backend: openvla``).
-    ``last_model_image`` holds the 224 crop the model saw at the last :meth:`act`.
+    ``last_model_image`` holds the 224 crop the model saw at the last :meth:`act`,
+    ``last_tokens`` the (B, 7) greedy tokens of the last :meth:`act_envs`.
     """
 
     policy_id = "openvla"
@@ -377,6 +436,7 @@ class OpenVLA(Policy):
         self._fast_batch = None      # FastActionDecoder of act_envs (batch_size rows)
         self._warned_size = False
         self.last_model_image: Optional[np.ndarray] = None
+        self.last_tokens: Optional[np.ndarray] = None      # (B, 7) greedy tokens of the last act_envs
 
     # -- construction ------------------------------------------------------------------
     @classmethod
@@ -450,28 +510,23 @@ class OpenVLA(Policy):
 
     def model_image(self, image: np.ndarray) -> np.ndarray:
         """The (224, 224, 3) uint8 image the model sees: centre crop 0.9 resized to 224."""
-        image = _check_rgb(image, "image")
-        if image.shape[:2] != (IMAGE_SIZE, IMAGE_SIZE):
-            raise ValueError(f"openvla: image must be ({IMAGE_SIZE}, {IMAGE_SIZE}, 3), got {image.shape}")
-        return center_crop_resize(image, CROP_SCALE, IMAGE_SIZE)
+        return model_crop(image)
 
     def inputs(self, image: np.ndarray, instruction: str) -> dict:
         """Processor inputs on the model's device: ``input_ids`` ending in the "▁" token (as
-        ``predict_action`` appends it), ``attention_mask``, ``pixel_values`` in the model dtype."""
-        import torch
-        from PIL import Image
+        ``predict_action`` appends it), ``attention_mask``, ``pixel_values`` in the model dtype
+        (:func:`encode_row`, then moved)."""
+        enc = encode_row(self.processor, self.empty_token_id, image, instruction)
+        self.last_model_image = enc.pop("crop")
+        return self._on_device(enc)
 
-        crop = self.model_image(image)
-        self.last_model_image = crop
-        enc = self.processor(prompt_for(instruction), Image.fromarray(crop).convert("RGB"))
-        enc = enc.to(self.device, dtype=self.dtype)
-        ids, mask = enc["input_ids"], enc.get("attention_mask")
-        if not bool((ids[:, -1] == self.empty_token_id).all()):
-            extra = torch.full((ids.shape[0], 1), self.empty_token_id, dtype=ids.dtype, device=ids.device)
-            ids = torch.cat([ids, extra], dim=1)
-            if mask is not None:
-                mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
-        return {"input_ids": ids, "attention_mask": mask, "pixel_values": enc["pixel_values"]}
+    def _on_device(self, enc: dict) -> dict:
+        import torch
+
+        mask = enc.get("attention_mask")
+        return {"input_ids": torch.from_numpy(enc["input_ids"]).to(self.device),
+                "attention_mask": None if mask is None else torch.from_numpy(mask).to(self.device),
+                "pixel_values": torch.from_numpy(enc["pixel_values"]).to(self.device, dtype=self.dtype)}
 
     def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
         """(224, 224, 3) uint8 canonical image → (7,) int64 greedy action token ids."""
@@ -527,7 +582,18 @@ class OpenVLA(Policy):
         from earlywarn.policies.batching import left_pad
         from earlywarn.policies.openvla.fastdecode import prismatic_prefix_embeds, reproducible_attention
 
-        xs = [self.inputs(im, ins) for im, ins in zip(images, instructions)]
+        return self.act_tokens_encoded([self.inputs(im, ins) for im, ins in zip(images, instructions)], capture)
+
+    def act_tokens_encoded(self, rows, capture=None):
+        """:meth:`act_tokens_envs` from rows already encoded: each row :func:`encode_row`'s
+        dict (numpy; what a vector rollout's env workers send) or :meth:`inputs`' (on the
+        device)."""
+        import torch
+
+        from earlywarn.policies.batching import left_pad
+        from earlywarn.policies.openvla.fastdecode import prismatic_prefix_embeds, reproducible_attention
+
+        xs = [x if isinstance(x["input_ids"], torch.Tensor) else self._on_device(x) for x in rows]
         with torch.no_grad(), reproducible_attention():
             patches = self.vla.projector(self.vla.vision_backbone(torch.cat([x["pixel_values"] for x in xs])))
             rows = [prismatic_prefix_embeds(self.vla, x["input_ids"], None, patches=patches[i:i + 1])
@@ -589,15 +655,26 @@ class OpenVLA(Policy):
         from earlywarn.policies.base import check_env_rows
 
         images, instructions, _ = check_env_rows(images, instructions, states)
-        toks, acts = self.act_tokens_envs(images, instructions, capture)
+        return self.act_encoded([self.inputs(im, ins) for im, ins in zip(images, instructions)], capture)
+
+    def act_encoded(self, rows, capture=None):
+        """``act_envs`` of rows encoded by :func:`encode_row` (the frontend's ``encode``, run in
+        the env workers): ``(actions (B, 7), acts or None)``; sets ``last_tokens``."""
+        toks, acts = self.act_tokens_encoded(rows, capture)
+        self.last_tokens = toks
         return np.stack([self.tokens_to_action(t) for t in toks]), acts
 
     def frontend(self):
-        """Picklable ``prepare`` for env worker processes: :func:`upstream_image` (rotation, JPEG,
-        lanczos to 224); image only, no state."""
+        """Picklable observation half for env worker processes: ``prepare`` =
+        :func:`upstream_image` (rotation, JPEG, lanczos to 224), ``encode`` = :func:`encode_row`
+        (centre crop + processor + the "▁" token) with this checkpoint's processor (loaded
+        again from ``checkpoint_dir`` in the worker, else pickled); image only, no state."""
         from earlywarn.policies.base import Frontend
 
-        return Frontend(self.policy_id, IMAGE_SIZE, functools.partial(upstream_image, size=IMAGE_SIZE))
+        enc = RowEncoder(self.empty_token_id, checkpoint_dir=self.checkpoint_dir,
+                         processor=None if self.checkpoint_dir else self.processor)
+        return Frontend(self.policy_id, IMAGE_SIZE, functools.partial(upstream_image, size=IMAGE_SIZE),
+                        encode_fn=enc)
 
     def tokens_to_action(self, ids) -> np.ndarray:
         """(7,) token ids → env action (7,) float64 (un-normalised, gripper post-processed)."""
