@@ -194,6 +194,18 @@ def run_serial(a, pol):
     return {"rate": a.steps / (stamps[-1] - stamps[a.warmup - 1])}
 
 
+def crosscheck(a, pol, n: int) -> tuple[int, int]:
+    """Rows of one batched ``act_tokens_envs`` of ``n`` stand-in images whose 7 tokens equal
+    the row's own single-row ``act_tokens`` (information: in bf16 a batch of n rows runs other
+    matmul kernels than one row, so near-tied greedy tokens may flip)."""
+    env = StandInEnv(bench_cfg(a, 1), 0, step_cost=0.0)
+    fe = pol.frontend()
+    imgs = np.stack([fe.prepare(env.reset(r, 7)["agentview_image"]) for r in range(n)])
+    instr = env.task.instruction
+    batched, _ = pol.act_tokens_envs(imgs, [instr] * n)
+    return sum(int(np.array_equal(batched[i], pol.act_tokens(imgs[i], instr))) for i in range(n)), n
+
+
 # -- main -----------------------------------------------------------------------------------
 def main(argv=None):
     a = parse_args(argv)
@@ -254,6 +266,7 @@ def main(argv=None):
             out(f"{d} N={n}: {', '.join(f'{x:.2f}' for x in row['rates'])} env-steps/s; batch {row['batch_ms']:.1f} ms, "
                 f"between batches {row['gap_ms']:.1f} ms; tokens identical across runs: {same_tok}, "
                 f"activations identical: {same_act}")
+    checks = {d: crosscheck(a, pols[d], max(a.envs)) for d in a.decode}
     out()
     out("## env-steps/s")
     out()
@@ -290,7 +303,10 @@ def main(argv=None):
                 f"{'met' if ok else 'NOT met'} (≥ 5×)")
         same = all(v["same_tokens"] for kk, v in summary.items() if kk.startswith(d + "/"))
         out(f"- {d}: greedy tokens per environment identical between runs of the same N, every N: "
-            f"{'met' if same else 'NOT met'}")
+            f"{'met' if same and a.repeats >= 2 else 'NOT met'} ({a.repeats} runs per N)")
+    for d, (k, n) in checks.items():
+        out(f"- {d}, information: a batch of {n} stand-in images gives each row's single-row greedy tokens "
+            f"for {k} / {n} rows")
     if device.type == "cuda":
         out(f"- peak GPU memory {torch.cuda.max_memory_allocated(device) / 2**30:.1f} GiB")
     out()

@@ -222,3 +222,26 @@ def test_cuda_graphs_equal_eager_and_capture():
             assert torch.equal(got, ref)
             np.testing.assert_array_equal(cap.collect(), ref_acts)
     assert dec.n_captures == 2 + 6 + 6   # two prefix lengths; one-token graphs per position
+
+
+@cuda
+def test_cuda_graphs_batched_rows_equal_batched_eager_and_split_capture():
+    """batch_size 4 with CUDA graphs, float32: 4 rows and then 3 (a filler row) give the tokens
+    and per-row captures of eager ``generate`` on the same rows (a batch of the same size), and
+    each row's tokens equal its own single-row decode."""
+    lm = _lm(seed=5).to("cuda", torch.float32)
+    lm.generation_config.eos_token_id = None
+    dec = FastActionDecoder(lm, 7, max_prefix_len=40, batch_size=4)
+    assert dec.use_cuda_graphs
+    with ActivationCapture(lm.model.layers, "all") as cap:
+        for n_rows, seed in ((4, 0), (3, 10), (4, 20)):
+            emb = torch.cat([_emb(seed + i, 18) for i in range(n_rows)]).to("cuda")
+            cap.reset()
+            got = dec.generate(emb).cpu()
+            assert cap.passes == 7 and got.shape == (n_rows, 7)
+            rows = cap.collect_rows(range(n_rows))
+            for i in range(n_rows):
+                cap.reset()
+                assert torch.equal(got[i:i + 1], _eager(lm, emb[i:i + 1]).cpu()), (n_rows, i)
+                np.testing.assert_allclose(rows[i].astype(np.float32), cap.collect().astype(np.float32),
+                                           rtol=0, atol=2e-3)
