@@ -63,7 +63,7 @@ def runs(tmp_path_factory, pol):
 
 
 def test_two_runs_of_the_same_n_write_identical_valid_shards(runs):
-    (pa, sa), (pb, sb) = runs["a"], runs["b"]
+    (pa, sa), (pb, _) = runs["a"], runs["b"]
     fa, fb = _files(pa), _files(pb)
     assert set(DATA) <= set(fa) and any(k.startswith("activations/") for k in fa)
     assert fa.keys() == fb.keys()

@@ -577,11 +577,6 @@ class OpenVLA(Policy):
 
         ``acts`` (with ``capture``): (B, n_layers, d) float16, row ``i`` from batch row ``i``
         of the final pass (one token per row), else None."""
-        import torch
-
-        from earlywarn.policies.batching import left_pad
-        from earlywarn.policies.openvla.fastdecode import prismatic_prefix_embeds, reproducible_attention
-
         return self.act_tokens_encoded([self.inputs(im, ins) for im, ins in zip(images, instructions)], capture)
 
     def act_tokens_encoded(self, rows, capture=None):
