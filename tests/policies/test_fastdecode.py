@@ -80,6 +80,29 @@ def test_capture_sees_every_pass_and_same_activations(lm):
     np.testing.assert_array_equal(got, ref)
 
 
+def test_batched_rows_equal_single_rows_and_capture_splits(lm):
+    """batch_size 4: 4 rows, then 2 rows (filler rows), of one length each call; every row's
+    tokens equal its own eager generate, captured rows equal its own capture."""
+    dec = FastActionDecoder(lm, 7, max_prefix_len=32, batch_size=4)
+    assert dec.cache.key_cache[0].shape[0] == 4
+    with ActivationCapture(lm.model.layers, "all") as cap:
+        for n_rows, L, seed in ((4, 13, 0), (2, 13, 10), (3, 21, 20)):
+            emb = torch.cat([_emb(seed + i, L) for i in range(n_rows)])
+            cap.reset()
+            got = dec.generate(emb)
+            assert got.shape == (n_rows, 7) and cap.passes == 7
+            rows = cap.collect_rows(range(n_rows))
+            assert rows.shape == (n_rows, 3, 96)
+            for i in range(n_rows):
+                cap.reset()
+                ref = _eager(lm, emb[i:i + 1])
+                assert torch.equal(got[i:i + 1], ref), (n_rows, L, i)
+                np.testing.assert_allclose(rows[i].astype(np.float32), cap.collect().astype(np.float32),
+                                           rtol=2e-3, atol=2e-3)
+    with pytest.raises(ValueError, match="batch_size=4"):
+        dec.generate(torch.zeros(5, 4, HID))
+
+
 def test_shared_rotary_is_restored_and_changes_nothing(lm):
     own = [layer.self_attn.rotary_emb for layer in lm.model.layers]
     dec = FastActionDecoder(lm, 7, max_prefix_len=32)
@@ -112,7 +135,7 @@ def test_bad_inputs(lm):
     dec = FastActionDecoder(lm, 7, max_prefix_len=16)
     with pytest.raises(ValueError, match="prefix length 17"):
         dec.generate(_emb(0, 17))
-    with pytest.raises(ValueError, match=r"\(1, L, hidden\)"):
+    with pytest.raises(ValueError, match=r"\(b, L, hidden\) with 1 <= b <= batch_size=1"):
         dec.generate(torch.zeros(2, 4, HID))
     with pytest.raises(ValueError, match="all ones"):
         dec.generate(_emb(0, 4), attention_mask=torch.tensor([[1, 1, 0, 1]]))
@@ -199,3 +222,26 @@ def test_cuda_graphs_equal_eager_and_capture():
             assert torch.equal(got, ref)
             np.testing.assert_array_equal(cap.collect(), ref_acts)
     assert dec.n_captures == 2 + 6 + 6   # two prefix lengths; one-token graphs per position
+
+
+@cuda
+def test_cuda_graphs_batched_rows_equal_batched_eager_and_split_capture():
+    """batch_size 4 with CUDA graphs, float32: 4 rows and then 3 (a filler row) give the tokens
+    and per-row captures of eager ``generate`` on the same rows (a batch of the same size), and
+    each row's tokens equal its own single-row decode."""
+    lm = _lm(seed=5).to("cuda", torch.float32)
+    lm.generation_config.eos_token_id = None
+    dec = FastActionDecoder(lm, 7, max_prefix_len=40, batch_size=4)
+    assert dec.use_cuda_graphs
+    with ActivationCapture(lm.model.layers, "all") as cap:
+        for n_rows, seed in ((4, 0), (3, 10), (4, 20)):
+            emb = torch.cat([_emb(seed + i, 18) for i in range(n_rows)]).to("cuda")
+            cap.reset()
+            got = dec.generate(emb).cpu()
+            assert cap.passes == 7 and got.shape == (n_rows, 7)
+            rows = cap.collect_rows(range(n_rows))
+            for i in range(n_rows):
+                cap.reset()
+                assert torch.equal(got[i:i + 1], _eager(lm, emb[i:i + 1]).cpu()), (n_rows, i)
+                np.testing.assert_allclose(rows[i].astype(np.float32), cap.collect().astype(np.float32),
+                                           rtol=0, atol=2e-3)
