@@ -97,3 +97,32 @@ class Scripted:
         self.hold(12, gripper=1.0)
         here = self.env.eef_pos()
         self.goto(here + [0, 0, lift])
+
+
+def expert_run(env, reset_id: int, seed: int = 7, release_above: float = 0.0, max_steps: int = 360,
+               on_step=None, until=None):
+    """The scripted expert of ``env``'s task from init state ``reset_id`` (physics only), with
+    every placement released ``release_above`` m higher than the expert's own (0: as it places;
+    0.10: each object is let go 10 cm above its destination and falls onto it). ``on_step(t)``
+    after every step; ``until(expert) -> bool`` stops early. Returns the expert."""
+    import copy
+
+    from earlywarn.training.expert import ScriptedExpert
+
+    obs = env.reset(reset_id, seed)
+    ex = ScriptedExpert(env.inner, env.task.task_id)
+    plan = []
+    for skill in ex.plan:
+        skill = copy.copy(skill)
+        if release_above and getattr(skill, "place_z", None) is not None:
+            skill.place_z += release_above
+            skill.carry_z = max(skill.carry_z, skill.place_z + 0.05)
+        plan.append(skill)
+    ex.plan = plan
+    for t in range(max_steps):
+        obs, _, done, _ = env.step(ex.act(obs))
+        if on_step is not None:
+            on_step(t)
+        if done or (until is not None and until(ex)):
+            break
+    return ex

@@ -235,6 +235,21 @@ class LiberoEnv:
                         touch.setdefault(owner[b], set()).add("r")
         return [n for n in self.task.objects if len(touch.get(n, ())) == 2]
 
+    def finger_width(self) -> float:
+        """Mean absolute finger joint position (m): about 0.04 wide open, less as the fingers
+        close (0.0208 at LIBERO's start pose)."""
+        q = self.inner.sim.data.qpos
+        addr = getattr(self, "_finger_addr", None)
+        if addr is None:
+            m = self.inner.sim.model
+            addr = self._finger_addr = [m.get_joint_qpos_addr(j) for j in self.inner.robots[0].gripper.joints]
+        return float(np.mean([abs(q[a]) for a in addr]))
+
+    def destination(self, name: str) -> np.ndarray:
+        """World position (3,) of a goal destination: a region's site (``basket_1_contain_region``)
+        or an object's body (``plate_1``), as LIBERO's own predicate checks locate it."""
+        return np.array(self.inner.object_states_dict[name].get_geom_state()["pos"], dtype=np.float64)
+
     def eval_predicate(self, pred: list) -> bool:
         """Truth of one BDDL predicate in the current state (the success rule's own check)."""
         return bool(self.inner._eval_predicate(list(pred)))

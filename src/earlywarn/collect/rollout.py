@@ -9,7 +9,7 @@ Per control step ``t`` (after ``num_steps_wait`` warm-up steps)::
     disagreement = mean_dim var(policy.act_batch(noisy copies of img))  # never executed
     executed = response(action)                   # online warnings: none | noop | hold_last | abort
     obs, reward, done = env.step(executed)        # done = the task's success rule
-    events = detector.update(t, world state)      # wrong_object | drop | goal_drift
+    detector.update(t, world state)               # wrong_object | drop | goal_drift events
 
 An exception inside an episode fails the shard with a one-line :class:`RolloutError`; it is
 never recorded as a timeout (flaw 12). The shard is written by :class:`earlywarn.traces.writer.ShardWriter`
@@ -121,7 +121,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     instruction = task.instruction
     L, d = len(capture.layers), capture.d
     acts = np.zeros((max_steps, L, d), dtype=np.float16)
-    cols = {k: [] for k in ("t", "reward", "done", "event")}
+    cols = {k: [] for k in ("t", "reward", "done")}
     actions, executed_all, dis, warn_active, warn_onset, warn_score = [], [], [], [], [], []
     detector = EventDetector(task.targets, task.objects)
     preds = target_predicates(task.goal, task.targets)
@@ -156,17 +156,15 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
             if active and warnings.response == "abort":
                 aborted = True
                 executed = np.full(7, np.nan)        # nothing is executed at the abort step
-                reward, done, event = 0.0, False, None   # detector events only (abort_t marks it)
+                reward, done = 0.0, False                # nothing executed (abort_t marks it)
             else:
                 executed = respond(warnings.response, action, last_exec) if active else action
                 obs, reward, done, _info = env.step(executed)
                 last_exec = executed
-                evs = detector.update(t, read_state(env, preds))
-                event = ",".join(e["kind"] for e in evs) if evs else None
+                detector.update(t, read_state(env, preds))
             cols["t"].append(t)
             cols["reward"].append(float(reward))
             cols["done"].append(bool(done))
-            cols["event"].append(event)
             actions.append(action)
             executed_all.append(executed)
             if on_step:
@@ -192,7 +190,10 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         steps[c] = E[:, i]
     steps["reward"] = np.asarray(cols["reward"], np.float32)
     steps["done"] = np.asarray(cols["done"], bool)
-    steps["event"] = cols["event"]
+    at = {}                                   # a drop is confirmed after it settles, at its own step
+    for ev in sorted(detector.events, key=lambda e: e["t"]):
+        at[int(ev["t"])] = f"{at[int(ev['t'])]},{ev['kind']}" if int(ev["t"]) in at else ev["kind"]
+    steps["event"] = [at.get(int(t)) for t in cols["t"]]
     if use_dis:
         steps["disagreement"] = np.asarray(dis, np.float32)
     if warnings is not None:
