@@ -235,15 +235,36 @@ def _warn(response):
                           slot=1, response=response, layer=1)
 
 
-def test_noop_keeps_the_gripper_and_stops_the_arm(env, pol):
-    res = _episode(env, pol, max_steps=7, warnings=_warn("noop"))
+class Closing:
+    """The real (tiny) policy's actions with the gripper commanded closed (+1): a policy that
+    holds something. No-op must keep it closed, never send LIBERO's -1, which opens it (flaw 4)."""
+
+    def __init__(self, pol):
+        self.pol, self.image_size, self.policy_id = pol, pol.image_size, "closing"
+
+    def __getattr__(self, name):
+        return getattr(self.pol, name)
+
+    def act(self, img, ins, state=None):
+        a = np.array(self.pol.act(img, ins, state), dtype=np.float64)
+        a[6] = 1.0
+        return a
+
+
+def test_noop_keeps_a_closed_gripper_closed_and_stops_the_arm(env):
+    pol = Closing(tiny_policy(0))
+    widths = []
+    res = _episode(env, pol, max_steps=7, warnings=_warn("noop"),
+                   on_step=lambda t: widths.append(env.finger_width()))
     s = res.steps
     assert list(s["warning_active"]) == [False, True, True, True, False, False, False]
     act = s[[f"action_{i}" for i in range(7)]].to_numpy()
     exe = s[[f"executed_{i}" for i in range(7)]].to_numpy()
+    assert exe[0, 6] == 1.0                              # the gripper was closed before the warning
     for t in (1, 2, 3):
         assert np.all(exe[t, :6] == 0)
-        assert exe[t, 6] == exe[0, 6]                   # gripper unchanged, never forced to -1
+        assert exe[t, 6] == 1.0                          # kept closed, never forced to -1
+    assert widths[3] <= widths[0] + 1e-4                 # the fingers really stayed shut (real LIBERO)
     assert np.array_equal(exe[[0, 4, 5, 6]], act[[0, 4, 5, 6]])
     # ran to max_steps without success: a timeout at the last step, activations of every step
     assert res.row["n_steps"] == 7 and not res.row["success"] and not res.row["aborted"]

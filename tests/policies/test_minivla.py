@@ -87,16 +87,25 @@ def test_save_load_round_trip(pol, tmp_path):
     assert (tmp_path / "p.pt").read_bytes() == (tmp_path / "p2.pt").read_bytes()
 
 
-def test_action_norm_round_trip():
+def test_action_norm_maps_the_1st_and_99th_percentiles_to_plus_minus_one():
     rng = np.random.default_rng(0)
-    a = np.concatenate([rng.uniform(-0.3, 0.6, size=(500, 6)), rng.choice([-1.0, 1.0], size=(500, 1))], 1)
+    a = np.concatenate([rng.uniform(-0.3, 0.6, size=(500, 6)) * [1, 2, 3, 1, 0.5, 1],
+                        rng.choice([-1.0, 1.0], size=(500, 1))], 1)
     n = ActionNorm.fit(a)
+    lo, hi = np.quantile(a[:, :6], 0.01, axis=0), np.quantile(a[:, :6], 0.99, axis=0)   # independently
+    np.testing.assert_allclose(n.q01, lo)
+    np.testing.assert_allclose(n.q99, hi)
     x = n.normalize(a)
-    assert x.min() >= -1 and x.max() <= 1
-    inside = (a[:, :6] >= np.array(n.q01)) & (a[:, :6] <= np.array(n.q99))
+    expect = np.clip(2.0 * (a[:, :6] - lo) / (hi - lo) - 1.0, -1, 1)      # OpenVLA's bounds formula
+    np.testing.assert_allclose(x[:, :6], expect)
+    edges = np.stack([lo, (lo + hi) / 2, hi, hi + 1.0])                     # q01, midpoint, q99, beyond
+    e = n.normalize(np.c_[edges, np.ones(4)])[:, :6]
+    np.testing.assert_allclose(e, [[-1] * 6, [0] * 6, [1] * 6, [1] * 6], atol=1e-12)
+    inside = (a[:, :6] >= lo) & (a[:, :6] <= hi)
     back = n.unnormalize(x)
     assert np.allclose(back[:, :6][inside], a[:, :6][inside])
     assert np.array_equal(back[:, 6], a[:, 6])
+    assert n.unnormalize(np.array([[0, 0, 0, 0, 0, 0, -0.2]]))[0, 6] == -1.0   # gripper binarised
 
 
 def test_make_policy_loads_checkpoint(pol, tmp_path):
