@@ -298,3 +298,24 @@ def test_a_mug_let_go_high_over_the_table_is_a_drop_within_5_steps(mugs):
     drops = [e for e in det.events if e["kind"] == "drop"]
     assert [e["object"] for e in drops] == [mug]
     assert t_open <= left <= drops[0]["t"] <= left + 5, (t_open, left, drops)
+
+
+def _default_tasks():
+    from earlywarn.config import load_config
+    return load_config()["env"]["tasks"]
+
+
+@pytest.mark.libero
+@pytest.mark.parametrize("task", _default_tasks())
+def test_the_experts_own_episodes_raise_no_false_drop_or_wrong_object(task):
+    """On every task of the default study the expert's grasps, carries and placements (init
+    state 0) raise no wrong_object, and a drop only for an object that ends outside its goal."""
+    from earlywarn.collect.env import LiberoEnv
+    env = LiberoEnv(tiny_config(tasks=(task,)), task_id=task, render=False)
+    try:
+        events, log, _ = _expert_events(env, 0)
+    finally:
+        env.close()
+    assert not [e for e in events if e["kind"] == "wrong_object"], events
+    for ev in (e for e in events if e["kind"] == "drop"):
+        assert not log[-1].placed.get(ev["object"], False), ev
