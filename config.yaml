@@ -25,9 +25,15 @@ env:
   max_steps: 520
   num_steps_wait: 10
   render_backend: egl         # egl | osmesa
+  render:                     # agentview rendering (docs/rollout.md); upstream: 4, false, 0
+    multisample: 0            # MuJoCo offsamples (LIBERO's models: 4)
+    frustum_cull: true        # skip geoms outside the camera's view (bit-identical images)
+    mesh_cell: 0.004          # visual-mesh vertex clustering grid, metres (0 = original meshes)
+  observables: [agentview_image, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos]   # or all
 
 # Rollout collections: each makes one shard per (shift, task) at its seed over init states
-# [resets[0], resets[1]).
+# [resets[0], resets[1]). Action disagreement is computed only on the shards its tables read
+# (disagreement: auto = fit.shift of the collections a protocol evaluates; or a list of shifts).
 collections:
   main:  {seed: 7, resets: [0, 20],  shifts: [clean, occlusion, jitter, color]}
   test:  {seed: 8, resets: [20, 40], shifts: [clean, occlusion, jitter, color]}

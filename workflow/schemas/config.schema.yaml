@@ -106,6 +106,47 @@ properties:
         type: string
         enum: [egl, osmesa]
         default: egl
+      render:
+        description: >-
+          how the agentview camera is rendered (earlywarn.collect.render; docs/rollout.md). Demos,
+          training rollouts and study rollouts all render with these settings, and every shard's
+          manifest records them. None changes the simulation. Upstream LIBERO / OpenVLA renders with
+          multisample 4, frustum_cull false, mesh_cell 0
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          multisample:
+            description: >-
+              MuJoCo vis.quality.offsamples, samples per pixel for edge antialiasing (LIBERO's models
+              ask for 4; 0 = one sample per pixel, which costs ~35% less per rendered step)
+            type: integer
+            minimum: 0
+            maximum: 16
+            default: 0
+          frustum_cull:
+            description: >-
+              leave out of each frame the geoms whose bounding sphere is outside the camera's view
+              (exact: bit-identical images; turned off automatically for models with shadow-casting
+              lights or reflective planes)
+            type: boolean
+            default: true
+          mesh_cell:
+            description: >-
+              vertex-clustering grid of the visual-only meshes, in metres (0 = the original meshes);
+              4 mm is about 0.6 px at the table at 128 px and keeps about half of a scene's triangles
+            type: number
+            minimum: 0
+            maximum: 0.05
+            default: 0.004
+      observables:
+        description: >-
+          robosuite observables computed at each step (all = robosuite's full set); the default is
+          what the study reads: the agentview image and the mini-VLA's proprio keys
+        oneOf:
+          - {type: string, enum: [all]}
+          - {type: array, items: {type: string}, minItems: 1, uniqueItems: true}
+        default: [agentview_image, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos]
   collections:
     description: >-
       rollout collections by name; each makes one shard per (shift, task) at its own seed over
@@ -136,6 +177,15 @@ properties:
           minItems: 1
           uniqueItems: true
           items: {type: string, enum: [clean, occlusion, jitter, color]}
+        disagreement:
+          description: >-
+            shifts of this collection whose rollouts compute action disagreement (with
+            disagreement.enabled): auto = fit.shift if some protocol evaluates on this collection
+            (the only place a table reads it), else none; or an explicit list of its shifts
+          oneOf:
+            - {type: string, enum: [auto]}
+            - {type: array, items: {type: string, enum: [clean, occlusion, jitter, color]}, uniqueItems: true}
+          default: auto
   shift:
     description: the visual shifts' common settings
     type: object
@@ -177,7 +227,9 @@ properties:
     default: {}
     properties:
       enabled:
-        description: compute disagreement at every step of every collection
+        description: >-
+          compute disagreement at every step of the shards that collections.<name>.disagreement
+          selects (false: nowhere)
         type: boolean
         default: true
       samples:

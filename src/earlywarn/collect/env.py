@@ -10,7 +10,11 @@ Usage::
 
 Only the cameras the policy reads are rendered (``camera_names=["agentview"]``). The render
 backend (``env.render_backend``: egl | osmesa) is set through ``MUJOCO_GL`` and
-``PYOPENGL_PLATFORM`` before mujoco is first imported.
+``PYOPENGL_PLATFORM`` before mujoco is first imported. ``env.render`` (multisampling, frustum
+culling, visual-mesh simplification: :mod:`earlywarn.collect.render`) is applied to every model
+the hard reset compiles, before its render context uploads it; ``env.observables`` lists the
+robosuite observables that are computed (the rest are disabled; ``all`` keeps robosuite's).
+Neither changes the simulation.
 """
 from __future__ import annotations
 
@@ -22,10 +26,17 @@ from typing import Any
 
 import numpy as np
 
+from earlywarn.collect.render import FrustumCuller, RenderSettings, cull_blockers, simplify_model_meshes
+
 #: dummy action of the upstream evaluation's wait steps (zero motion, gripper open)
 DUMMY_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
 CAMERA = "agentview"
 IMAGE_KEY = f"{CAMERA}_image"
+
+
+#: what the study reads from an observation: the policy camera and the mini-VLA's proprio keys
+#: (``earlywarn.policies.minivla.policy.PROPRIO_KEYS``); the default of ``env.observables``
+STUDY_OBSERVABLES = (IMAGE_KEY, "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
 
 class EnvError(RuntimeError):
@@ -111,9 +122,18 @@ class LiberoEnv:
     camera_size : override of ``env.camera_size`` (rendered side, pixels).
     render : render the policy camera into the observation (``False``: physics only, for
         scripted tests of the detectors; ``obs`` then has no image).
+    settings : override of ``env.render`` (:class:`~earlywarn.collect.render.RenderSettings`).
+    observables : override of ``env.observables`` (a list of robosuite observable names, or
+        ``"all"``).
+
+    Attributes
+    ----------
+    render_info : dict of the last reset: the settings, ``culling`` (on, or why it is off) and
+        the visual-mesh triangle counts before and after simplification.
     """
 
-    def __init__(self, cfg: dict, task_id: int, camera_size: int | None = None, render: bool = True):
+    def __init__(self, cfg: dict, task_id: int, camera_size: int | None = None, render: bool = True,
+                 settings: RenderSettings | None = None, observables=None):
         ecfg = cfg["env"]
         configure_rendering(ecfg["render_backend"])
         self.suite = ecfg["suite"]
@@ -122,6 +142,9 @@ class LiberoEnv:
         self.num_steps_wait = int(ecfg["num_steps_wait"])
         self.max_steps = int(ecfg["max_steps"])
         self.render = bool(render)
+        self.settings = settings or RenderSettings.from_config(ecfg)
+        self.observables = observables if observables is not None else ecfg.get("observables", list(STUDY_OBSERVABLES))
+        self.render_info: dict = {}
         from libero.libero import get_libero_path
         from libero.libero.envs import OffScreenRenderEnv
 
@@ -140,6 +163,15 @@ class LiberoEnv:
             raise EnvError(f"env: cannot build LIBERO task {self.suite}/{task_id} "
                            f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {type(err).__name__}: {err}") from err
         inner = self._env.env
+        self._check_observables(inner)
+        if self.observables != "all":
+            # once, here: set_enabled resets the observable's sampling clock, and every hard reset
+            # resets all of them anyway (the Observable objects and their flags persist), so the
+            # kept ones sample at the same substep as with robosuite's full set
+            keep = set(self.observables)
+            for name, ob in inner._observables.items():
+                ob.set_enabled(name in keep)
+        self._hook_model(inner)
         prob = inner.parsed_problem
         movable = list(inner.objects_dict)
         targets, regions = goal_targets(prob["goal_state"], movable)
@@ -148,6 +180,51 @@ class LiberoEnv:
             bddl_file=self.bddl_file, goal=[list(p) for p in prob["goal_state"]], objects=movable,
             fixtures=list(inner.fixtures_dict), regions=sorted(prob["regions"]), targets=targets,
             goal_regions=regions, n_init_states=len(self.init_states))
+
+    # -- render settings and observables ------------------------------------------------
+    def _check_observables(self, inner) -> None:
+        if self.observables == "all":
+            return
+        names = list(inner._observables)
+        if not self.render:
+            names.append(IMAGE_KEY)        # not built without a camera; fine to list
+        bad = [o for o in self.observables if o not in names]
+        if bad:
+            raise EnvError(f"env.observables has {bad[0]!r}, which task {self.suite}/{self.task_id} does not "
+                           f"have (allowed values: all, or some of {', '.join(names)})")
+
+    def _hook_model(self, inner) -> None:
+        """Apply ``settings`` to every model the robosuite env compiles (hard resets call
+        ``_initialize_sim``; its render context is made afterwards, in ``_reset_internal``)."""
+        init = inner._initialize_sim
+        st = self.settings
+
+        def initialize_sim(*args, **kwargs):
+            init(*args, **kwargs)
+            m = inner.sim.model._model
+            m.vis.quality.offsamples = st.multisample
+            info = {**st.to_dict(), "faces_before": None, "faces_after": None}
+            if st.mesh_cell > 0:
+                info.update(simplify_model_meshes(m, st.mesh_cell))
+            self.render_info = info
+        inner._initialize_sim = initialize_sim
+
+    def _after_reset(self) -> None:
+        """Per hard reset: the observables switch, and culling on the new render context."""
+        inner = self._env.env
+        if not self.render:
+            return
+        sim = inner.sim
+        ctx = sim._render_context_offscreen
+        why = cull_blockers(sim.model._model)
+        if not self.settings.frustum_cull:
+            self.render_info["culling"] = "off"
+        elif why:
+            self.render_info["culling"] = f"off ({why[0]})"
+        else:
+            culler = FrustumCuller(sim.model._model, sim.data._data, ctx.vopt)
+            self.render_info["culling"] = "on" if culler.install(ctx) else "off (no hidden geom group)"
+            self._culler = culler
 
     # -- context manager: close always ------------------------------------------------
     def __enter__(self) -> "LiberoEnv":
@@ -178,6 +255,7 @@ class LiberoEnv:
             raise EnvError(f"env: reset {reset_id} is out of range (task has {len(self.init_states)} init states)")
         self._env.seed(int(seed))
         self._env.reset()           # hard reset: the sim is rebuilt, no state carries over
+        self._after_reset()
         self._gt = None
         obs = self._env.set_init_state(self.init_states[reset_id])
         if warmup:
