@@ -1,21 +1,31 @@
-"""Rollout overhead: ms per control step of the bare simulator vs the full closed loop, one run.
+"""Rollout step cost: where one control step's time goes, and what the render settings save.
 
-    MUJOCO_GL=egl nice -n 10 .venv/bin/python benchmarks/rollout.py [--steps 40] [--rounds 3]
+    taskset -c 1 nice -n 5 env MUJOCO_GL=egl PYOPENGL_PLATFORM=egl OMP_NUM_THREADS=1 LP_NUM_THREADS=0 \\
+        .venv/bin/python benchmarks/rollout.py [--tasks 0 1 2 3 4] [--steps 40] [--rounds 3]
 
-* **bare**: ``env.step(action)`` with the 128 px agentview render (what any LIBERO evaluation
-  pays), replaying the executed actions of the full loop from the same init state;
-* **full**: the rollout loop of ``earlywarn.collect.rollout.run_episode``: policy ``prepare`` + occlusion
-  shift + ``act`` with every decoder layer's ``mlp.down_proj`` input captured (fp16) + env step
-  and render + failure detectors + per-step records, plus the writer's per-episode save
-  (``ShardWriter.add_episode``) spread over the episode's steps.
+For each task, ``--rounds`` rounds, each running four configurations back to back in ONE
+``LiberoEnv`` (one GL context; :meth:`~earlywarn.collect.env.LiberoEnv.configure` switches the
+settings, the next hard reset applies them), so that load from other processes hits all alike:
 
-Per-step time is measured between consecutive steps (resets excluded), median over ``--rounds``
-alternating bare/full episodes so that load from other processes hits both alike. Policies: the
-small test policy of the rollout tests (``tests/helpers_rollout.tiny_policy``, the acceptance
-target: full ≤ 1.5× bare), the default study's committed checkpoint
-(``resources/minivla/policy.pt``) when it exists, and the largest mini-VLA architecture
-(``MiniVLAConfig()`` defaults, untrained weights); ``--disagreement`` adds a row with the 3
-extra policy calls per step of the committed policy (batched ``act_batch``).
+* **full + dis**: the rollout loop (``earlywarn.collect.rollout.run_episode``) with the study's
+  render settings (``env.render``, ``env.observables`` of ``config.yaml``), the committed
+  mini-VLA (or the tiny test policy without it), the occlusion shift, every layer captured, the
+  failure detectors, action disagreement (``--samples`` noisy copies, one batched decode with
+  the policy's own image), and the writer's per-episode save spread over the steps;
+* **full**: the same without disagreement (plain ``act``);
+* **bare**: ``env.step`` alone with the study's render settings, replaying the executed
+  actions of the full + dis episode from the same init state;
+* **bare LIBERO**: the same replay with LIBERO's own rendering (multisample 4, no culling,
+  original meshes, robosuite's full observable set) -- what "today's default" rendered.
+
+Component times are measured by wrapping the calls the loop makes (``env.step``, the camera
+render inside it, ``policy.prepare``/``act``/``act_with_samples``, ``capture.collect``,
+``read_state`` + ``EventDetector.update``, ``ShardWriter.add_episode``); ``physics`` is
+``env.step`` minus its render; ``disagreement`` is the batched call minus the full run's
+``act``; ``other`` is the rest of the step (shift, noise draw, records). A step's time is the
+mean interval between consecutive steps (resets excluded); each figure is the median over
+rounds. Bare replays also give the CPU time per step (all threads of the process) and the
+pixel change of the study's frames against LIBERO's (the simulator states are identical).
 """
 from __future__ import annotations
 
@@ -33,82 +43,248 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from helpers_rollout import tiny_config, tiny_policy  # noqa: E402
+from helpers_rollout import tiny_policy  # noqa: E402
+
+UPSTREAM = {"multisample": 4, "frustum_cull": False, "mesh_cell": 0.0}
+PARTS = ("physics", "render", "policy", "disagreement", "capture", "detectors", "writer", "other")
 
 
-def _bare(env, actions, reset_id, seed):
-    env.reset(reset_id, seed)
-    stamps = []
-    for a in actions:
-        env.step(a)
-        stamps.append(time.perf_counter())
-    return float(np.median(np.diff(stamps))) * 1e3
+class Timer:
+    """Accumulated seconds per name; ``wrap(obj, attr, name)`` times every call of a method."""
+
+    def __init__(self):
+        self.t: dict = {}
+        self.undo: list = []
+
+    def add(self, name, dt):
+        self.t[name] = self.t.get(name, 0.0) + dt
+
+    def wrap(self, obj, attr, name):
+        own = attr in vars(obj)            # module/class attribute, or set on the instance
+        f = getattr(obj, attr)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return f(*a, **k)
+            finally:
+                self.add(name, time.perf_counter() - t0)
+        setattr(obj, attr, timed)
+        self.undo.append((obj, attr, f, own))
+
+    def restore(self):
+        for obj, attr, f, own in reversed(self.undo):
+            if own:
+                setattr(obj, attr, f)
+            else:
+                delattr(obj, attr)
+        self.undo.clear()
 
 
-def _full(env, policy, shift, writer, max_steps, reset_id, seed, disagreement):
+def _time_render_on_reset(env, timer):
+    """After every reset of ``env``, time the new sim's camera render (sim.render)."""
+    reset = env.reset
+
+    def timed_reset(*a, **k):
+        out = reset(*a, **k)
+        timer.wrap(env.inner.sim, "render", "render")
+        return out
+    env.reset = timed_reset
+
+
+def full_episode(env, policy, shift, writer, steps, reset_id, seed, dis):
+    """One instrumented run_episode; returns per-step seconds per part, executed actions."""
+    import earlywarn.collect.rollout as ro
+    from earlywarn.collect.detectors import EventDetector
     from earlywarn.policies.capture import ActivationCapture
-    from earlywarn.collect.rollout import run_episode
+
+    tm = Timer()
     stamps = []
-    with ActivationCapture(policy.decoder_layers(), "all") as cap:
-        res = run_episode(env, policy, shift, cap, reset_id=reset_id, seed=seed, max_steps=max_steps,
-                          disagreement=disagreement, on_step=lambda t: stamps.append(time.perf_counter()))
+    _time_render_on_reset(env, tm)
+    tm.wrap(env, "step", "step")
+    tm.wrap(policy, "prepare", "prepare")
+    tm.wrap(policy, "act", "act")
+    tm.wrap(policy, "act_with_samples", "act_with_samples")
+    tm.wrap(type(shift), "__call__", "shift")
+    for f in ("shift_rng", "noisy_copies", "disagreement_score"):
+        tm.wrap(ro, f, "noise")
+    tm.wrap(ro, "read_state", "detectors")
+    tm.wrap(EventDetector, "update", "detectors")
+    try:
+        with ActivationCapture(policy.decoder_layers(), "all") as cap:
+            tm.wrap(cap, "collect", "capture")
+            res = ro.run_episode(env, policy, shift, cap, reset_id=reset_id, seed=seed, max_steps=steps,
+                                 disagreement=dis, on_step=lambda t: stamps.append(time.perf_counter()))
+    finally:
+        tm.restore()
+        del env.reset
+    n = len(stamps)
     t0 = time.perf_counter()
     res.steps["episode_id"] = "bench"
     writer.add_episode(reset_id, res.row, res.steps, res.acts)
-    t_write = (time.perf_counter() - t0) * 1e3
-    per_step = float(np.median(np.diff(stamps))) * 1e3 + t_write / len(stamps)
+    t_write = time.perf_counter() - t0
+    per = {k: v / n for k, v in tm.t.items()}
+    step = (stamps[-1] - stamps[0]) / (n - 1) + t_write / n
+    # the first step's calls happen before the first stamp: scale the sums to the n-1 intervals
+    scale = (n - 1) / n
+    parts = {"render": per.get("render", 0) * scale,
+             "physics": (per.get("step", 0) - per.get("render", 0)) * scale,
+             "policy": (per.get("prepare", 0) + per.get("shift", 0) + per.get("act", 0)) * scale,
+             "policy+dis": (per.get("prepare", 0) + per.get("shift", 0) + per.get("act_with_samples", 0)
+                            + per.get("noise", 0)) * scale,
+             "capture": per.get("capture", 0) * scale,
+             "detectors": per.get("detectors", 0) * scale,
+             "writer": t_write / n, "step": step}
     executed = res.steps[[f"executed_{i}" for i in range(7)]].to_numpy(np.float64)
-    return per_step, executed, t_write / len(stamps), cap.layers
+    return parts, executed
+
+
+def bare_episode(env, actions, reset_id, seed):
+    """Replay ``actions``: (wall s/step, cpu s/step, frames)."""
+    env.reset(reset_id, seed)
+    stamps, cpu, frames = [], [], []
+    c0 = time.process_time()
+    for a in actions:
+        obs, *_ = env.step(a)
+        stamps.append(time.perf_counter())
+        frames.append(obs["agentview_image"])
+    cpu = (time.process_time() - c0) / len(actions)
+    return float(np.mean(np.diff(stamps))), cpu, frames
+
+
+SWEEP = [("LIBERO (4, no cull, original meshes, all observables)", UPSTREAM, "all"),
+         ("+ study observables", UPSTREAM, None),
+         ("+ multisample 0", {**UPSTREAM, "multisample": 0}, None),
+         ("+ frustum cull", {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.0}, None),
+         ("+ mesh_cell 2 mm", {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.002}, None),
+         ("+ mesh_cell 4 mm", {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.004}, None),
+         ("+ mesh_cell 6 mm", {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.006}, None)]
+
+
+def sweep(a, pol):
+    """Bare replays of one policy-driven action sequence per task under each setting of
+    :data:`SWEEP`, interleaved in ``--rounds`` rounds: ms/step, CPU ms/step, pixels changed vs
+    LIBERO's frames."""
+    from earlywarn.collect.env import LiberoEnv
+    from earlywarn.collect.render import RenderSettings
+    from earlywarn.collect.shifts import Shift
+    from earlywarn.config import load_config
+    from earlywarn.policies.capture import ActivationCapture
+    import earlywarn.collect.rollout as ro
+
+    print("\nsettings one by one (bare step replaying the policy's executed actions; median of rounds):")
+    print(f"{'task':>4s} {'setting':52s} {'ms/step':>8s} {'cpu ms':>7s} {'ratio':>6s} {'px changed':>10s} {'mean|d|':>8s}")
+    for task in a.tasks:
+        cfg = load_config(overrides={"env": {"tasks": [task], "camera_size": a.size, "max_steps": a.steps}})
+        study_obs = cfg["env"]["observables"]
+        res = {name: [] for name, _, _ in SWEEP}
+        with LiberoEnv(cfg, task, camera_size=a.size) as env:
+            with ActivationCapture(pol.decoder_layers(), "all") as cap:
+                ep = ro.run_episode(env, pol, Shift("occlusion", 0.35, 7, task), cap, reset_id=0, seed=7,
+                                    max_steps=a.steps)
+            actions = ep.steps[[f"executed_{i}" for i in range(7)]].to_numpy(np.float64)
+            for r in range(a.rounds):
+                ref = None
+                for name, st, ob in SWEEP:
+                    env.configure(settings=RenderSettings(**st), observables=ob or study_obs)
+                    w, c, frames = bare_episode(env, actions, 0, 7)
+                    if ref is None:
+                        ref = frames
+                    d = np.stack([np.abs(x.astype(np.int16) - y.astype(np.int16)) for x, y in zip(frames, ref)])
+                    res[name].append((w, c, float((d.max(-1) > 0).mean()), float(d.mean())))
+        base = np.median([x[0] for x in res[SWEEP[0][0]]])
+        for name, _, _ in SWEEP:
+            w, c, pc, pm = (float(np.median([x[i] for x in res[name]])) for i in range(4))
+            print(f"{task:4d} {name:52s} {w * 1e3:8.1f} {c * 1e3:7.1f} {w / base:5.2f}x {pc * 100:9.1f}% {pm:8.2f}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--samples", type=int, default=3, help="disagreement samples")
     ap.add_argument("--size", type=int, default=128, help="agentview side (px)")
-    ap.add_argument("--disagreement", action="store_true", help="also time 3 extra policy calls/step")
+    ap.add_argument("--sweep", action="store_true",
+                    help="also: bare step and pixel change of each render setting on its own")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     from earlywarn.collect.env import LiberoEnv
-    from earlywarn.policies.minivla.policy import MiniVLA
+    from earlywarn.collect.render import RenderSettings
     from earlywarn.collect.shifts import Shift
+    from earlywarn.config import REPO_ROOT, load_config
+    from earlywarn.policies.minivla.policy import MiniVLA
     from earlywarn.traces.writer import ShardWriter
 
-    cfg = tiny_config(max_steps=a.steps)
-    from earlywarn.config import REPO_ROOT
-
-    policies = {"tiny test policy": tiny_policy(0)}
     committed = REPO_ROOT / "resources" / "minivla" / "policy.pt"
-    main_name = "mini-VLA (committed)" if committed.exists() else "mini-VLA 6x512 (untrained)"
-    if committed.exists():
-        policies[main_name] = MiniVLA.load(committed)
-    policies["mini-VLA 6x512 (untrained)"] = MiniVLA.build_untrained(0)
-    variants = [(name, pol, None) for name, pol in policies.items()]
-    if a.disagreement:
-        variants.append((f"{main_name} + disagreement(3)", policies[main_name],
-                         {"enabled": True, "samples": 3, "sigma": 5.1}))
-    shift = Shift("occlusion", 0.35, seed=7, task=0)
-    rows = []
-    with LiberoEnv(cfg, 0, camera_size=a.size) as env, tempfile.TemporaryDirectory() as tmp:
-        for name, pol, dis in variants:
-            writer = ShardWriter(Path(tmp) / name / "out", Path(tmp) / name / "partial", {}, 
-                                 list(range(pol.n_layers)), log=lambda m: None)
-            bare, full, wr = [], [], []
+    pol = MiniVLA.load(committed) if committed.exists() else tiny_policy(0)
+    pname = f"mini-VLA {pol.sha256[:8]}" if committed.exists() else "tiny test policy"
+    dis = {"enabled": True, "samples": a.samples, "sigma": 5.1}
+    study = None
+    out = []
+    for task in a.tasks:
+        cfg = load_config(overrides={"env": {"tasks": [task], "camera_size": a.size, "max_steps": a.steps}})
+        study = RenderSettings.from_config(cfg["env"])
+        obs_study = cfg["env"]["observables"]
+        shift = Shift("occlusion", 0.35, seed=7, task=task)
+        rounds = []
+        with LiberoEnv(cfg, task, camera_size=a.size) as env, tempfile.TemporaryDirectory() as tmp:
+            writer = ShardWriter(Path(tmp) / "out", Path(tmp) / "partial", {}, list(range(pol.n_layers)),
+                                 log=lambda m: None)
             for r in range(a.rounds):
-                f, executed, w, layers = _full(env, pol, shift, writer, a.steps, r, 7, dis)
-                bare.append(_bare(env, executed, r, 7))
-                full.append(f)
-                wr.append(w)
-            rows.append((name, pol.n_layers, pol.mlp_dim, float(np.median(bare)), float(np.median(full)),
-                         float(np.median(wr))))
-    print(f"rollout benchmark: LIBERO-10 task 0, {a.size}px agentview, {a.steps} steps x {a.rounds} "
-          f"rounds, torch threads 1, MUJOCO_GL={os.environ['MUJOCO_GL']}")
-    print(f"{'policy':38s} {'layers x d':>10s} {'bare ms/step':>13s} {'full ms/step':>13s} "
-          f"{'(writer)':>9s} {'ratio':>6s}")
-    for name, L, d, b, f, w in rows:
-        print(f"{name:38s} {f'{L} x {d}':>10s} {b:13.1f} {f:13.1f} {w:9.2f} {f / b:6.2f}x")
-    goal = rows[0][4] / rows[0][3]
-    print(f"goal (tiny test policy): full <= 1.5x bare: {'met' if goal <= 1.5 else 'NOT met'} ({goal:.2f}x)")
+                env.configure(settings=study, observables=obs_study)
+                fd, executed = full_episode(env, pol, shift, writer, a.steps, r, 7, dis)
+                fn, _ = full_episode(env, pol, shift, writer, a.steps, r, 7, None)
+                bw, bc, frames = bare_episode(env, executed, r, 7)
+                info = dict(env.render_info)
+                env.configure(settings=RenderSettings(**UPSTREAM), observables="all")
+                uw, uc, uframes = bare_episode(env, executed, r, 7)
+                d = np.stack([np.abs(x.astype(np.int16) - y.astype(np.int16)) for x, y in zip(frames, uframes)])
+                rounds.append({"full_dis": fd, "full": fn, "bare": bw, "bare_cpu": bc, "lib": uw, "lib_cpu": uc,
+                               "pix_mean": float(d.mean()), "pix_changed": float((d.max(-1) > 0).mean()),
+                               "faces": (info.get("faces_before"), info.get("faces_after")),
+                               "culling": info.get("culling")})
+        med = lambda f: float(np.median([f(x) for x in rounds]))  # noqa: E731
+        fd = {k: med(lambda x, k=k: x["full_dis"][k]) for k in rounds[0]["full_dis"]}
+        fn = {k: med(lambda x, k=k: x["full"][k]) for k in rounds[0]["full"]}
+        parts = {"physics": fd["physics"], "render": fd["render"], "policy": fn["policy"],
+                 "disagreement": fd["policy+dis"] - fn["policy"], "capture": fd["capture"],
+                 "detectors": fd["detectors"], "writer": fd["writer"]}
+        parts["other"] = fd["step"] - sum(parts.values())
+        out.append({"task": task, "parts": parts, "step_dis": fd["step"], "step": fn["step"],
+                    "bare": med(lambda x: x["bare"]), "bare_cpu": med(lambda x: x["bare_cpu"]),
+                    "lib": med(lambda x: x["lib"]), "lib_cpu": med(lambda x: x["lib_cpu"]),
+                    "pix_mean": med(lambda x: x["pix_mean"]), "pix_changed": med(lambda x: x["pix_changed"]),
+                    "faces": rounds[0]["faces"], "culling": rounds[0]["culling"]})
+        print(f"[task {task} done]", flush=True)
+
+    threads = {k: os.environ.get(k, "unset") for k in ("OMP_NUM_THREADS", "LP_NUM_THREADS", "MUJOCO_GL")}
+    print(f"\nrollout step cost: LIBERO-10, {a.size}px agentview, {a.steps} steps x {a.rounds} rounds per task, "
+          f"occlusion 0.35, policy {pname} ({pol.n_layers} x {pol.mlp_dim} captured), torch threads 1, {threads}")
+    print(f"study render settings: {study.to_dict()}, observables: study's; LIBERO's: {UPSTREAM}, all observables")
+    print("\nfractions of one full step with disagreement (ms/step in brackets):")
+    print(f"{'task':>4s} " + " ".join(f"{p:>14s}" for p in PARTS) + f" {'step ms':>8s}")
+    for o in out:
+        s = o["step_dis"]
+        print(f"{o['task']:4d} " + " ".join(f"{o['parts'][p] / s:6.2f} ({o['parts'][p] * 1e3:5.1f})" for p in PARTS)
+              + f" {s * 1e3:8.1f}")
+    print("\nms/step: bare LIBERO render | bare study render | ratio | full | full+dis | full/bare | full+dis/bare "
+          "| cpu ms bare LIBERO, study | pixels changed (mean |diff|/255) | visual faces kept | culling")
+    for o in out:
+        print(f"task {o['task']}: {o['lib'] * 1e3:6.1f} | {o['bare'] * 1e3:6.1f} | {o['bare'] / o['lib']:.2f}x | "
+              f"{o['step'] * 1e3:6.1f} | {o['step_dis'] * 1e3:6.1f} | {o['step'] / o['bare']:.2f}x | "
+              f"{o['step_dis'] / o['bare']:.2f}x | {o['lib_cpu'] * 1e3:5.1f}, {o['bare_cpu'] * 1e3:5.1f} | "
+              f"{o['pix_changed'] * 100:4.1f}% ({o['pix_mean']:.2f}) | {o['faces'][1]}/{o['faces'][0]} | {o['culling']}")
+    if a.sweep:
+        sweep(a, pol)
+    t4 = [o for o in out if o["task"] == 4]
+    if t4:
+        o = t4[0]
+        print(f"\ngoal 1 (task 4): bare study step <= 0.6x LIBERO's: {o['bare'] / o['lib']:.2f}x "
+              f"({'met' if o['bare'] / o['lib'] <= 0.6 else 'NOT met'})")
+        print(f"goal 2 (task 4): full loop + disagreement <= 1.3x bare study step: {o['step_dis'] / o['bare']:.2f}x "
+              f"({'met' if o['step_dis'] / o['bare'] <= 1.3 else 'NOT met'}); without disagreement "
+              f"{o['step'] / o['bare']:.2f}x")
     return 0
 
 

@@ -25,7 +25,8 @@ TARGET = "results/rollouts/minivla/clean/task0/seed7"
 DATA = ["episodes.parquet", "steps.parquet"]
 TINY = {
     "env": {"tasks": [0], "camera_size": 64, "max_steps": 20, "num_steps_wait": 2},
-    "collections": {"main": {"seed": 7, "resets": [0, 2], "shifts": ["clean", "occlusion"]}},
+    "collections": {"main": {"seed": 7, "resets": [0, 2], "shifts": ["clean", "occlusion"],
+                             "disagreement": ["clean"]}},     # the target shard takes the batched path
     "disagreement": {"enabled": True, "samples": 2},
 }
 GL = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
@@ -71,8 +72,12 @@ def test_snakemake_rollout_tiny_config(work, sm_shard):
     # a failed episode always has a failure time and kind (untrained policy: no success)
     failed = eps[~eps["success"]]
     assert failed["failure_kind"].isin(trace.FAILURE_KINDS).all() and failed["failure_t"].notna().all()
+    assert np.isfinite(steps["disagreement"]).all() and (steps["disagreement"] >= 0).all()
     m = sh.manifest
     assert m["config"]["env"]["max_steps"] == 20 and m["resets"] == [0, 1]
+    assert m["config"]["env"]["render"] == {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.004}
+    assert m["config"]["env"]["observables"][0] == "agentview_image"
+    assert m["config"]["disagreement"]["enabled"] is True         # resolved for this shard
     assert m["checkpoint_sha256"] and m["git"]["commit"] and m["versions"]["robosuite"]
     assert (work / "logs/rollout/minivla/clean/task0/seed7.log").read_text().count("reset ") == 2
     assert not (work / "results/rollouts/.partial/minivla/clean/task0/seed7").exists()
@@ -84,6 +89,12 @@ def test_snakemake_rollout_tiny_config(work, sm_shard):
     dry = _snakemake(work, "-n", TARGET, "--config", "shift={strength: 0.2}")
     assert dry.returncode == 0 and "rule rollout" in dry.stdout + dry.stderr, dry.stdout
     assert "Nothing to be done" not in dry.stdout + dry.stderr
+    # a render setting reruns it; so does dropping disagreement from this shard's collection
+    dry = _snakemake(work, "-n", TARGET, "--config", "env={render: {mesh_cell: 0.0}}")
+    assert dry.returncode == 0 and "rule rollout" in dry.stdout + dry.stderr, dry.stdout
+    dry = _snakemake(work, "-n", TARGET, "--config",
+                     "collections={main: {seed: 7, resets: [0, 2], shifts: [clean, occlusion], disagreement: []}}")
+    assert dry.returncode == 0 and "rule rollout" in dry.stdout + dry.stderr, dry.stdout
 
 
 def test_parse_time_errors_name_the_key(work, tmp_path):
@@ -123,9 +134,10 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
     is finished and the second is under way, rerun, and compare with the Snakemake run."""
     from earlywarn.config import deep_merge, load_config
     base = yaml.safe_load((REPO / "config.yaml").read_text())
+    from earlywarn.collect.rollout import shard_config
     cfg = load_config(deep_merge(base, yaml.safe_load((work / "tiny.yaml").read_text())))
     out, partial = tmp_path / "shard", tmp_path / ".partial" / "shard"
-    spec = json.dumps({"config": cfg, "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],
+    spec = json.dumps({"config": shard_config(cfg, "clean", 7), "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],
                        "out": str(out), "partial": str(partial)})
     cmd = [sys.executable, "-m", "earlywarn.collect.job", "--spec", spec, "--no-progress"]
     logf = tmp_path / "killed.log"

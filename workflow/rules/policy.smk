@@ -11,7 +11,7 @@ rule demos:
         DEMOS,
     params:
         cfg=subset(EW, ["demos", "env.suite", "env.camera_size", "env.max_steps", "env.num_steps_wait",
-                        "train.model.image_size"]),
+                        "env.render", "env.observables", "train.model.image_size"]),
     log:
         f"{LOGS}/policy/demos_task{{task}}_part{{part}}.log",
     threads: 1

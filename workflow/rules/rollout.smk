@@ -12,7 +12,9 @@ rule rollout:
     output:
         directory(SHARD),
     params:
-        cfg=shard_config(EW),
+        # per shard (disagreement resolved for its collection); rollout_spec reads output, so
+        # Snakemake leaves it out of its params-change check: this one is what that check sees
+        cfg=lambda wc: shard_config(EW, wc.shift, int(wc.seed)),
         spec=rollout_spec,
     log:
         f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}.log",

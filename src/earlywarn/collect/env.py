@@ -163,14 +163,7 @@ class LiberoEnv:
             raise EnvError(f"env: cannot build LIBERO task {self.suite}/{task_id} "
                            f"(MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {type(err).__name__}: {err}") from err
         inner = self._env.env
-        self._check_observables(inner)
-        if self.observables != "all":
-            # once, here: set_enabled resets the observable's sampling clock, and every hard reset
-            # resets all of them anyway (the Observable objects and their flags persist), so the
-            # kept ones sample at the same substep as with robosuite's full set
-            keep = set(self.observables)
-            for name, ob in inner._observables.items():
-                ob.set_enabled(name in keep)
+        self._apply_observables(inner)
         self._hook_model(inner)
         prob = inner.parsed_problem
         movable = list(inner.objects_dict)
@@ -193,14 +186,33 @@ class LiberoEnv:
             raise EnvError(f"env.observables has {bad[0]!r}, which task {self.suite}/{self.task_id} does not "
                            f"have (allowed values: all, or some of {', '.join(names)})")
 
+    def _apply_observables(self, inner) -> None:
+        # only here, before a hard reset: set_enabled resets the observable's sampling clock, and
+        # every hard reset resets all of them anyway (the Observable objects and their flags
+        # persist), so the kept ones sample at the same substep as with robosuite's full set
+        self._check_observables(inner)
+        keep = None if self.observables == "all" else set(self.observables)
+        for name, ob in inner._observables.items():
+            ob.set_enabled(keep is None or name in keep)
+
+    def configure(self, settings: RenderSettings | None = None, observables=None) -> None:
+        """Change the render settings and/or the observables; they take effect at the next
+        :meth:`reset` (its hard reset recompiles the model). For benchmarks and tests that
+        compare settings in one process (one GL context)."""
+        if settings is not None:
+            self.settings = settings
+        if observables is not None:
+            self.observables = observables
+            self._apply_observables(self.inner)
+
     def _hook_model(self, inner) -> None:
         """Apply ``settings`` to every model the robosuite env compiles (hard resets call
         ``_initialize_sim``; its render context is made afterwards, in ``_reset_internal``)."""
         init = inner._initialize_sim
-        st = self.settings
 
         def initialize_sim(*args, **kwargs):
             init(*args, **kwargs)
+            st = self.settings
             m = inner.sim.model._model
             m.vis.quality.offsamples = st.multisample
             info = {**st.to_dict(), "faces_before": None, "faces_after": None}

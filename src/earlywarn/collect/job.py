@@ -44,7 +44,7 @@ def shard_resets(cfg: Mapping, shift: str, task: int, seed: int) -> list:
 def shard_spec(cfg: Mapping, shift: str, task: int, seed: int, out, partial_root) -> str:
     """The JSON ``--spec`` of ``python -m earlywarn.collect.job`` for one shard; the partial
     (resume) directory is ``{partial_root}/{policy}/{shift}/task{task}/seed{seed}``."""
-    spec = {"config": shard_config(cfg), "shift": shift, "task": int(task), "seed": int(seed),
+    spec = {"config": shard_config(cfg, shift, int(seed)), "shift": shift, "task": int(task), "seed": int(seed),
             "resets": shard_resets(cfg, shift, int(task), int(seed)), "out": str(out),
             "partial": str(shard_dir(partial_root, cfg["policy"]["backend"], shift, task, seed))}
     return json.dumps(spec, sort_keys=True)

@@ -5,8 +5,11 @@ Per control step ``t`` (after ``num_steps_wait`` warm-up steps)::
     img    = shift(policy.prepare(obs["agentview_image"]), reset, t)   # only the policy's image
     state  = policy.state_from_obs(obs)           # robot proprio (mini-VLA) or None (OpenVLA); never shifted
     action = policy.act(img, instruction, state)  # capture hooks record every layer's down_proj input
+    # ... or, on a shard that records action disagreement, in ONE call (one batched decode for
+    # the mini-VLA, the policy's own image at batch row 0, which is the row capture keeps):
+    action, extra = policy.act_with_samples(img, noisy copies of img, instruction, state)
+    disagreement  = mean_dim var(extra)           # never executed
     acts   = capture.collect()                    # (n_layers, d) float16
-    disagreement = mean_dim var(policy.act_batch(noisy copies of img))  # never executed
     executed = response(action)                   # online warnings: none | noop | hold_last | abort
     obs, reward, done = env.step(executed)        # done = the task's success rule
     events = detector.update(t, world state)      # wrong_object | drop | goal_drift
@@ -55,14 +58,48 @@ def online(cfg: Mapping) -> bool:
     return bool(((cfg.get("warnings") or {}).get("online") or {}).get("enabled"))
 
 
-def shard_config(cfg: Mapping) -> dict:
+def disagreement_shifts(cfg: Mapping, collection: str) -> list[str]:
+    """Shifts of ``collection`` whose shards compute action disagreement.
+
+    ``collections.<name>.disagreement``: ``auto`` (default) = ``fit.shift`` when some protocol
+    evaluates on the collection (the tables read disagreement only there: the layer table, the
+    layer figure and the K sweep, all on failed ``fit.shift`` episodes of an evaluate
+    partition), else none; or an explicit list, each a shift the collection records (a
+    one-line :class:`~earlywarn.config.ConfigError` otherwise). Empty when
+    ``disagreement.enabled`` is false."""
+    from earlywarn.config import ConfigError
+
+    col = cfg["collections"][collection]
+    if not (cfg.get("disagreement") or {}).get("enabled", False):
+        return []
+    want = col.get("disagreement", "auto")
+    if want == "auto":
+        evaluated = any(spec["evaluate"] == collection for spec in (cfg.get("protocols") or {}).values())
+        fit = (cfg.get("fit") or {}).get("shift")
+        return [fit] if evaluated and fit in col["shifts"] else []
+    bad = [s for s in want if s not in col["shifts"]]
+    if bad:
+        raise ConfigError(f"config: collections.{collection}.disagreement has {bad[0]!r}, which the "
+                          f"collection does not record (allowed values: auto, or some of {', '.join(col['shifts'])})")
+    return [s for s in col["shifts"] if s in want]
+
+
+def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None) -> dict:
     """The config subset that determines a shard's content: :data:`CONFIG_KEYS`, plus
     :data:`ONLINE_KEYS` when warnings run online. It is what the rule passes to the job, so that
-    changing an offline key (labels, fit, ...) does not rerun the rollouts."""
+    changing an offline key (labels, ...) does not rerun the rollouts.
+
+    With ``shift`` and ``seed`` (one shard), ``disagreement.enabled`` is resolved for that
+    shard (:func:`disagreement_shifts` of the collection with that seed), so only the shards
+    whose answer changes rerun when a collection's ``disagreement`` or ``fit.shift`` changes."""
     from earlywarn.config import subset
 
     keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
-    return subset(cfg, keys)
+    out = subset(cfg, keys)
+    if shift is not None and seed is not None and "disagreement" in out:
+        names = [n for n, c in cfg["collections"].items() if int(c["seed"]) == int(seed)]
+        out["disagreement"]["enabled"] = bool(names) and shift in disagreement_shifts(cfg, names[0])
+    return out
 
 
 def rollout_code(cfg: Mapping, pkg_dir=None) -> list[str]:
@@ -111,7 +148,9 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     """Run one episode of ``env`` (a :class:`earlywarn.collect.env.LiberoEnv`) from init state ``reset_id``.
 
     ``capture`` is an entered :class:`earlywarn.policies.capture.ActivationCapture` on the policy.
-    ``disagreement`` = ``{"enabled", "samples", "sigma"}``; ``warnings`` an
+    ``disagreement`` = ``{"enabled", "samples", "sigma"}``: when enabled, the executed action and
+    the disagreement samples come from one :meth:`~earlywarn.policies.base.Policy.act_with_samples`
+    call (the mini-VLA: one batched decode; docs/rollout.md says what that changes); ``warnings`` an
     :class:`~earlywarn.analysis.online.OnlineWarnings` or None. ``on_step(t)`` is called after
     every control step (progress bar). Raises :class:`RolloutError` if anything inside fails.
     """
@@ -136,12 +175,15 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
             img = shift(policy.prepare(obs["agentview_image"]), reset_id, t)
             capture.reset()
             state = policy.state_from_obs(obs)
-            action = np.asarray(policy.act(img, instruction, state), dtype=np.float64).reshape(7)
-            capture.collect(out=acts[t])
             if use_dis:
                 rng = shift_rng(shift.seed, shift.task, reset_id, t, STREAM_DISAGREEMENT)
                 noisy = noisy_copies(img, disagreement["samples"], disagreement["sigma"], rng)
-                dis.append(disagreement_score(policy.act_batch(noisy, instruction, state)))
+                action, extra = policy.act_with_samples(img, noisy, instruction, state)
+                dis.append(disagreement_score(extra))
+            else:
+                action = policy.act(img, instruction, state)
+            action = np.asarray(action, dtype=np.float64).reshape(7)
+            capture.collect(out=acts[t])
             active = onset = False
             if warnings is not None:
                 active, onset, score = warnings.step(acts[t])

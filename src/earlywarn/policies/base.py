@@ -104,6 +104,21 @@ class Policy(abc.ABC):
         never for the executed action)."""
         return np.stack([np.asarray(self.act(im, instruction, state), dtype=np.float64) for im in images])
 
+    def act_with_samples(self, image: np.ndarray, samples: np.ndarray, instruction: str, state=None):
+        """The policy's own action on ``image`` and the extra actions on ``samples`` (the action-
+        disagreement copies), with the capture hooks left holding the passes of ``image``.
+
+        Returns ``(action (7,), extra (B, 7))``, both float64. Default: ``act_batch(samples)``,
+        then ``act(image)`` last, so the action is exactly ``act``'s. A backend may instead run
+        all ``1 + B`` images in ONE batched decode with ``image`` at batch row 0 (the row
+        :class:`~earlywarn.policies.capture.ActivationCapture` keeps); it then documents what the
+        batch changes (the mini-VLA: see ``docs/rollout.md``)."""
+        samples = np.asarray(samples)
+        extra = (self.act_batch(samples, instruction, state) if len(samples)
+                 else np.zeros((0, 7), dtype=np.float64))
+        action = np.asarray(self.act(image, instruction, state), dtype=np.float64).reshape(7)
+        return action, np.asarray(extra, dtype=np.float64).reshape(-1, 7)
+
     @abc.abstractmethod
     def decoder_layers(self):
         """The ``torch.nn.ModuleList`` of decoder layers whose ``mlp.down_proj`` is hooked

@@ -253,7 +253,7 @@ def train_policy(cfg: dict, demo_paths: Sequence[str], out: str | Path, prov_out
     for r in range(int(tcfg["dagger"]["rounds"])):
         rounds.append(dagger_round(trainer, cfg, tasks, r))
         trainer.train_steps(int(tcfg["dagger"]["steps"]), desc=f"train dagger {r}")
-    extra = {"train_config": subset(cfg, ["train", "demos", "env.tasks", "env.camera_size"]),
+    extra = {"train_config": subset(cfg, ["train", "demos", "env.tasks", "env.camera_size", "env.render"]),
              "demo_sha256": {Path(p).name: _sha256(p) for p in demo_paths},
              "steps": trainer.step, "final_loss": trainer.history[-1] if trainer.history else None}
     sha = trainer.policy.save(out, extra=extra)

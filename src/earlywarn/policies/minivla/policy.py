@@ -415,6 +415,19 @@ class MiniVLA(Policy):
                 torch.set_num_threads(prev)
         return np.stack([self.norm.unnormalize(self.tokenizer.token_ids_to_action(r)) for r in ids])
 
+    def act_with_samples(self, image: np.ndarray, samples: np.ndarray, instruction: str,
+                         state: Optional[np.ndarray] = None):
+        """``image`` and the ``samples`` (B, S, S, 3) in ONE batched decode (:meth:`act_batch` of
+        the ``1 + B`` stack): row 0 is the executed action, and batch row 0 is what the capture
+        hooks keep. Against an unbatched :meth:`act` the action tokens are the same (argmax
+        over the action bins; equal on every step tested, ``tests/collect/test_disagreement.py``),
+        but CPU matmuls of a different batch size round differently, so the captured
+        activations can differ in their last fp16 bits (docs/rollout.md)."""
+        image = np.asarray(image)
+        out = self.act_batch(np.concatenate([image[None], np.asarray(samples).reshape((-1,) + image.shape)]),
+                             instruction, state)
+        return out[0], out[1:]
+
     def decoder_layers(self):
         return self.model.language_model.model.layers
 
