@@ -49,8 +49,15 @@ UPSTREAM = {"multisample": 4, "frustum_cull": False, "mesh_cell": 0.0}
 PARTS = ("physics", "render", "policy", "disagreement", "capture", "detectors", "writer", "other")
 
 
+def clocks():
+    """(wall, CPU) seconds now: ``perf_counter`` and ``process_time`` (CPU of every thread of
+    this process; with torch threads 1 and LP_NUM_THREADS=0 that is the calling thread's)."""
+    return np.array([time.perf_counter(), time.process_time()])
+
+
 class Timer:
-    """Accumulated seconds per name; ``wrap(obj, attr, name)`` times every call of a method."""
+    """Accumulated (wall, CPU) seconds per name; ``wrap(obj, attr, name)`` times every call of a
+    method."""
 
     def __init__(self):
         self.t: dict = {}
@@ -64,11 +71,11 @@ class Timer:
         f = getattr(obj, attr)
 
         def timed(*a, **k):
-            t0 = time.perf_counter()
+            t0 = clocks()
             try:
                 return f(*a, **k)
             finally:
-                self.add(name, time.perf_counter() - t0)
+                self.add(name, clocks() - t0)
         setattr(obj, attr, timed)
         self.undo.append((obj, attr, f, own))
 
@@ -114,26 +121,27 @@ def full_episode(env, policy, shift, writer, steps, reset_id, seed, dis):
         with ActivationCapture(policy.decoder_layers(), "all") as cap:
             tm.wrap(cap, "collect", "capture")
             res = ro.run_episode(env, policy, shift, cap, reset_id=reset_id, seed=seed, max_steps=steps,
-                                 disagreement=dis, on_step=lambda t: stamps.append(time.perf_counter()))
+                                 disagreement=dis, on_step=lambda t: stamps.append(clocks()))
     finally:
         tm.restore()
         del env.reset
     n = len(stamps)
-    t0 = time.perf_counter()
+    t0 = clocks()
     res.steps["episode_id"] = "bench"
     writer.add_episode(reset_id, res.row, res.steps, res.acts)
-    t_write = time.perf_counter() - t0
+    t_write = clocks() - t0
+    zero = np.zeros(2)
     per = {k: v / n for k, v in tm.t.items()}
     step = (stamps[-1] - stamps[0]) / (n - 1) + t_write / n
     # the first step's calls happen before the first stamp: scale the sums to the n-1 intervals
     scale = (n - 1) / n
-    parts = {"render": per.get("render", 0) * scale,
-             "physics": (per.get("step", 0) - per.get("render", 0)) * scale,
-             "policy": (per.get("prepare", 0) + per.get("shift", 0) + per.get("act", 0)) * scale,
-             "policy+dis": (per.get("prepare", 0) + per.get("shift", 0) + per.get("act_with_samples", 0)
-                            + per.get("noise", 0)) * scale,
-             "capture": per.get("capture", 0) * scale,
-             "detectors": per.get("detectors", 0) * scale,
+    g = lambda k: per.get(k, zero)  # noqa: E731
+    parts = {"render": g("render") * scale,
+             "physics": (g("step") - g("render")) * scale,
+             "policy": (g("prepare") + g("shift") + g("act")) * scale,
+             "policy+dis": (g("prepare") + g("shift") + g("act_with_samples") + g("noise")) * scale,
+             "capture": g("capture") * scale,
+             "detectors": g("detectors") * scale,
              "writer": t_write / n, "step": step}
     executed = res.steps[[f"executed_{i}" for i in range(7)]].to_numpy(np.float64)
     return parts, executed
@@ -142,14 +150,13 @@ def full_episode(env, policy, shift, writer, steps, reset_id, seed, dis):
 def bare_episode(env, actions, reset_id, seed):
     """Replay ``actions``: (wall s/step, cpu s/step, frames)."""
     env.reset(reset_id, seed)
-    stamps, cpu, frames = [], [], []
-    c0 = time.process_time()
+    stamps, frames = [], []
     for a in actions:
         obs, *_ = env.step(a)
-        stamps.append(time.perf_counter())
+        stamps.append(clocks())
         frames.append(obs["agentview_image"])
-    cpu = (time.process_time() - c0) / len(actions)
-    return float(np.mean(np.diff(stamps))), cpu, frames
+    w, c = (stamps[-1] - stamps[0]) / (len(stamps) - 1)
+    return float(w), float(c), frames
 
 
 SWEEP = [("LIBERO (4, no cull, original meshes, all observables)", UPSTREAM, "all"),
@@ -198,6 +205,72 @@ def sweep(a, pol):
             print(f"{task:4d} {name:52s} {w * 1e3:8.1f} {c * 1e3:7.1f} {w / base:5.2f}x {pc * 100:9.1f}% {pm:8.2f}")
 
 
+def render_profile(a):
+    """Where one agentview frame's time goes (task ``a.tasks[0]``, state after the warm-up):
+    median wall and CPU ms of ``render`` + ``read_pixels`` over 30 frames, per variant."""
+    import mujoco
+
+    from earlywarn.collect.env import LiberoEnv
+    from earlywarn.collect.render import RenderSettings
+    from earlywarn.config import load_config
+
+    task = a.tasks[0]
+    cfg = load_config(overrides={"env": {"tasks": [task]}})
+    F = mujoco.mjtRndFlag
+    print(f"\nrender profile, task {task} ({ {k: os.environ.get(k, 'unset') for k in ('LP_NUM_THREADS', 'MUJOCO_GL')} }):")
+    print(f"{'variant':58s} {'wall ms':>8s} {'cpu ms':>7s} {'px changed':>10s}")
+    with LiberoEnv(cfg, task) as env:
+        def frames(size, tweak=None, n=30):
+            ctx = env.inner.sim._render_context_offscreen
+            cam = env.inner.sim.model.camera_name2id("agentview")
+            undo = tweak(ctx) if tweak else None
+            ctx.render(size, size, camera_id=cam)
+            img = ctx.read_pixels(size, size)
+            w, c = [], []
+            for _ in range(n):
+                t0, c0 = time.perf_counter(), time.process_time()
+                ctx.render(size, size, camera_id=cam)
+                ctx.read_pixels(size, size)
+                w.append(time.perf_counter() - t0)
+                c.append(time.process_time() - c0)
+            if undo:
+                undo()
+            return float(np.median(w)) * 1e3, float(np.median(c)) * 1e3, img
+
+        def flag(f):
+            def tweak(ctx):
+                ctx.scn.flags[f] = 0
+                return lambda: ctx.scn.flags.__setitem__(f, 1)
+            return tweak
+
+        def hide_visual(ctx):
+            ctx.vopt.geomgroup[1] = 0
+            return lambda: ctx.vopt.geomgroup.__setitem__(1, 1)
+
+        rows = []
+        for name, st in (("LIBERO (multisample 4, original meshes)", UPSTREAM),
+                         ("multisample 0", {**UPSTREAM, "multisample": 0}),
+                         ("multisample 0 + frustum cull", {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.0}),
+                         ("study (+ mesh_cell 4 mm)", {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.004})):
+            env.configure(settings=RenderSettings(**st))
+            env.reset(0, 7)
+            ref = None
+            variants = [(f"{name} @128", 128, None), (f"{name} @64", 64, None)]
+            if st["multisample"] == 0 and not st["frustum_cull"]:
+                variants += [("  ... shadows flag off @128", 128, flag(F.mjRND_SHADOW)),
+                             ("  ... reflection flag off @128", 128, flag(F.mjRND_REFLECTION)),
+                             ("  ... skybox flag off @128", 128, flag(F.mjRND_SKYBOX)),
+                             ("  ... haze flag off @128", 128, flag(F.mjRND_HAZE)),
+                             ("  ... visual geoms (group 1) hidden @128", 128, hide_visual)]
+            for vname, size, tweak in variants:
+                w, c, img = frames(size, tweak)
+                if size == 128 and tweak is None:
+                    ref = img if ref is None else ref
+                changed = "" if size != 128 or ref is None else f"{(np.abs(img.astype(int) - ref).max(-1) > 0).mean() * 100:9.1f}%"
+                rows.append((vname, w, c, changed))
+                print(f"{vname:58s} {w:8.1f} {c:7.1f} {changed:>10s}", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -205,10 +278,15 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--samples", type=int, default=3, help="disagreement samples")
     ap.add_argument("--size", type=int, default=128, help="agentview side (px)")
+    ap.add_argument("--render-profile", action="store_true",
+                    help="only: where one frame's time goes (flags, size, geometry) on the first task")
     ap.add_argument("--sweep", action="store_true",
                     help="also: bare step and pixel change of each render setting on its own")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if a.render_profile:
+        render_profile(a)
+        return 0
     from earlywarn.collect.env import LiberoEnv
     from earlywarn.collect.render import RenderSettings
     from earlywarn.collect.shifts import Shift
@@ -244,7 +322,7 @@ def main(argv=None) -> int:
                                "pix_mean": float(d.mean()), "pix_changed": float((d.max(-1) > 0).mean()),
                                "faces": (info.get("faces_before"), info.get("faces_after")),
                                "culling": info.get("culling")})
-        med = lambda f: float(np.median([f(x) for x in rounds]))  # noqa: E731
+        med = lambda f: np.median([f(x) for x in rounds], axis=0)  # noqa: E731
         fd = {k: med(lambda x, k=k: x["full_dis"][k]) for k in rounds[0]["full_dis"]}
         fn = {k: med(lambda x, k=k: x["full"][k]) for k in rounds[0]["full"]}
         parts = {"physics": fd["physics"], "render": fd["render"], "policy": fn["policy"],
@@ -262,29 +340,38 @@ def main(argv=None) -> int:
     print(f"\nrollout step cost: LIBERO-10, {a.size}px agentview, {a.steps} steps x {a.rounds} rounds per task, "
           f"occlusion 0.35, policy {pname} ({pol.n_layers} x {pol.mlp_dim} captured), torch threads 1, {threads}")
     print(f"study render settings: {study.to_dict()}, observables: study's; LIBERO's: {UPSTREAM}, all observables")
-    print("\nfractions of one full step with disagreement (ms/step in brackets):")
-    print(f"{'task':>4s} " + " ".join(f"{p:>14s}" for p in PARTS) + f" {'step ms':>8s}")
+    for ci, clock in ((1, "CPU"), (0, "wall")):
+        print(f"\nfractions of one full step with disagreement, {clock} time (ms/step in brackets):")
+        print(f"{'task':>4s} " + " ".join(f"{p:>14s}" for p in PARTS) + f" {'step ms':>8s}")
+        for o in out:
+            s = o["step_dis"][ci]
+            print(f"{o['task']:4d} " + " ".join(f"{o['parts'][p][ci] / s:6.2f} ({o['parts'][p][ci] * 1e3:5.1f})"
+                                                for p in PARTS) + f" {s * 1e3:8.1f}")
+    print("\nms/step, CPU [wall]: bare LIBERO render | bare study render | ratio | full | full+dis | full/bare | "
+          "full+dis/bare | pixels changed (mean |diff|/255) | visual faces kept | culling")
     for o in out:
-        s = o["step_dis"]
-        print(f"{o['task']:4d} " + " ".join(f"{o['parts'][p] / s:6.2f} ({o['parts'][p] * 1e3:5.1f})" for p in PARTS)
-              + f" {s * 1e3:8.1f}")
-    print("\nms/step: bare LIBERO render | bare study render | ratio | full | full+dis | full/bare | full+dis/bare "
-          "| cpu ms bare LIBERO, study | pixels changed (mean |diff|/255) | visual faces kept | culling")
-    for o in out:
-        print(f"task {o['task']}: {o['lib'] * 1e3:6.1f} | {o['bare'] * 1e3:6.1f} | {o['bare'] / o['lib']:.2f}x | "
-              f"{o['step'] * 1e3:6.1f} | {o['step_dis'] * 1e3:6.1f} | {o['step'] / o['bare']:.2f}x | "
-              f"{o['step_dis'] / o['bare']:.2f}x | {o['lib_cpu'] * 1e3:5.1f}, {o['bare_cpu'] * 1e3:5.1f} | "
-              f"{o['pix_changed'] * 100:4.1f}% ({o['pix_mean']:.2f}) | {o['faces'][1]}/{o['faces'][0]} | {o['culling']}")
+        r = lambda x, ci: f"{x[ci] * 1e3:6.1f}" if np.ndim(x) else f"{x * 1e3:6.1f}"  # noqa: E731
+        bare, lib = np.array([o["bare"], o["bare_cpu"]]), np.array([o["lib"], o["lib_cpu"]])
+        cells = []
+        for num, den, ms in ((lib, None, True), (bare, None, True), (bare, lib, False), (o["step"], None, True),
+                             (o["step_dis"], None, True), (o["step"], bare, False), (o["step_dis"], bare, False)):
+            cells.append(f"{r(num, 1)} [{r(num, 0).strip()}]" if ms else
+                         f"{num[1] / den[1]:.2f}x [{num[0] / den[0]:.2f}x]")
+        print(f"task {o['task']}: " + " | ".join(cells) + f" | {o['pix_changed'] * 100:4.1f}% ({o['pix_mean']:.2f}) | "
+              f"{o['faces'][1]}/{o['faces'][0]} | {o['culling']}")
     if a.sweep:
         sweep(a, pol)
     t4 = [o for o in out if o["task"] == 4]
     if t4:
         o = t4[0]
-        print(f"\ngoal 1 (task 4): bare study step <= 0.6x LIBERO's: {o['bare'] / o['lib']:.2f}x "
-              f"({'met' if o['bare'] / o['lib'] <= 0.6 else 'NOT met'})")
-        print(f"goal 2 (task 4): full loop + disagreement <= 1.3x bare study step: {o['step_dis'] / o['bare']:.2f}x "
-              f"({'met' if o['step_dis'] / o['bare'] <= 1.3 else 'NOT met'}); without disagreement "
-              f"{o['step'] / o['bare']:.2f}x")
+        for ci, clock in ((1, "CPU"), (0, "wall")):
+            bare, lib = (o["bare_cpu"], o["lib_cpu"]) if ci else (o["bare"], o["lib"])
+            g1, g2, g3 = bare / lib, o["step_dis"][ci] / bare, o["step"][ci] / bare
+            print(f"\n{clock}: goal 1 (task 4): bare study step <= 0.6x LIBERO's: {g1:.2f}x "
+                  f"({'met' if g1 <= 0.6 else 'NOT met'})")
+            print(f"{clock}: goal 2 (task 4): full loop + disagreement <= 1.3x bare study step: {g2:.2f}x "
+                  f"({'met' if g2 <= 1.3 else 'NOT met'}); without disagreement {g3:.2f}x; "
+                  f"full + disagreement / bare LIBERO step {o['step_dis'][ci] / lib:.2f}x")
     return 0
 
 
