@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from helpers_rollout import Scripted, tiny_config
+from helpers_rollout import tiny_config
 
 from earlywarn.collect.render import RenderSettings, simplify_mesh
 
@@ -58,11 +58,6 @@ def test_simplify_mesh_keeps_fine_meshes_and_bounds_the_error():
 def _drive(env, n_up=25):
     """Scripted motion that takes the gripper out of the agentview frame and back."""
     frames, states, rewards, obs_log = [], [], [], []
-
-    def rec(t):
-        states.append(env.sim_state())
-
-    s = Scripted(env, on_step=rec)
     start = env.eef_pos()
     for target in (start + [0, 0, 0.45], start + [0.0, 0.35, 0.3], start):
         for _ in range(n_up):
@@ -71,11 +66,10 @@ def _drive(env, n_up=25):
             a[:3] = np.clip(err / 0.05 * 1.5, -1, 1)
             a[6] = -1.0
             obs, r, done, _ = env.step(a)
-            rec(0)
+            states.append(env.sim_state())
             rewards.append((r, done))
             frames.append(obs["agentview_image"].copy())
             obs_log.append({k: np.array(obs[k]) for k in ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")})
-    del s
     return frames, states, rewards, obs_log
 
 
@@ -118,7 +112,7 @@ def test_frustum_culling_is_exact_and_physics_untouched():
     up, st = runs["upstream"], runs["study"]
     assert all(same) and len(same) == 75 + 18
     assert max(n_culled) > min(n_culled) and max(n_culled) > 0     # geoms left and re-entered the view
-    assert all(np.array_equal(a, b) for a, b in zip(up[1], st[1]))  # sim states, every substep record
+    assert all(np.array_equal(a, b) for a, b in zip(up[1], st[1]))  # sim states after every step
     assert up[2] == st[2]                                           # rewards, done
     for a, b in zip(up[3], st[3]):
         assert all(np.array_equal(a[k], b[k]) for k in a)           # proprio the policy reads
