@@ -161,7 +161,8 @@ def check_semantics(cfg: dict) -> None:
             if spec[role] not in cols:
                 raise ConfigError(
                     f"config: protocols.{proto}.{role} = {spec[role]!r} is not a collection "
-                    f"(allowed values: {', '.join(cols)})")
+                    f"(allowed values: {', '.join(cols)}; a --configfile that sets collections "
+                    f"replaces config.yaml's, so it sets its protocols too)")
         if "clean" not in cols[spec["calibrate"]]["shifts"]:
             raise ConfigError(
                 f"config: protocols.{proto}.calibrate = {spec['calibrate']!r} has no clean shift "

@@ -27,6 +27,8 @@ TINY = {
     "env": {"tasks": [0], "camera_size": 64, "max_steps": 20, "num_steps_wait": 2},
     "collections": {"main": {"seed": 7, "resets": [0, 2], "shifts": ["clean", "occlusion"],
                              "disagreement": ["clean"]}},     # the target shard takes the batched path
+    "protocols": {"matched_reset": {"fit": "main", "calibrate": "main", "evaluate": "main"}},
+    "evaluate": {"transfer_shifts": []},
     "disagreement": {"enabled": True, "samples": 2},
 }
 GL = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),

@@ -36,6 +36,8 @@ def _config(tmp: Path) -> dict:
     return {"policy": {"backend": "minivla", "minivla": {"checkpoint": str(ckpt)}},
             "env": {"tasks": [0], "camera_size": 64, "max_steps": 12, "num_steps_wait": 2},
             "collections": {"main": {"seed": 7, "resets": [0, 2], "shifts": ["clean", "occlusion"]}},
+            "protocols": {"matched_reset": {"fit": "main", "calibrate": "main", "evaluate": "main"}},
+            "evaluate": {"transfer_shifts": []},
             "disagreement": {"enabled": False}}
 
 
