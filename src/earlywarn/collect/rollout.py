@@ -116,6 +116,18 @@ def rollout_code(cfg: Mapping, pkg_dir=None) -> list[str]:
     return code_files(__name__, *backend(cfg["policy"]["backend"]).code, skip=skip, pkg_dir=pkg_dir)
 
 
+ROBOT_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+
+
+def robot_state(obs: Mapping) -> np.ndarray:
+    """(9,) float64 robot state of an observation: eef position, quaternion (x, y, z, w) and
+    the two finger joints (the columns :data:`earlywarn.traces.shard.ROBOT_STATE_COLS`)."""
+    missing = [k for k in ROBOT_KEYS if k not in obs]
+    if missing:
+        raise KeyError(f"the observation has no {missing[0]} (env.observables must list {', '.join(ROBOT_KEYS)})")
+    return np.concatenate([np.asarray(obs[k], dtype=np.float64).reshape(-1) for k in ROBOT_KEYS])
+
+
 # ---------------------------------------------------------------------------------------
 # responses to an active warning
 # ---------------------------------------------------------------------------------------
@@ -164,7 +176,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     L, d = len(capture.layers), capture.d
     acts = np.zeros((max_steps, L, d), dtype=np.float16)
     cols = {k: [] for k in ("t", "reward", "done")}
-    actions, executed_all, dis, warn_active, warn_onset, warn_score = [], [], [], [], [], []
+    actions, executed_all, dis, warn_active, warn_onset, warn_score, robot = [], [], [], [], [], [], []
     detector = EventDetector(task.targets, task.objects)
     preds = target_predicates(task.goal, task.targets)
     use_dis = bool(disagreement and disagreement.get("enabled"))
@@ -183,6 +195,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
                 jpegs.append(trace.encode_frame(img))
             capture.reset()
             state = policy.state_from_obs(obs)
+            robot.append(robot_state(obs))
             if use_dis:
                 rng = shift_rng(shift.seed, shift.task, reset_id, t, STREAM_DISAGREEMENT)
                 noisy = noisy_copies(img, disagreement["samples"], disagreement["sigma"], rng)
@@ -233,6 +246,9 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         steps[c] = A[:, i]
     for i, c in enumerate(trace.EXECUTED_COLS):
         steps[c] = E[:, i]
+    R = np.asarray(robot, dtype=np.float32).reshape(n, len(trace.ROBOT_STATE_COLS))
+    for i, c in enumerate(trace.ROBOT_STATE_COLS):
+        steps[c] = R[:, i]
     steps["reward"] = np.asarray(cols["reward"], np.float32)
     steps["done"] = np.asarray(cols["done"], bool)
     at = {}                                   # a drop is confirmed after it settles, at its own step

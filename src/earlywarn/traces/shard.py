@@ -31,7 +31,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-TRACE_VERSION = 1
+#: 2: steps record the robot state (ROBOT_STATE_COLS) and shards may store frames.parquet
+TRACE_VERSION = 2
 ACTION_DIM = 7
 FAILURE_KINDS = ("wrong_object", "drop", "goal_drift", "timeout")
 
@@ -62,7 +63,12 @@ STEP_SCHEMA = pa.schema(
     + [(c, pa.float32()) for c in EXECUTED_COLS]
     + [("reward", pa.float32()), ("done", pa.bool_()), ("event", pa.string())]
 )
-OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_()}
+#: the robot state the policy saw at each step (observation before its action): end-effector
+#: position (m), orientation quaternion (x, y, z, w; robosuite's robot0_eef_quat) and the two
+#: finger joints (m) -- what the observation-only baselines read
+ROBOT_STATE_COLS = ["eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw", "finger_0", "finger_1"]
+OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_(),
+                        **{c: pa.float32() for c in ROBOT_STATE_COLS}}
 #: frames.parquet: the policy's input image (after the shift) of each row, JPEG-encoded
 FRAMES_FILE = "frames.parquet"
 FRAME_SCHEMA = pa.schema([("row", pa.int64()), ("jpeg", pa.binary())])
