@@ -3,7 +3,7 @@
     python benchmarks/policy_success.py --tasks 4 --resets 0 20 --seed 7 \
         --shifts clean occlusion [--checkpoint resources/minivla/policy.pt] [--max-steps 520]
 
-For every (shift, task) it runs ``earlywarn.collect.rollout.run_shard`` (real LIBERO, rendered, the
+For every (shift, task) it runs ``earlywarn.collect.job.run_shard`` (real LIBERO, rendered, the
 configured shift at ``shift.strength``, failure detectors, every-layer capture) into a scratch
 directory (``--work``, default a temp dir; results/ is not touched), with action disagreement
 off (it does not change the executed action, only costs time), and prints one success table.
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
 
     from earlywarn.config import load_config
     from earlywarn.policies import make_policy
-    from earlywarn.collect.rollout import run_shard
+    from earlywarn.collect.job import run_shard
 
     over = {"disagreement": {"enabled": False}}
     if a.checkpoint:

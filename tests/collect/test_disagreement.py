@@ -10,7 +10,7 @@ import torch
 from helpers_rollout import REPO, tiny_config, tiny_policy
 
 from earlywarn.collect.disagreement import disagreement_score, noisy_copies
-from earlywarn.collect.rollout import disagreement_shifts, shard_config
+from earlywarn.collect.job import disagreement_shifts, shard_config
 from earlywarn.collect.shifts import STREAM_DISAGREEMENT, shift_rng
 from earlywarn.policies.base import Policy
 from earlywarn.policies.capture import ActivationCapture

@@ -136,7 +136,7 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
     is finished and the second is under way, rerun, and compare with the Snakemake run."""
     from earlywarn.config import deep_merge, load_config
     base = yaml.safe_load((REPO / "config.yaml").read_text())
-    from earlywarn.collect.rollout import shard_config
+    from earlywarn.collect.job import shard_config
     cfg = load_config(deep_merge(base, yaml.safe_load((work / "tiny.yaml").read_text())))
     out, partial = tmp_path / "shard", tmp_path / ".partial" / "shard"
     spec = json.dumps({"config": shard_config(cfg, "clean", 7), "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],

@@ -18,7 +18,8 @@ import pytest
 
 from helpers_rollout import REPO, tiny_config
 
-from earlywarn.collect.rollout import RolloutError, run_shard, shard_config
+from earlywarn.collect.job import run_shard, shard_config
+from earlywarn.collect.rollout import RolloutError
 from earlywarn.collect.vector import StandInEnv, VectorRollout, standin_factory
 from earlywarn.traces import shard as trace
 

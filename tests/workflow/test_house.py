@@ -164,13 +164,13 @@ def test_stage_code_inputs_are_what_the_stage_imports():
 
 
 def test_rollout_code_follows_the_backend_and_online_warnings():
-    from earlywarn.collect.rollout import rollout_code
+    from earlywarn.collect.job import rollout_code
     from earlywarn.config import load_config
 
     cfg = load_config()
     files = rollout_code(cfg)
-    assert {"collect/rollout.py", "collect/env.py", "policies/minivla/policy.py", "geometry.py",
-            "traces/writer.py"} <= set(files)
+    assert {"collect/job.py", "collect/rollout.py", "collect/vector.py", "collect/env.py",
+            "policies/minivla/policy.py", "geometry.py", "traces/writer.py"} <= set(files)
     assert not any(f.startswith("analysis/") for f in files) and "config.py" not in files
     cfg["warnings"]["online"]["enabled"] = True
     assert "analysis/online.py" in rollout_code(cfg)

@@ -7,8 +7,7 @@ import sys
 from pathlib import Path
 
 from earlywarn import stages
-from earlywarn.collect.job import run_job, shard_spec
-from earlywarn.collect.rollout import BOOKKEEPING, rollout_code, shard_config
+from earlywarn.collect.job import BOOKKEEPING, rollout_code, run_job, shard_config, shard_spec
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
 from earlywarn.config import ConfigError, check_layers, load_config, study_config, subset, with_k
 from earlywarn.paper import registry as paper_registry

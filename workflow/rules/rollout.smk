@@ -2,7 +2,7 @@
 # The seed names the collection, whose resets [start, stop) are the shard's episodes. Finished
 # episodes are kept OUTSIDE the declared output (results/rollouts/.partial/...), so a killed or
 # failed job (whose incomplete output Snakemake deletes) resumes at the next episode. Logic:
-# earlywarn.collect.rollout.run_shard, in a process of its own (earlywarn.collect.job); with
+# earlywarn.collect.job.run_shard, in a process of its own (earlywarn.collect.job); with
 # rollout.envs = N > 1 that process decodes for N env worker processes (earlywarn.collect.vector).
 
 

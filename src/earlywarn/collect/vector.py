@@ -31,7 +31,7 @@ the next reset of the shard goes to whichever worker asks first in that order; s
 share a batch is a function of the episodes themselves (their lengths), never of timing. For a
 fixed N two runs give identical tokens, actions and shard bytes. Batching may change float bits
 of the activations against the serial path (a row's matmul runs in a batch of B rows), so N is
-part of the shard's config subset and fingerprint (:func:`earlywarn.collect.rollout.shard_config`)
+part of the shard's config subset and fingerprint (:func:`earlywarn.collect.job.shard_config`)
 whenever it is not 1. A resumed shard (``results/rollouts/.partial``) batches its remaining
 episodes differently from an uninterrupted run, so with N > 1 its activations may differ in
 float rounding from an uninterrupted run's (the serial path, N = 1, stays byte-identical).
