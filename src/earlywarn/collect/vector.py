@@ -482,6 +482,12 @@ class StandInEnv:
     def grasped(self) -> list:
         return []
 
+    def finger_width(self) -> float:
+        return float(0.02 * (1.0 - self.grip) / 2)
+
+    def destination(self, name: str) -> np.ndarray:
+        return np.array([0.3, 0.3, 0.9])          # the stand-in's one goal destination
+
     def eval_predicate(self, pred) -> bool:
         return False
 
