@@ -22,7 +22,6 @@ runs in a process of its own.
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
@@ -33,8 +32,6 @@ from earlywarn.collect.detectors import EventDetector, failure_time, read_state,
 from earlywarn.collect.disagreement import disagreement_score, noisy_copies
 from earlywarn.collect.shifts import STREAM_DISAGREEMENT, Shift, shift_rng
 from earlywarn.traces import shard as trace
-
-log = logging.getLogger("earlywarn.collect.rollout")
 
 
 class RolloutError(RuntimeError):
