@@ -30,4 +30,7 @@ command -v "$PYTHON" >/dev/null || PYTHON=python3
 .venv/bin/python -m pip install -q --upgrade pip==24.3.1 2>/dev/null || true
 # torch==2.13.0 resolves to the CPU build (pin in constraints.txt); never an unpinned torch.
 .venv/bin/python -m pip install -q -c constraints.txt -e ".[test]"
+# robosuite's documented switch for its "No private macro file found!" warnings: a private macro
+# file (a copy of its defaults, so nothing changes but the warnings on every import)
+.venv/bin/python -c "import os, runpy, robosuite; p = os.path.join(robosuite.__path__[0], 'macros_private.py'); os.path.exists(p) or runpy.run_module('robosuite.scripts.setup_macros', run_name='__main__')" >/dev/null 2>&1
 .venv/bin/python -c "import earlywarn, libero.libero, torch, sklearn, snakemake; print('setup: ok, torch', torch.__version__)"

@@ -82,6 +82,10 @@ def test_snakemake_rollout_tiny_config(work, sm_shard):
     assert m["config"]["disagreement"]["enabled"] is True         # resolved for this shard
     assert m["checkpoint_sha256"] and m["git"]["commit"] and m["versions"]["robosuite"]
     assert (work / "logs/rollout/minivla/clean/task0/seed7.log").read_text().count("reset ") == 2
+    # the console gets one summary line per shard; the job's progress bar stays in its log
+    assert f"rollout: {TARGET}: 2 episodes, " in res.stdout and " steps/s" in res.stdout
+    assert "ep/s" not in res.stdout + res.stderr and "it/s" not in res.stdout + res.stderr
+    assert (work / "logs/rollout/minivla/clean/task0/seed7.log.progress").is_file()
     assert not (work / "results/rollouts/.partial/minivla/clean/task0/seed7").exists()
     dry = _snakemake(work, "-n", TARGET)
     assert dry.returncode == 0 and "Nothing to be done" in dry.stdout + dry.stderr

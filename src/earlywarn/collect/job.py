@@ -135,14 +135,29 @@ def shard_spec(cfg: Mapping, shift: str, task: int, seed: int, out, partial_root
 
 def run_job(spec: str, log_path: str) -> None:
     """The ``rollout`` rule's call: run :func:`main` on ``spec`` (JSON from :func:`shard_spec`)
-    in a child process of its own. Raises :class:`~earlywarn.collect.rollout.RolloutError`
-    (one line) on failure."""
+    in a child process of its own. Its progress bar and messages go to ``log_path`` only (several
+    jobs run side by side); the console gets one summary line per finished shard. Raises
+    :class:`~earlywarn.collect.rollout.RolloutError` (one line) on failure."""
     import subprocess
 
+    out = json.loads(spec)["out"]
     cmd = [sys.executable, "-m", "earlywarn.collect.job", "--spec", spec, "--log", str(log_path)]
-    rc = subprocess.run(cmd).returncode
+    Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+    with open(Path(str(log_path) + ".progress"), "w") as progress:
+        rc = subprocess.run(cmd, stdout=progress, stderr=subprocess.STDOUT).returncode
     if rc != 0:
-        raise RolloutError(f"rollout: {json.loads(spec)['out']} failed (exit status {rc}; see {log_path})")
+        raise RolloutError(f"rollout: {out} failed (exit status {rc}; see {log_path})")
+    print(shard_summary(out), flush=True)
+
+
+def shard_summary(path) -> str:
+    """One line about a finished shard: episodes, successes, steps, wall time and steps/s."""
+    sh = trace.read_shard(path, verify=False)
+    eps, wall = sh.episodes, float(sh.manifest.get("wall_s") or 0.0)
+    steps = int(eps["n_steps"].sum())
+    rate = f", {steps / wall:.1f} steps/s" if wall > 0 else ""
+    return (f"rollout: {path}: {len(eps)} episodes, {int(eps['success'].sum())} successes, {steps} steps "
+            f"in {wall:.0f} s{rate}")
 
 
 def main(argv=None) -> int:
