@@ -1,5 +1,7 @@
 """A bad config fails `snakemake` at parse time, before any job, with one line naming the key
 and the allowed values, and leaves results/ untouched (real Snakemake, project Snakefile)."""
+import re
+
 import pytest
 
 from offline_fixtures import snakemake, tiny_config, tree_state, write_config, write_shards
@@ -74,3 +76,17 @@ def test_a_small_configfile_replaces_the_collections(work):
     assert res.returncode == 0, out[-2000:]
     assert "seed7" in out and "seed8" not in out and "seed9" not in out
     assert "tab_layer_performance_heldout" not in out and "paper_outputs/tab_success.tex" in out
+
+
+def test_the_quick_config_is_a_small_valid_study(work):
+    """config/quick.yaml (README's quick look) layers over config.yaml into one task and five
+    small shards; every paper output and audit page is still a target."""
+    from offline_fixtures import ROOT
+
+    res = snakemake(work, "-n", "--forceall", configfile=ROOT / "config" / "quick.yaml", timeout=120)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out[-2000:]
+    shards = sorted(set(re.findall(r"results/rollouts/minivla/(\w+)/task(\d+)/seed(\d+)", out)))
+    assert shards == [("clean", "4", "7"), ("clean", "4", "8"), ("clean", "4", "9"), ("occlusion", "4", "7"),
+                      ("occlusion", "4", "8")]
+    assert "paper_outputs/tab_layer_performance_heldout.tex" in out and "results/audit/minivla/K15/calib/index.html" in out
