@@ -152,10 +152,12 @@ def check_semantics(cfg: dict) -> None:
     cols = cfg["collections"]
     for name, col in cols.items():
         lo, hi = col["resets"]
-        if not lo < hi:
+        fresh = col.get("placement", "benchmark") == "fresh"
+        if not lo < hi or (not fresh and hi > 50):
             raise ConfigError(
                 f"config: collections.{name}.resets = {col['resets']} is not allowed "
-                f"(must be [start, stop) with 0 <= start < stop <= 50)")
+                + ("(placement fresh: [start, stop) of placement seeds, start < stop)" if fresh else
+                   "(must be [start, stop) with 0 <= start < stop <= 50)"))
     for proto, spec in cfg["protocols"].items():
         for role in ("fit", "calibrate", "evaluate"):
             if spec[role] not in cols:
@@ -177,7 +179,8 @@ def check_semantics(cfg: dict) -> None:
                 for j in range(i + 1, len(roles)):
                     (ra, a), (rb, b) = roles[i], roles[j]
                     ca, cb = cols[a], cols[b]
-                    overlap_resets = max(ca["resets"][0], cb["resets"][0]) < min(ca["resets"][1], cb["resets"][1])
+                    overlap_resets = _overlap(ca["resets"], cb["resets"]) and (
+                        ca.get("placement", "benchmark") == cb.get("placement", "benchmark"))
                     if a == b or ca["seed"] == cb["seed"] or overlap_resets:
                         what = "the same collection" if a == b else (
                             f"seed {ca['seed']}" if ca["seed"] == cb["seed"] else "resets")
@@ -192,11 +195,53 @@ def check_semantics(cfg: dict) -> None:
                 f"config: collections.{name}.seed = {s} is also the seed of collections.{seeds[s]} "
                 f"(each collection needs its own seed: a shard path names only the seed)")
         seeds[s] = name
+    check_scene_leak(cfg)
     for shift in cfg["evaluate"]["transfer_shifts"]:
         if not any(shift in c["shifts"] for c in cols.values()):
             raise ConfigError(
                 f"config: evaluate.transfer_shifts has {shift!r}, which no collection records "
                 f"(allowed values: {', '.join(sorted({s for c in cols.values() for s in c['shifts']}))})")
+
+
+def _overlap(a, b) -> bool:
+    """Whether the half-open ranges ``[a0, a1)`` and ``[b0, b1)`` share an integer."""
+    return max(int(a[0]), int(b[0])) < min(int(a[1]), int(b[1]))
+
+
+def check_scene_leak(cfg: dict) -> None:
+    """Refuse a config whose mini-VLA training scenes could be evaluation scenes (issue 13).
+
+    With ``demos.placement: fresh`` (and for DAgger rounds, which always use fresh placements)
+    the placement seeds must be no collection's seed and no fresh collection's placement seed;
+    with ``demos.placement: benchmark`` the demonstrated init states must be no benchmark
+    collection's. (Whether a drawn scene neighbours a benchmark init state is checked when it is
+    drawn: :func:`earlywarn.collect.placement.check_fresh`.) Only the embedded policy is trained
+    here, so other backends are not checked."""
+    if cfg["policy"]["backend"] != "minivla":
+        return
+    cols = cfg["collections"]
+    d = cfg["demos"]
+    seeds_of = [("demos.placements", d["placements"])] if d.get("placement", "fresh") == "fresh" else []
+    dag = cfg["train"]["dagger"]
+    if int(dag["rounds"]) > 0:
+        seeds_of.append(("train.dagger.placements", dag["placements"]))
+    for key, rng in seeds_of:
+        for name, col in cols.items():
+            if int(rng[0]) <= int(col["seed"]) < int(rng[1]):
+                raise ConfigError(
+                    f"config: {key} = {list(rng)} contains collections.{name}.seed = {col['seed']} "
+                    f"(training placement seeds must be disjoint from every collection seed)")
+            if col.get("placement", "benchmark") == "fresh" and _overlap(rng, col["resets"]):
+                raise ConfigError(
+                    f"config: {key} = {list(rng)} overlaps collections.{name}.resets = {list(col['resets'])} "
+                    f"(placement fresh: the policy would be evaluated on scenes it was trained on)")
+    if d.get("placement", "fresh") == "benchmark":
+        for name, col in cols.items():
+            if col.get("placement", "benchmark") == "benchmark" and _overlap(d["resets"], col["resets"]):
+                raise ConfigError(
+                    f"config: demos.resets = {list(d['resets'])} overlaps collections.{name}.resets = "
+                    f"{list(col['resets'])} (the policy would be evaluated on init states it was trained on; "
+                    f"use demos.placement: fresh)")
 
 
 def check_layers(cfg: dict, available: Iterable[int], source: str) -> list[int]:

@@ -107,10 +107,10 @@ def test_only_success_dropping_everything_is_one_line_error(tmp_path):
 def test_dagger_round_adds_expert_labelled_policy_states(demo_files, tmp_path):
     """One DAgger round in a real LIBERO scene: the policy drives, every visited state joins
     the data set with the expert's label, then training continues."""
-    cfg = _tiny_cfg(steps=2, dagger={"rounds": 1, "resets": [0, 1], "max_steps": 3, "steps": 2, "seed": 21})
+    cfg = _tiny_cfg(steps=2, dagger={"rounds": 1, "placements": [1500, 1501], "max_steps": 3, "steps": 2, "seed": 21})
     cfg["env"]["tasks"] = [4]
     s = train_policy(cfg, demo_files, tmp_path / "d.pt", None, progress=False)
-    assert s["dagger"] == [{"round": 0, "episodes": 1, "successes": 0, "frames": 3}]
+    assert s["dagger"] == [{"round": 0, "episodes": 1, "skipped": 0, "successes": 0, "frames": 3}]
     assert s["frames"] == 2 * 12 + 3 and s["steps"] == 4
 
 
@@ -134,8 +134,9 @@ def test_image_only_model_and_demos_without_proprio(tmp_path):
 @pytest.mark.libero
 def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     """``snakemake results/policy/minivla/policy.pt`` on a tiny config in real LIBERO: the demos
-    of task 4 are recorded as demos.shards = 2 files (init states 0, 2 | 1), each with proprio,
-    and train_policy trains a proprio checkpoint from both."""
+    of task 4 are recorded from fresh placements as demos.shards = 2 files (placement seeds
+    1000, 1002 | 1001), each with proprio and the scene it started from, which is no benchmark
+    init state nor a neighbour of one, and train_policy trains a proprio checkpoint from both."""
     import os
     import subprocess
     import sys
@@ -145,7 +146,7 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
 
     root = Path(__file__).resolve().parents[2]
     cfg = {"env": {"tasks": [4], "num_steps_wait": 2},
-           "demos": {"resets": [0, 3], "stride": 1, "shards": 2, "max_steps": 6},
+           "demos": {"placements": [1000, 1003], "stride": 1, "shards": 2, "max_steps": 6},
            "train": {"steps": 3, "batch": 4, "warmup": 1, "threads": 1, "dagger": {"rounds": 0}, "only_success": False,
                      "model": {"image_size": 32, "enc_channels": [8, 16], "hidden": 32, "intermediate": 48,
                                "layers": 2, "heads": 2}}}
@@ -159,7 +160,21 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-4000:]
     d = tmp_path / "results" / "policy" / "minivla"
     parts = [np.load(d / "demos" / f"task4_part{k}.npz") for k in (0, 1)]
-    assert [z["reset"].tolist() for z in parts] == [[0, 2], [1]]
+    assert [z["reset"].tolist() for z in parts] == [[1000, 1002], [1001]]
+    from earlywarn.collect.env import load_task
+
+    bench, _ = load_task("libero_10", 4)
+    init = np.asarray(bench.get_task_init_states(4))
+    nq = 44                                   # task 4: a state is 1 + nq (44) + nv (39) = 84 values
+    q_init = init[:, 1:1 + nq]
+    own = np.linalg.norm(q_init[:, None] - q_init[None], axis=-1)
+    np.fill_diagonal(own, np.inf)
+    for z in parts:
+        assert str(z["placement"]) == "fresh" and z["skipped"].size == 0
+        assert z["states"].shape == (len(z["reset"]), init.shape[1])
+        dist = np.linalg.norm(z["states"][:, None, 1:1 + nq] - q_init[None], axis=-1).min(1)
+        np.testing.assert_allclose(dist, z["distance"])          # what the file says it measured
+        assert (dist > own.min()).all() and float(z["spacing"]) == pytest.approx(own.min())
     for z in parts:
         n = len(z["actions"])
         assert z["images"].shape == (n, 32, 32, 3) and z["proprio"].shape == (n, 11)

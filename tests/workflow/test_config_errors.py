@@ -23,6 +23,18 @@ CASES = {
                             "protocols.heldout", "disjoint seeds and resets"),
     "heldout_shared_resets": ({"collections": {"test": {"seed": 8, "resets": [5, 15], "shifts": ["clean", "occlusion"]}}},
                               "protocols.heldout", "disjoint seeds and resets"),
+    # issue 13: the policy's training scenes may not be evaluation scenes
+    "demos_on_benchmark_init_states": ({"demos": {"placement": "benchmark", "resets": [0, 50]}},
+                                       "demos.resets", "use demos.placement: fresh"),
+    "demo_placement_seed_is_a_collection_seed": ({"demos": {"placements": [0, 100]}},
+                                                 "demos.placements", "disjoint from every collection seed"),
+    "fresh_collection_on_demo_placements": (
+        {"collections": {"fresh": {"seed": 10, "resets": [1040, 1060], "placement": "fresh", "shifts": ["clean"]}}},
+        "demos.placements", "evaluated on scenes it was trained on"),
+    "dagger_placement_seed_is_a_collection_seed": ({"train": {"dagger": {"rounds": 1, "placements": [5, 10]}}},
+                                                   "train.dagger.placements", "disjoint from every collection seed"),
+    "benchmark_resets_past_50": ({"collections": {"test": {"seed": 8, "resets": [20, 60], "shifts": ["clean", "occlusion"]}}},
+                                 "collections.test.resets", "stop <= 50"),
 }
 
 
@@ -90,3 +102,12 @@ def test_the_quick_config_is_a_small_valid_study(work):
     assert shards == [("clean", "4", "7"), ("clean", "4", "8"), ("clean", "4", "9"), ("occlusion", "4", "7"),
                       ("occlusion", "4", "8")]
     assert "paper_outputs/tab_layer_performance_heldout.tex" in out and "results/audit/minivla/K15/calib/index.html" in out
+
+
+def test_a_fresh_collection_and_a_benchmark_collection_may_share_numbers(work):
+    """Fresh placement seeds 0-9 are not benchmark init states 0-9: a held-out protocol over a
+    benchmark and a fresh collection with the same numbers parses."""
+    over = {"collections": {"test": {"seed": 8, "resets": [0, 10], "placement": "fresh", "shifts": ["clean", "occlusion"]}}}
+    cfg = write_config(work, tiny_config(**over), "fresh_ok.yaml")
+    res = snakemake(work, "-n", configfile=cfg, timeout=120)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]

@@ -166,11 +166,21 @@ properties:
           type: integer
           minimum: 0
         resets:
-          description: "[start, stop) of the LIBERO benchmark init states (0..50)"
+          description: >-
+            "[start, stop)" of the scenes: LIBERO benchmark init states (0..50) with placement
+            benchmark, placement seeds with placement fresh
           type: array
-          items: {type: integer, minimum: 0, maximum: 50}
+          items: {type: integer, minimum: 0}
           minItems: 2
           maxItems: 2
+        placement:
+          description: >-
+            benchmark: each episode starts from benchmark init state r (the study's); fresh: from
+            LIBERO's own placement sampler seeded with r (env.seed(r); env.reset(), no init state),
+            scenes no benchmark collection has; seeds must not be demo placement seeds
+          type: string
+          enum: [benchmark, fresh]
+          default: benchmark
         shifts:
           description: visual shifts recorded (registered in earlywarn.collect.shifts)
           type: array
@@ -484,19 +494,37 @@ properties:
     default: {}
     properties:
       seed:
-        description: seed of the executed-action noise
+        description: seed of the executed-action noise (with placement benchmark, also the env seed)
         type: integer
         minimum: 0
         default: 11
+      placement:
+        description: >-
+          fresh: each demonstration starts from a scene drawn by LIBERO's placement sampler
+          (env.seed(s); env.reset() for s in placements, no benchmark init state), and drawn scenes
+          that neighbour a benchmark init state are left out; benchmark: init states resets (refused
+          where they overlap a collection's)
+        type: string
+        enum: [fresh, benchmark]
+        default: fresh
+      placements:
+        description: >-
+          "[start, stop)" of the placement seeds demonstrated (placement fresh); disjoint from every
+          collection seed and every fresh collection's placement seeds (checked at parse time)
+        type: array
+        items: {type: integer, minimum: 0}
+        minItems: 2
+        maxItems: 2
+        default: [1000, 1050]
       resets:
-        description: "[start, stop) of the init states demonstrated"
+        description: "[start, stop) of the init states demonstrated (placement benchmark)"
         type: array
         items: {type: integer, minimum: 0, maximum: 50}
         minItems: 2
         maxItems: 2
         default: [0, 50]
       stride:
-        description: every stride-th init state of resets
+        description: every stride-th scene of placements (or resets)
         type: integer
         minimum: 1
         default: 1
@@ -624,13 +652,15 @@ properties:
             type: integer
             minimum: 0
             default: 0
-          resets:
-            description: "[start, stop) of the init states each round rolls out"
+          placements:
+            description: >-
+              "[start, stop)" of the fresh placement seeds each round rolls out (LIBERO's sampler,
+              as the demos; the same parse-time check against the collections)
             type: array
-            items: {type: integer, minimum: 0, maximum: 50}
+            items: {type: integer, minimum: 0}
             minItems: 2
             maxItems: 2
-            default: [0, 10]
+            default: [1500, 1510]
           seed:
             description: seed of the DAgger rollouts
             type: integer

@@ -3,7 +3,8 @@
 Usage::
 
     with LiberoEnv(cfg, task_id=0) as env:       # env.close() always runs
-        obs = env.reset(reset_id=3)              # env.seed, env.reset, set_init_state, warm-up
+        obs = env.reset(reset_id=3, seed=7)      # env.seed, env.reset, set_init_state, warm-up
+        # LiberoEnv(cfg, 0, placement="fresh").reset(1000, 7): LIBERO's sampler, env.seed(1000)
         obs, reward, done, info = env.step(action)
         env.task.targets, env.task.goal_regions  # from the BDDL goal predicates
         env.object_positions()                   # {name: (3,)} real body positions
@@ -125,16 +126,28 @@ class LiberoEnv:
     settings : override of ``env.render`` (:class:`~earlywarn.collect.render.RenderSettings`).
     observables : override of ``env.observables`` (a list of robosuite observable names, or
         ``"all"``).
+    placement : ``"benchmark"`` or ``"fresh"`` (default: a shard config's ``placement``, else
+        ``"benchmark"``). benchmark: :meth:`reset` loads benchmark init state ``reset_id``; ``"fresh"``: ``reset_id`` is a
+        placement seed and the scene is drawn by LIBERO's own sampler (``env.seed(reset_id);
+        env.reset()``, no init state: :mod:`earlywarn.collect.placement`).
 
     Attributes
     ----------
     render_info : dict of the last reset: the settings, ``culling`` (on, or why it is off) and
         the visual-mesh triangle counts before and after simplification.
+    placement_state : (1 + nq + nv,) float64 flattened MuJoCo state the last reset started from
+        (before the warm-up steps): the benchmark init state, or the fresh draw.
     """
 
     def __init__(self, cfg: dict, task_id: int, camera_size: int | None = None, render: bool = True,
-                 settings: RenderSettings | None = None, observables=None):
+                 settings: RenderSettings | None = None, observables=None, placement: str | None = None):
+        from earlywarn.collect.placement import PLACEMENTS
+
         ecfg = cfg["env"]
+        self.placement = str(placement or cfg.get("placement") or "benchmark")
+        if self.placement not in PLACEMENTS:
+            raise EnvError(f"env: placement {self.placement!r} is not allowed (allowed values: {', '.join(PLACEMENTS)})")
+        self.placement_state = None
         configure_rendering(ecfg["render_backend"])
         self.suite = ecfg["suite"]
         self.task_id = int(task_id)
@@ -252,6 +265,11 @@ class LiberoEnv:
         self._gt = None
 
     @property
+    def nq(self) -> int:
+        """Generalised positions of the compiled model (the qpos block of a flattened state)."""
+        return int(self.inner.sim.model.nq)
+
+    @property
     def inner(self):
         """The robosuite problem env (``OffScreenRenderEnv.env``)."""
         if self._env is None:
@@ -262,14 +280,23 @@ class LiberoEnv:
     def reset(self, reset_id: int, seed: int, warmup: bool = True) -> dict:
         """Seed, reset, load init state ``reset_id``, run ``num_steps_wait`` dummy steps.
 
+        With ``placement="fresh"`` the env is seeded with ``reset_id`` (the placement seed; the
+        collection ``seed`` keys the shift RNG only) and the hard reset's own draw is the scene.
         Returns the observation after the warm-up."""
-        if not 0 <= reset_id < len(self.init_states):
+        fresh = self.placement == "fresh"
+        if fresh and int(reset_id) < 0:
+            raise EnvError(f"env: placement seed {reset_id} is negative")
+        if not fresh and not 0 <= reset_id < len(self.init_states):
             raise EnvError(f"env: reset {reset_id} is out of range (task has {len(self.init_states)} init states)")
-        self._env.seed(int(seed))
+        self._env.seed(int(reset_id) if fresh else int(seed))
         self._env.reset()           # hard reset: the sim is rebuilt, no state carries over
         self._after_reset()
         self._gt = None
-        obs = self._env.set_init_state(self.init_states[reset_id])
+        # a fresh scene is the reset's own draw; either way the first observation is made from
+        # the loaded state after the render context is set up (the same path for both)
+        state = self.inner.sim.get_state().flatten() if fresh else self.init_states[reset_id]
+        self.placement_state = np.array(state, dtype=np.float64)
+        obs = self._env.set_init_state(self.placement_state)
         if warmup:
             for _ in range(self.num_steps_wait):
                 obs, _, _, _ = self._env.step(DUMMY_ACTION)

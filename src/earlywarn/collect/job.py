@@ -71,15 +71,21 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
 
     With ``shift`` and ``seed`` (one shard), ``disagreement.enabled`` is resolved for that
     shard (:func:`disagreement_shifts` of the collection with that seed), so only the shards
-    whose answer changes rerun when a collection's ``disagreement`` or ``fit.shift`` changes."""
+    whose answer changes rerun when a collection's ``disagreement`` or ``fit.shift`` changes;
+    a collection with ``placement: fresh`` adds ``placement: fresh`` (its resets are then
+    placement seeds, :class:`~earlywarn.collect.env.LiberoEnv` reads the key)."""
     from earlywarn.collect.vector import n_envs
     from earlywarn.config import subset
 
     keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
+    keys += ["placement"] if "placement" in cfg else []     # a shard config's own (see below)
     out = subset(cfg, keys + (["rollout.envs"] if n_envs(cfg) != 1 else []))
-    if shift is not None and seed is not None and "disagreement" in out:
+    if shift is not None and seed is not None and "collections" in cfg:
         names = [n for n, c in cfg["collections"].items() if int(c["seed"]) == int(seed)]
-        out["disagreement"]["enabled"] = bool(names) and shift in disagreement_shifts(cfg, names[0])
+        if "disagreement" in out:
+            out["disagreement"]["enabled"] = bool(names) and shift in disagreement_shifts(cfg, names[0])
+        if names and cfg["collections"][names[0]].get("placement", "benchmark") == "fresh":
+            out["placement"] = "fresh"      # read by LiberoEnv; absent = benchmark (older shards' bytes)
     return out
 
 

@@ -2,7 +2,17 @@
 
 ``demos.shards`` files per task, ``results/policy/minivla/demos/task{t}_part{k}.npz`` (rule
 ``demos``, one job each, so they record in parallel), part ``k`` holding every recorded step of
-the episodes over the init states ``range(demos.resets[0], demos.resets[1], demos.stride)[k::shards]``:
+the episodes over the scenes ``range(start, stop, demos.stride)[k::shards]``.
+
+Scenes (``demos.placement``): ``fresh`` (the default) draws each scene from LIBERO's own
+placement sampler, ``env.seed(s); env.reset()`` with no benchmark init state loaded, for the
+placement seeds ``s`` in ``demos.placements``; the config check refuses seeds that are a
+collection's seed or a fresh collection's placement seed. Each drawn scene is compared with
+every benchmark init state of its task (:func:`earlywarn.collect.placement.check_fresh`): one
+that is not farther from its nearest benchmark state than the benchmark states' own
+nearest-neighbour spacing is left out (logged, its seed in ``skipped``), so no demonstration
+starts from an evaluation scene or its neighbour. ``benchmark`` demonstrates init states
+``demos.resets`` instead (refused where they overlap a collection's).
 
 ``images``   (N, S, S, 3) uint8 — the agentview camera (rendered at ``env.camera_size``),
              prepared exactly as :meth:`MiniVLA.prepare` does (180° rotation, resize to S =
@@ -14,8 +24,12 @@ the episodes over the init states ``range(demos.resets[0], demos.resets[1], demo
              (std ``demos.noise``) on the 6 arm dims, clipped to [-1, 1]; the gripper is never
              perturbed. The noise drives the arm off the expert's path, so the data holds
              recovery states, while the labels stay the expert's corrections.
-``episode``  (N,) int32 index into the per-episode arrays ``reset``, ``success``, ``steps``
-``instruction`` (str), ``task`` (int), ``seed`` (int)
+``episode``  (N,) int32 index into the per-episode arrays ``reset``, ``success``, ``steps``,
+             ``states`` (E, 1 + nq + nv) float64 (the scene each episode started from: the fresh
+             draw or the benchmark state), ``nearest`` (E,) int32 and ``distance`` (E,) float64
+             (its nearest benchmark init state and the distance, qpos)
+``instruction`` (str), ``task`` (int), ``seed`` (int), ``placement`` (str), ``spacing`` (float:
+the benchmark states' nearest-neighbour spacing), ``skipped`` (placement seeds left out)
 
 Noise is drawn from ``numpy.random.default_rng(SeedSequence([seed, task, reset]))`` and the env is
 seeded with ``seed``, so a file is a pure function of (config, code). Episodes are kept whether
@@ -24,6 +38,7 @@ failed ones.
 """
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Optional
@@ -31,6 +46,7 @@ from typing import Optional
 import numpy as np
 
 from earlywarn.collect.env import LiberoEnv, IMAGE_KEY
+from earlywarn.collect.placement import PlacementError, benchmark_spacing, check_fresh, nearest_benchmark
 from earlywarn.training.expert import ScriptedExpert
 from earlywarn.policies.minivla.policy import prepare_image, proprio_from_obs
 
@@ -40,9 +56,16 @@ def noise_rng(seed: int, task: int, reset: int) -> np.random.Generator:
 
 
 def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: float, image_size: int,
-                   max_steps: Optional[int] = None, expert: Optional[ScriptedExpert] = None) -> dict:
-    """One noisy expert episode on a rendering :class:`LiberoEnv`; returns its arrays."""
+                   max_steps: Optional[int] = None, expert: Optional[ScriptedExpert] = None,
+                   check: bool = False, where: str = "demos") -> dict:
+    """One noisy expert episode on a rendering :class:`LiberoEnv`; returns its arrays.
+
+    ``reset`` is an init state, or a placement seed on an env with ``placement="fresh"``;
+    ``check``: raise :class:`~earlywarn.collect.placement.PlacementError` before any step if the
+    scene neighbours a benchmark init state of the task."""
     obs = env.reset(reset, seed)
+    if check:
+        check_fresh(env.placement_state, env.init_states, env.nq, where=where)
     ex = expert or ScriptedExpert(env.inner, task)
     ex.reset(env.inner)
     rng = noise_rng(seed, task, reset)
@@ -67,7 +90,8 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
 
 
 def demo_resets(dcfg: dict) -> list[int]:
-    a, b = dcfg["resets"]
+    """The scenes demonstrated: placement seeds (``placement: fresh``) or init states."""
+    a, b = dcfg["placements"] if dcfg.get("placement", "fresh") == "fresh" else dcfg["resets"]
     return list(range(int(a), int(b), int(dcfg["stride"])))
 
 
@@ -89,16 +113,36 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=len(resets), desc=f"demos task {task} part {part}", unit="ep")
-    with LiberoEnv(cfg, task) as env:
+    placement = str(dcfg.get("placement", "fresh"))
+    kept, skipped, states, nearest, dist = [], [], [], [], []
+    with LiberoEnv(cfg, task, placement=placement) as env:
+        spacing = benchmark_spacing(env.init_states, env.nq)
         ex = None
         for r in resets:
-            ep = record_episode(env, task, r, int(dcfg["seed"]), float(dcfg["noise"]), size,
-                                max_steps=dcfg.get("max_steps") or None, expert=ex)
-            eps.append(ep)
+            where = f"demos: task {task} placement seed {r}"
+            ep = None
+            try:
+                ep = record_episode(env, task, r, int(dcfg["seed"]), float(dcfg["noise"]), size,
+                                    max_steps=dcfg.get("max_steps") or None, expert=ex,
+                                    check=(placement == "fresh"), where=where)
+            except PlacementError as err:
+                skipped.append(r)
+                print(f"{err}: left out", file=sys.stderr)
+            if ep is not None:
+                i, d = nearest_benchmark(env.placement_state, env.init_states, env.nq)
+                eps.append(ep)
+                kept.append(r)
+                states.append(env.placement_state.copy())
+                nearest.append(i)
+                dist.append(d)
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(success=sum(e["success"] for e in eps), steps=ep["steps"])
+                bar.set_postfix(success=sum(e["success"] for e in eps), skipped=len(skipped),
+                                steps=ep["steps"] if ep else 0)
         instruction = env.task.instruction
+    if not eps:
+        raise ValueError(f"demos: task {task} part {part}: every placement seed was left out "
+                         f"({skipped}): none is farther than {spacing:.4f} from the benchmark init states")
     if bar is not None:
         bar.close()
     out = Path(out)
@@ -110,13 +154,18 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
              executed=np.concatenate([e["executed"] for e in eps]),
              proprio=np.concatenate([e["proprio"] for e in eps]),
              episode=np.concatenate([np.full(e["steps"], i, np.int32) for i, e in enumerate(eps)]),
-             reset=np.asarray(resets, np.int32),
+             reset=np.asarray(kept, np.int32), states=np.stack(states),
+             nearest=np.asarray(nearest, np.int32), distance=np.asarray(dist, np.float64),
+             placement=np.asarray(placement), spacing=np.asarray(spacing),
+             skipped=np.asarray(skipped, np.int64),
              success=np.asarray([e["success"] for e in eps], bool),
              steps=np.asarray([e["steps"] for e in eps], np.int32),
              instruction=np.asarray(instruction), task=np.asarray(int(task)),
              seed=np.asarray(int(dcfg["seed"])))
     tmp.replace(out)
-    return {"task": int(task), "part": int(part), "episodes": len(eps), "successes": int(sum(e["success"] for e in eps)),
+    return {"task": int(task), "part": int(part), "placement": placement, "episodes": len(eps),
+            "skipped": len(skipped), "min_distance": round(min(dist), 4), "spacing": round(spacing, 4),
+            "successes": int(sum(e["success"] for e in eps)),
             "frames": int(sum(e["steps"] for e in eps)), "wall_s": round(time.time() - t0, 1)}
 
 

@@ -20,7 +20,8 @@ Training (``train.*`` in config.yaml):
   ``torch.set_num_threads(train.threads)``; the same config, data and machine give the same
   checkpoint bytes (tested);
 - DAgger (``train.dagger.rounds`` > 0): after BC, the policy drives the env on
-  ``train.dagger.resets`` of every task, the expert labels each visited state, those frames
+  fresh placements ``train.dagger.placements`` of every task (LIBERO's sampler, as the demos;
+  scenes neighbouring a benchmark init state are left out), the expert labels each visited state, those frames
   join the data set, and training continues for ``train.dagger.steps`` steps per round.
 """
 from __future__ import annotations
@@ -197,21 +198,30 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
     from earlywarn.collect.env import IMAGE_KEY, LiberoEnv
     from earlywarn.training.expert import ScriptedExpert
     from earlywarn.policies.minivla.policy import prepare_image, proprio_from_obs
+    from earlywarn.collect.placement import PlacementError, check_fresh
 
     dcfg = cfg["train"]["dagger"]
     size = trainer.model.cfg.image_size
-    a, b = dcfg["resets"]
+    a, b = dcfg["placements"]
     imgs, acts, instr, props = [], [], [], []
-    succ = n = 0
+    succ = n = skipped = 0
     bar = None
     if trainer.progress:
         from tqdm import tqdm
         bar = tqdm(total=len(tasks) * (int(b) - int(a)), desc=f"dagger {round_i} rollouts", unit="ep")
     for task in tasks:
-        with LiberoEnv(cfg, task) as env:
+        with LiberoEnv(cfg, task, placement="fresh") as env:
             ex = None
             for r in range(int(a), int(b)):
                 obs = env.reset(r, int(dcfg["seed"]) + round_i)
+                try:
+                    check_fresh(env.placement_state, env.init_states, env.nq,
+                                where=f"dagger: task {task} placement seed {r}")
+                except PlacementError:
+                    skipped += 1
+                    if bar is not None:
+                        bar.update(1)
+                    continue
                 ex = ScriptedExpert(env.inner, task) if ex is None else ex
                 ex.reset(env.inner)
                 for _ in range(int(dcfg["max_steps"])):
@@ -232,7 +242,7 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
     if bar is not None:
         bar.close()
     trainer.add_frames(np.stack(imgs), np.asarray(acts), instr, np.asarray(props, np.float64))
-    return {"round": round_i, "episodes": n, "successes": succ, "frames": len(acts)}
+    return {"round": round_i, "episodes": n, "skipped": skipped, "successes": succ, "frames": len(acts)}
 
 
 def train_policy(cfg: dict, demo_paths: Sequence[str], out: str | Path, prov_out: str | Path | None = None,
