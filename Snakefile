@@ -23,6 +23,9 @@ wildcard_constraints:
     task=r"\d+",
     seed=r"\d+",
     part=r"\d+",
+    response="noop|hold_last|abort",
+    kind="[a-z_]+",
+    layer=r"deepest|\d+",
 
 include: "workflow/rules/policy.smk"
 include: "workflow/rules/rollout.smk"

@@ -102,6 +102,18 @@ warnings:
     layer: null               # a captured layer, needed when enabled
     threshold: null           # warning threshold (e.g. the calibrated 95th percentile), needed when enabled
 
+# Online-response rollouts (the warning tables' No-op / Hold-last / Abort rows, and clean no-op
+# rows for tab_clean_warning): the monitor fitted by `protocol` and the threshold its warnings
+# stage calibrated run live in the rollout; one shard per (shift, task, monitor, layer).
+responses:
+  protocol: heldout
+  monitors: [logistic]
+  layers: [deepest]
+  collections:
+    noop:      {seed: 17, resets: [20, 30], shifts: [occlusion, clean]}
+    hold_last: {seed: 18, resets: [20, 30], shifts: [occlusion]}
+    abort:     {seed: 19, resets: [20, 30], shifts: [occlusion]}
+
 paper:
   layers: all                 # layers shown in tables/figures: all recorded, or a list
   protocol: matched_reset     # protocol of the study-layout tables (the heldout table is separate)

@@ -196,11 +196,33 @@ def check_semantics(cfg: dict) -> None:
                 f"(each collection needs its own seed: a shard path names only the seed)")
         seeds[s] = name
     check_scene_leak(cfg)
+    check_responses(cfg)
     for shift in cfg["evaluate"]["transfer_shifts"]:
         if not any(shift in c["shifts"] for c in cols.values()):
             raise ConfigError(
                 f"config: evaluate.transfer_shifts has {shift!r}, which no collection records "
                 f"(allowed values: {', '.join(sorted({s for c in cols.values() for s in c['shifts']}))})")
+
+
+def check_responses(cfg: dict) -> None:
+    """The online-response collections: a known protocol, their own seeds, init states 0..50."""
+    r = cfg["responses"]
+    if not r["collections"]:
+        return
+    if r["protocol"] not in cfg["protocols"]:
+        raise ConfigError(f"config: responses.protocol = {r['protocol']!r} is not a protocol "
+                          f"(allowed values: {', '.join(cfg['protocols'])})")
+    seeds = {int(c["seed"]): f"collections.{n}" for n, c in cfg["collections"].items()}
+    for name, col in r["collections"].items():
+        s = int(col["seed"])
+        if s in seeds:
+            raise ConfigError(f"config: responses.collections.{name}.seed = {s} is also the seed of {seeds[s]} "
+                              f"(each collection needs its own seed: a shard path names only the seed)")
+        seeds[s] = f"responses.collections.{name}"
+        lo, hi = col["resets"]
+        if not 0 <= lo < hi <= 50:
+            raise ConfigError(f"config: responses.collections.{name}.resets = {col['resets']} is not allowed "
+                              f"(must be [start, stop) with 0 <= start < stop <= 50)")
 
 
 def _overlap(a, b) -> bool:
@@ -312,16 +334,20 @@ def deep_merge(base: dict, over: Mapping) -> dict:
 
 #: maps that an override replaces wholesale instead of merging into: their entries are named by the
 #: user (collections, protocols), so a small --configfile that lists two collections means those two
-REPLACED = ("collections", "protocols")
+REPLACED = ("collections", "protocols", "responses")
 
 
 def layer(base: Mapping, over: Mapping) -> dict:
     """``over`` merged into ``base`` (nested maps merged key by key, other values replaced), except
-    the maps of :data:`REPLACED`, which ``over`` replaces wholesale when it sets them."""
+    the maps of :data:`REPLACED`, which ``over`` replaces wholesale when it sets them. An
+    ``over`` that sets ``collections`` or ``protocols`` but not ``responses`` turns the
+    online-response rollouts off (a smaller study names its own)."""
     out = deep_merge(dict(base), {k: v for k, v in over.items() if k not in REPLACED})
     for k in REPLACED:
         if k in over:
             out[k] = copy.deepcopy(over[k])
+    if ("protocols" in over or "collections" in over) and "responses" not in over and "responses" in out:
+        out["responses"] = {**out["responses"], "collections": {}}
     return out
 
 

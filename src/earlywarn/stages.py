@@ -302,7 +302,7 @@ def online(input, output, params, log_files):
         from earlywarn.analysis.online import online_table
 
         c = _cfg(params)
-        tab = online_table(_traces, c["warnings"]["online_shards"], input.monitors, c["labels"]["horizon_k"],
+        tab = online_table(_traces, c["online_shards"], input.monitors, c["labels"]["horizon_k"],
                            c["labels"]["band_factor"], c["warnings"]["window_factor"])
         _write_parquet(tab, output.online)
         log.info("%d online-response summaries", len(tab))

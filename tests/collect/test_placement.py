@@ -84,21 +84,22 @@ def test_a_fresh_collection_rolls_out_on_its_placement_seeds(tmp_path):
 
     from earlywarn.collect.env import EnvError, LiberoEnv
     from earlywarn.collect.job import run_shard, shard_config, shard_spec
+    from earlywarn.config import load_config
     from earlywarn.traces import shard as trace
 
     over = {"collections": {"fresh": {"seed": 10, "resets": [2000, 2002], "placement": "fresh", "shifts": ["clean"]}},
             "protocols": {"matched_reset": {"fit": "main", "calibrate": "main", "evaluate": "main"}}}
     cfg = tiny_config(max_steps=4, over=over)
     spec = json.loads(shard_spec(cfg, "clean", 0, 10, tmp_path / "out", tmp_path / "partial"))
-    assert spec["config"]["placement"] == "fresh" and spec["resets"] == [2000, 2001]
-    assert "placement" not in shard_config(cfg, "clean", 7)           # benchmark shards unchanged
-    out = run_shard(spec["config"], "clean", 0, 10, spec["resets"], tmp_path / "out", tmp_path / "p",
+    assert spec["config"]["env"]["placement"] == "fresh" and spec["resets"] == [2000, 2001]
+    assert "placement" not in shard_config(cfg, "clean", 7)["env"]    # benchmark shards unchanged
+    out = run_shard(load_config(spec["config"]), "clean", 0, 10, spec["resets"], tmp_path / "out", tmp_path / "p",
                     policy=tiny_policy(0), progress=False)
     sh = trace.read_shard(out, verify=True)
-    assert sh.manifest["config"]["placement"] == "fresh"
+    assert sh.manifest["config"]["env"]["placement"] == "fresh"
     assert list(sh.episodes["reset_id"]) == [2000, 2001]
     a, b = sh.frames([0, int(sh.episodes["n_steps"].iloc[0])])     # each episode's first image
     assert np.abs(a.astype(int) - b.astype(int)).mean() > 1.0
-    with LiberoEnv(spec["config"] | {"placement": "benchmark"}, 0, render=False) as env:
+    with LiberoEnv(spec["config"], 0, render=False, placement="benchmark") as env:
         with pytest.raises(EnvError, match="reset 2000 is out of range"):
             env.reset(2000, 10)

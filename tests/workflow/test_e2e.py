@@ -45,6 +45,10 @@ def _tiny_config(tmp: Path) -> dict:
         "labels": {"horizon_k": 3, "band_factor": 2, "k_sweep": [3]},
         "evaluate": {"transfer_shifts": []},
         "bootstrap": {"draws": 50},
+        # online-response rollouts: heldout's logistic probe at the deepest layer runs live
+        "responses": {"protocol": "heldout", "monitors": ["logistic"], "layers": ["deepest"],
+                      "collections": {"noop": {"seed": 17, "resets": [2, 3], "shifts": ["occlusion", "clean"]},
+                                      "abort": {"seed": 19, "resets": [2, 3], "shifts": ["occlusion"]}}},
     }
 
 
@@ -134,3 +138,55 @@ def test_noop_rebuild_and_audit(built):
         capture_output=True, text=True, cwd=work, timeout=300)
     assert audit.returncode == 0, audit.stdout + audit.stderr
     assert "seed7" in audit.stdout
+
+
+def test_online_response_rollouts_fill_the_warning_rows(built):
+    """The responses.* collections ran through the rollout rule with heldout's fitted logistic
+    probe (deepest layer) and the threshold its warnings stage calibrated: their shards record
+    the live warnings, the online stage summarises them, and the No-op / Abort rows of the
+    logistic warning table and the No-op row of tab_clean_warning are built from them."""
+    import pandas as pd
+
+    from earlywarn.traces import shard as trace
+
+    work, _ = built
+    live = work / "results/rollouts/minivla/occlusion/task0/seed17_noop_logistic_Ldeepest"
+    sh = trace.read_shard(live, verify=True)
+    ow = sh.manifest["online_warnings"]
+    assert ow["response"] == "noop" and ow["kind"] == "logistic" and ow["layer"] == max(sh.layers)
+    w = pd.read_parquet(work / "results/warnings/minivla/K3/heldout.parquet")
+    theta = w[(w["fold"] == "all") & (w["monitor"] == "logistic") & (w["layer"] == ow["layer"])
+              & (w["partition"] == "calibrate")]["threshold"].iloc[0]
+    assert ow["threshold"] == theta                        # the calibrated one, not a constant
+    assert "warning_active" in sh.steps.columns
+    on = pd.read_parquet(work / "results/online/minivla/K3/heldout.parquet")
+    got = {(r.response, r.shift) for r in on.itertuples()}
+    assert got == {("noop", "occlusion"), ("noop", "clean"), ("abort", "occlusion")}, got
+    assert (on["threshold"] == theta).all() and (on["n_episodes"] == 1).all()
+    tex = (work / "paper_outputs/tab_logistic_warnings.tex").read_text()
+    lines = tex.splitlines()
+    start = next(i for i, l in enumerate(lines) if l.startswith("No-op &"))
+    noop = next(l for l in lines[start:] if f"& L{ow['layer']} &" in l)
+    assert noop.split("&")[6].strip() != "--", noop        # onsets/ep measured live
+    assert lines[start].split("&")[6].strip() == "--"      # a layer that did not run live: a dash
+    clean = (work / "paper_outputs/tab_clean_warning.tex").read_text()
+    assert any(l.startswith("No-op L") for l in clean.splitlines()), clean
+    prov = json.loads((work / "paper_outputs/tab_logistic_warnings.tex.prov.json").read_text())
+    assert any("seed17_noop_logistic_Ldeepest" in json.dumps(v) for v in prov.values())
+
+
+def test_another_live_layer_reruns_the_live_rollouts_only(built):
+    """Changing the layer that runs live plans new online-response rollouts and what reads
+    them, and nothing upstream of the fit stage (no passive rollout, label, split or fit)."""
+    work, _ = built
+    cfg = yaml.safe_load((work / "tiny.yaml").read_text())
+    cfg["responses"]["layers"] = [1]
+    (work / "tiny_layer1.yaml").write_text(yaml.safe_dump(cfg))
+    res = subprocess.run([str(SNAKEMAKE), "--snakefile", str(ROOT / "Snakefile"), "--directory", str(work),
+                          "--configfile", str(work / "tiny_layer1.yaml"), "--cores", "2", "-n"],
+                         capture_output=True, text=True, timeout=300)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out[-3000:]
+    jobs = {l.split()[0] for l in out.split("Job stats:")[1].splitlines()[3:] if l.strip() and l.split()[0] != "total"}
+    assert "rollout_live" in jobs and "online" in jobs, jobs
+    assert not jobs & {"rollout", "label", "split", "fit", "score", "warnings"}, jobs

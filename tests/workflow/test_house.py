@@ -147,6 +147,11 @@ def test_schema_enums_equal_the_registries():
     assert _enum(s, "warnings", "online", "response") == list(RESPONSES)
     assert list(s["properties"]["warnings"]["properties"]["online_shards"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
+    assert _enum(s, "responses", "monitors", "items") == list(MONITORS)
+    assert list(s["properties"]["responses"]["properties"]["collections"]["properties"]) == \
+        [r for r in RESPONSES if r != "none"]
+    for resp in RESPONSES[1:]:
+        assert _enum(s, "responses", "collections", resp, "shifts", "items") == list(SHIFTS)
 
 
 def test_stage_code_inputs_are_what_the_stage_imports():

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from earlywarn import stages
-from earlywarn.collect.job import BOOKKEEPING, rollout_code, run_job, shard_config, shard_spec
+from earlywarn.collect.job import BOOKKEEPING, live_config, rollout_code, run_job, shard_config, shard_spec
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
 from earlywarn.config import ConfigError, check_layers, load_config, study_config, subset, with_k
 from earlywarn.paper import registry as paper_registry
@@ -40,6 +40,8 @@ RESULTS = "results"
 ROLLOUTS = f"{RESULTS}/rollouts"
 ROLLOUT_PARTIAL = f"{ROLLOUTS}/.partial"   # finished episodes of unfinished shards (resume)
 SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}"
+# an online-response shard: the controller ran live with monitor {kind} at {layer} (responses.*)
+LIVE_SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}"
 OFFLINE = {
     stage: f"{RESULTS}/{stage}/{POLICY}/K{{k}}"
     for stage in ("labels", "splits", "monitors", "scores", "metrics", "bootstrap", "warnings", "online")
@@ -144,8 +146,41 @@ def score_shards(wc):
                               + collection_shards(role(wc.protocol, "evaluate"))))
 
 
-def online_shards():
-    return sorted({p for ps in EW["warnings"]["online_shards"].values() for p in ps})
+def live_shards():
+    """{response: [shard dirs]} of the online-response collections (responses.collections)."""
+    r, out = EW["responses"], {}
+    for resp, col in r["collections"].items():
+        out[resp] = [LIVE_SHARD.format(shift=s, task=t, seed=col["seed"], response=resp, kind=kind, layer=layer)
+                     for s in col["shifts"] for t in EW["env"]["tasks"] for kind in r["monitors"]
+                     for layer in r["layers"]]
+    return out
+
+
+def online_shard_map(protocol):
+    """{response: [shard dirs]} the online stage of ``protocol`` summarises: warnings.online_shards
+    and, for responses.protocol, the online-response collections' shards."""
+    out = {k: list(v) for k, v in EW["warnings"]["online_shards"].items()}
+    if protocol == EW["responses"]["protocol"]:
+        for resp, paths in live_shards().items():
+            out[resp] = list(dict.fromkeys(out.get(resp, []) + paths))
+    return out
+
+
+def online_shards(wc):
+    return sorted({p for ps in online_shard_map(wc.protocol).values() for p in ps})
+
+
+def live_inputs(wc):
+    """The fit stage's monitors and the warnings stage's threshold table an online-response shard
+    runs with (responses.protocol, main K)."""
+    proto = EW["responses"]["protocol"]
+    return {"monitors": MONITORS.format(protocol=proto, k=K), "warnings": WARNINGS.format(protocol=proto, k=K)}
+
+
+def live_spec(wc, output):
+    """The job spec of an online-response shard (:func:`earlywarn.collect.job.live_config`)."""
+    return shard_spec(EW, wc.shift, wc.task, wc.seed, output[0], ROLLOUT_PARTIAL,
+                      live={"kind": wc.kind, "layer": wc.layer, **live_inputs(wc)})
 
 
 def paper_inputs(wc):

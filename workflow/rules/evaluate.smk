@@ -66,14 +66,14 @@ rule warnings:
 rule online:
     input:
         monitors=MONITORS,
-        shards=online_shards(),
+        shards=online_shards,
         code=stage_code("online"),
     output:
         online=ONLINE,
     params:
         protocol=lambda wc: wc.protocol,
-        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor",
-                                          "warnings.online_shards"]), wc.k),
+        cfg=lambda wc: with_k({**subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor"]),
+                               "online_shards": online_shard_map(wc.protocol)}, wc.k),
     log:
         f"{OFFLINE_LOGS}/online_{{protocol}}.log",
     threads: 1

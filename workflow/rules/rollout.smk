@@ -26,3 +26,20 @@ rule rollout:
         runtime=rollout_runtime,
     run:
         run_job(params.spec, log[0])
+
+
+# online-response rollouts (responses.*): the same rule, run with the fit stage's monitor and the
+# threshold the warnings stage calibrated, so a refit or another layer reruns these shards only
+use rule rollout as rollout_live with:
+    input:
+        unpack(live_inputs),
+        policy=lambda wc: BACKEND.weights(EW),
+        code=ROLLOUT_CODE,
+    output:
+        directory(LIVE_SHARD),
+    params:
+        cfg=lambda wc, input: live_config(EW, wc.shift, int(wc.seed), wc.kind, wc.layer, input.monitors,
+                                          input.warnings),
+        spec=live_spec,
+    log:
+        f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}.log",

@@ -73,6 +73,13 @@ properties:
     additionalProperties: false
     default: {}
     properties:
+      placement:
+        description: >-
+          a shard's own (no default; a study config leaves it unset): the rollout rule sets
+          fresh in the config of each shard of a collection with placement fresh, and the env then
+          draws the scene from LIBERO's sampler seeded with the reset id (earlywarn.collect.env)
+        type: string
+        enum: [benchmark, fresh]
       suite:
         description: LIBERO benchmark suite
         type: string
@@ -479,14 +486,130 @@ properties:
             enum: [direction, logistic]
             default: logistic
           layer:
-            description: its layer (a captured one), needed when enabled
-            type: [integer, "null"]
-            minimum: 0
+            description: its layer (a captured one, or deepest = the deepest captured), needed when enabled
+            oneOf:
+              - {type: integer, minimum: 0}
+              - {type: "null"}
+              - {type: string, enum: [deepest]}
             default: null
           threshold:
-            description: warning threshold (e.g. the calibrated 95th percentile), needed when enabled
+            description: >-
+              warning threshold (e.g. the calibrated 95th percentile); needed when enabled unless
+              threshold_file is set
             type: [number, "null"]
             default: null
+          threshold_file:
+            description: >-
+              a warnings-stage table (results/warnings/...): the threshold is its row for fold all,
+              this monitor and layer, calibrate partition (how the online-response rollouts get theirs)
+            type: [string, "null"]
+            default: null
+  responses:
+    description: >-
+      online-response rollouts (the reference study's No-op / Hold-last / Abort rows): collections
+      whose rollouts run a fitted monitor and the warning controller live, with the monitors of
+      protocol's fit stage and the threshold its warnings stage calibrated (fold all), one shard
+      per (shift, task, monitor, layer) at results/rollouts/{policy}/{shift}/task{t}/seed{s}_{response}_{monitor}_L{layer};
+      the online stage summarises them for the warning tables (and clean no-op rows for
+      tab_clean_warning). An empty collections map turns them off.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      protocol:
+        description: protocol whose monitors (fold all) and calibrated threshold drive the live controller
+        type: string
+        default: heldout
+      monitors:
+        description: monitor kinds run live (registered in earlywarn.analysis.monitors; one shard each)
+        type: array
+        uniqueItems: true
+        items: {type: string, enum: [direction, logistic]}
+        default: [logistic]
+      layers:
+        description: layers run live (deepest = the deepest captured layer, or layer indices; one shard each)
+        type: array
+        uniqueItems: true
+        items:
+          oneOf:
+            - {type: string, enum: [deepest]}
+            - {type: integer, minimum: 0}
+        default: [deepest]
+      collections:
+        description: >-
+          one collection per response (noop: zero arm motion, gripper unchanged; hold_last: repeat
+          the last executed action; abort: end the episode, descriptive only), each with its own
+          seed (distinct from every collection's) over benchmark init states
+        type: object
+        default: {}
+        additionalProperties: false
+        properties:
+          noop:
+            description: rollouts with the no-op response
+            type: object
+            additionalProperties: false
+            required: [seed, resets, shifts]
+            properties:
+              seed:
+                description: env seed and shift RNG key (a shard path names it)
+                type: integer
+                minimum: 0
+              resets:
+                description: "[start, stop) of the LIBERO benchmark init states (0..50)"
+                type: array
+                items: {type: integer, minimum: 0, maximum: 50}
+                minItems: 2
+                maxItems: 2
+              shifts:
+                description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
+                type: array
+                minItems: 1
+                uniqueItems: true
+                items: {type: string, enum: [clean, occlusion, jitter, color]}
+          hold_last:
+            description: rollouts with the hold-last response
+            type: object
+            additionalProperties: false
+            required: [seed, resets, shifts]
+            properties:
+              seed:
+                description: env seed and shift RNG key (a shard path names it)
+                type: integer
+                minimum: 0
+              resets:
+                description: "[start, stop) of the LIBERO benchmark init states (0..50)"
+                type: array
+                items: {type: integer, minimum: 0, maximum: 50}
+                minItems: 2
+                maxItems: 2
+              shifts:
+                description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
+                type: array
+                minItems: 1
+                uniqueItems: true
+                items: {type: string, enum: [clean, occlusion, jitter, color]}
+          abort:
+            description: rollouts with the abort response (descriptive only)
+            type: object
+            additionalProperties: false
+            required: [seed, resets, shifts]
+            properties:
+              seed:
+                description: env seed and shift RNG key (a shard path names it)
+                type: integer
+                minimum: 0
+              resets:
+                description: "[start, stop) of the LIBERO benchmark init states (0..50)"
+                type: array
+                items: {type: integer, minimum: 0, maximum: 50}
+                minItems: 2
+                maxItems: 2
+              shifts:
+                description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
+                type: array
+                minItems: 1
+                uniqueItems: true
+                items: {type: string, enum: [clean, occlusion, jitter, color]}
   demos:
     description: scripted-expert demonstrations for the mini-VLA (rule demos)
     type: object

@@ -51,20 +51,23 @@ class OnlineWarnings:
         ow = w.get("online") or {}
         if not ow.get("enabled"):
             return None
-        for key in ("monitors", "layer", "threshold"):
+        for key in ("monitors", "layer") + (() if ow.get("threshold_file") else ("threshold",)):
             if ow.get(key) is None:
                 raise ConfigError(f"config: warnings.online.{key} is null but warnings.online.enabled "
                                   f"is true (set it: monitors = a monitors .npz, layer = a captured "
-                                  f"layer, threshold = a number)")
+                                  f"layer, threshold = a number or threshold_file = a warnings table)")
         layers = list(layers)
-        layer = int(ow["layer"])
+        layer = max(layers) if ow["layer"] == "deepest" else int(ow["layer"])
         if layer not in layers:
             raise ConfigError(f"config: warnings.online.layer = {layer} is not captured "
                               f"(allowed values: {', '.join(map(str, layers))})")
         if not Path(ow["monitors"]).is_file():
             raise ConfigError(f"config: warnings.online.monitors = {ow['monitors']!r} is not a file")
         mon = find(load_monitors(ow["monitors"]), ow["kind"], layer)
-        ctl = WarningController(float(ow["threshold"]), consecutive=w.get("consecutive", 2),
+        threshold = ow.get("threshold")
+        if ow.get("threshold_file"):
+            threshold = calibrated_threshold(ow["threshold_file"], ow["kind"], layer)
+        ctl = WarningController(float(threshold), consecutive=w.get("consecutive", 2),
                                 active_steps=w.get("active_steps", 3), cooldown=w.get("cooldown", 5))
         return cls(mon, ctl, layers.index(layer), ow["response"], layer)
 
@@ -83,6 +86,22 @@ class OnlineWarnings:
         return {"response": self.response, "layer": self.layer,
                 "threshold": float(getattr(self.controller, "threshold", float("nan"))),
                 "kind": getattr(self.monitor, "kind", None), "descriptive": self.response == "abort"}
+
+
+def calibrated_threshold(path, kind: str, layer: int, fold: str = "all") -> float:
+    """The threshold the warnings stage calibrated for monitor ``kind`` at ``layer`` (its row of
+    ``fold``, calibrate partition, clean shift) in the warnings table ``path``. Raises
+    :class:`~earlywarn.config.ConfigError` naming the file when there is none or it is not finite."""
+    from earlywarn.config import ConfigError
+
+    if not Path(path).is_file():
+        raise ConfigError(f"config: warnings.online.threshold_file = {str(path)!r} is not a file")
+    t = pd.read_parquet(path)
+    r = t[(t["fold"] == fold) & (t["monitor"] == kind) & (t["layer"] == int(layer)) & (t["partition"] == "calibrate")]
+    if r.empty or not np.isfinite(float(r["threshold"].iloc[0])):
+        raise ConfigError(f"config: warnings.online.threshold_file = {str(path)!r} has no finite threshold "
+                          f"for monitor {kind} layer {layer} fold {fold}")
+    return float(r["threshold"].iloc[0])
 
 
 def online_summary(frame: pd.DataFrame, score: str, K: int, window_factor: float = 3) -> dict:
@@ -109,7 +128,7 @@ def online_monitor(manifest: Mapping) -> tuple[str, int] | None:
 
 def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_path: str | None, K: int,
                  band_factor: float, window_factor: float) -> pd.DataFrame:
-    """One row per (response, monitor, layer) of online-response rollouts.
+    """One row per (response, monitor, layer, shift) of online-response rollouts.
 
     ``shard_paths`` = {response: [shard dirs]} (config ``warnings.online_shards``);
     ``traces_of(paths)`` builds a :class:`~earlywarn.traces.traceset.TraceSet`. A shard whose
@@ -128,8 +147,9 @@ def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_p
             om = online_monitor(ts.manifests[0])
             if om is None or "warning_active" not in ts.steps.columns:
                 continue
-            groups.setdefault(om, []).append(p)
-        for (kind, layer), ps in groups.items():
+            shift = str(ts.episodes["shift"].iloc[0]) if len(ts.episodes) else ""
+            groups.setdefault((*om, shift), []).append(p)
+        for (kind, layer, shift), ps in groups.items():
             ts = traces_of(ps)
             ts.verify_layer(layer)                  # the activations it scores match their checksums
             st = ts.steps.copy()
@@ -138,6 +158,8 @@ def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_p
             lab["warning_active"] = st["warning_active"].to_numpy()
             lab = lab[lab["keep"] | (lab["role"] == "censored")]   # aborted before any event: onsets count
             lab["score"] = find(mons, kind, layer, "all").score(ts.rows(layer, lab["grow"].to_numpy()))
-            rows.append({"response": resp, "monitor": kind, "layer": int(layer), "shards": sorted(map(str, ps)),
+            rows.append({"response": resp, "monitor": kind, "layer": int(layer), "shift": shift,
+                         "threshold": float((ts.manifests[0].get("online_warnings") or {}).get("threshold", np.nan)),
+                         "shards": sorted(map(str, ps)),
                          **online_summary(lab, "score", K, window_factor)})
     return pd.DataFrame(rows)

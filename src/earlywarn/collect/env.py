@@ -126,7 +126,7 @@ class LiberoEnv:
     settings : override of ``env.render`` (:class:`~earlywarn.collect.render.RenderSettings`).
     observables : override of ``env.observables`` (a list of robosuite observable names, or
         ``"all"``).
-    placement : ``"benchmark"`` or ``"fresh"`` (default: a shard config's ``placement``, else
+    placement : ``"benchmark"`` or ``"fresh"`` (default: a shard config's ``env.placement``, else
         ``"benchmark"``). benchmark: :meth:`reset` loads benchmark init state ``reset_id``; ``"fresh"``: ``reset_id`` is a
         placement seed and the scene is drawn by LIBERO's own sampler (``env.seed(reset_id);
         env.reset()``, no init state: :mod:`earlywarn.collect.placement`).
@@ -144,7 +144,7 @@ class LiberoEnv:
         from earlywarn.collect.placement import PLACEMENTS
 
         ecfg = cfg["env"]
-        self.placement = str(placement or cfg.get("placement") or "benchmark")
+        self.placement = str(placement or ecfg.get("placement") or "benchmark")
         if self.placement not in PLACEMENTS:
             raise EnvError(f"env: placement {self.placement!r} is not allowed (allowed values: {', '.join(PLACEMENTS)})")
         self.placement_state = None

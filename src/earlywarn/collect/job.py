@@ -72,20 +72,19 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
     With ``shift`` and ``seed`` (one shard), ``disagreement.enabled`` is resolved for that
     shard (:func:`disagreement_shifts` of the collection with that seed), so only the shards
     whose answer changes rerun when a collection's ``disagreement`` or ``fit.shift`` changes;
-    a collection with ``placement: fresh`` adds ``placement: fresh`` (its resets are then
+    a collection with ``placement: fresh`` sets ``env.placement: fresh`` (its resets are then
     placement seeds, :class:`~earlywarn.collect.env.LiberoEnv` reads the key)."""
     from earlywarn.collect.vector import n_envs
     from earlywarn.config import subset
 
     keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
-    keys += ["placement"] if "placement" in cfg else []     # a shard config's own (see below)
     out = subset(cfg, keys + (["rollout.envs"] if n_envs(cfg) != 1 else []))
     if shift is not None and seed is not None and "collections" in cfg:
         names = [n for n, c in cfg["collections"].items() if int(c["seed"]) == int(seed)]
         if "disagreement" in out:
             out["disagreement"]["enabled"] = bool(names) and shift in disagreement_shifts(cfg, names[0])
         if names and cfg["collections"][names[0]].get("placement", "benchmark") == "fresh":
-            out["placement"] = "fresh"      # read by LiberoEnv; absent = benchmark (older shards' bytes)
+            out["env"]["placement"] = "fresh"   # read by LiberoEnv; absent = benchmark (older shards' bytes)
     return out
 
 
@@ -106,6 +105,37 @@ def rollout_code(cfg: Mapping, pkg_dir=None) -> list[str]:
 # ---------------------------------------------------------------------------------------
 
 
+def collection_of(cfg: Mapping, seed: int) -> tuple[str, Mapping] | None:
+    """``(key, collection)`` whose seed is ``seed``: ``collections.<name>`` or, for an
+    online-response collection, ``responses.collections.<response>``; None if none."""
+    for name, c in cfg.get("collections", {}).items():
+        if int(c["seed"]) == int(seed):
+            return f"collections.{name}", c
+    for name, c in (cfg.get("responses") or {}).get("collections", {}).items():
+        if int(c["seed"]) == int(seed):
+            return f"responses.collections.{name}", c
+    return None
+
+
+def live_config(cfg: Mapping, shift: str, seed: int, kind: str, layer, monitors: str, warnings: str) -> dict:
+    """The shard config of an online-response shard: :func:`shard_config` plus
+    ``warnings.online`` (enabled, the collection's response, monitor ``kind`` at ``layer`` from
+    the fit stage's ``monitors`` file, the threshold the warnings stage wrote to ``warnings``)
+    and the controller's settings. Changing the monitor, its layer, the threshold's file or the
+    controller reruns these shards; nothing upstream of the fit stage changes."""
+    key, col = collection_of(cfg, seed) or (None, None)
+    if key is None or not key.startswith("responses."):
+        from earlywarn.config import ConfigError
+        raise ConfigError(f"config: no responses.collections entry has seed {seed}")
+    out = shard_config(cfg, shift, seed)
+    w = cfg["warnings"]
+    out["warnings"] = {"consecutive": w["consecutive"], "active_steps": w["active_steps"], "cooldown": w["cooldown"],
+                       "online": {"enabled": True, "response": key.rsplit(".", 1)[1], "kind": str(kind),
+                                  "layer": layer if layer == "deepest" else int(layer), "monitors": str(monitors),
+                                  "threshold": None, "threshold_file": str(warnings)}}
+    return out
+
+
 def shard_resets(cfg: Mapping, shift: str, task: int, seed: int) -> list:
     """Init-state indices of shard (shift, task, seed): its collection's ``[start, stop)``.
 
@@ -114,14 +144,15 @@ def shard_resets(cfg: Mapping, shift: str, task: int, seed: int) -> list:
     (Collections have distinct seeds: :func:`earlywarn.config.check_semantics`.)"""
     from earlywarn.config import ConfigError
 
-    seeds = {int(c["seed"]): name for name, c in cfg["collections"].items()}
-    if int(seed) not in seeds:
+    found = collection_of(cfg, seed)
+    if found is None:
+        seeds = [int(c["seed"]) for c in cfg["collections"].values()] + [
+            int(c["seed"]) for c in (cfg.get("responses") or {}).get("collections", {}).values()]
         raise ConfigError(f"config: no collection has seed {seed} "
                           f"(allowed values: {', '.join(str(s) for s in sorted(seeds))})")
-    name = seeds[int(seed)]
-    col = cfg["collections"][name]
+    key, col = found
     if shift not in col["shifts"]:
-        raise ConfigError(f"config: collections.{name}.shifts does not record {shift!r} "
+        raise ConfigError(f"config: {key}.shifts does not record {shift!r} "
                           f"(allowed values: {', '.join(col['shifts'])})")
     if int(task) not in cfg["env"]["tasks"]:
         raise ConfigError(f"config: env.tasks does not have task {task} "
@@ -130,12 +161,17 @@ def shard_resets(cfg: Mapping, shift: str, task: int, seed: int) -> list:
     return list(range(int(lo), int(hi)))
 
 
-def shard_spec(cfg: Mapping, shift: str, task: int, seed: int, out, partial_root) -> str:
+def shard_spec(cfg: Mapping, shift: str, task: int, seed: int, out, partial_root, live: Mapping | None = None) -> str:
     """The JSON ``--spec`` of ``python -m earlywarn.collect.job`` for one shard; the partial
-    (resume) directory is ``{partial_root}/{policy}/{shift}/task{task}/seed{seed}``."""
-    spec = {"config": shard_config(cfg, shift, int(seed)), "shift": shift, "task": int(task), "seed": int(seed),
-            "resets": shard_resets(cfg, shift, int(task), int(seed)), "out": str(out),
-            "partial": str(shard_dir(partial_root, cfg["policy"]["backend"], shift, task, seed))}
+    (resume) directory is ``{partial_root}/{policy}/{shift}/task{task}/seed{seed}`` (plus the
+    output's own suffix for an online-response shard). ``live`` = ``{kind, layer, monitors,
+    warnings}`` makes it an online-response shard (:func:`live_config`)."""
+    conf = live_config(cfg, shift, int(seed), **live) if live else shard_config(cfg, shift, int(seed))
+    partial = shard_dir(partial_root, cfg["policy"]["backend"], shift, task, seed)
+    if live:
+        partial = partial.with_name(Path(str(out)).name)
+    spec = {"config": conf, "shift": shift, "task": int(task), "seed": int(seed),
+            "resets": shard_resets(cfg, shift, int(task), int(seed)), "out": str(out), "partial": str(partial)}
     return json.dumps(spec, sort_keys=True)
 
 

@@ -36,7 +36,8 @@ class Input:
 
     stage : ``labels`` | ``metrics`` | ``warnings`` | ``monitors`` | ``bootstrap`` | ``online``.
     protocol : ``paper`` (``paper.protocol``), ``heldout``, ``sweep`` (heldout when configured,
-        else the paper protocol) or, for labels only, ``all`` (every collection).
+        else the paper protocol), ``responses`` (``responses.protocol`` when online-response
+        collections run, else the paper protocol) or, for labels only, ``all`` (every collection).
     ks : ``main`` (``labels.horizon_k``) or ``sweep`` (every K of :func:`sweep_ks`).
     """
 
@@ -83,7 +84,7 @@ def outputs(cfg: Mapping | None = None) -> dict[str, PaperOutput]:
     for kind, cls in MONITORS.items():
         if cls.warning_table:
             name = f"tab_{kind}_warnings"
-            out[name] = PaperOutput(name, _warnings_writer(kind), WARNINGS_INPUTS, ("warnings",),
+            out[name] = PaperOutput(name, _warnings_writer(kind), WARNINGS_INPUTS, ("warnings", "responses"),
                                     caption="tab_warnings.rst")
     return {n: o for n, o in out.items() if cfg is None or o.when(cfg)}
 
@@ -94,6 +95,9 @@ def resolve_protocol(sel: str, cfg: Mapping) -> str:
         return cfg["paper"]["protocol"]
     if sel == "sweep":
         return "heldout" if "heldout" in cfg["protocols"] else cfg["paper"]["protocol"]
+    if sel == "responses":       # the online-response rollouts' own protocol (when they run)
+        r = cfg.get("responses") or {}
+        return r["protocol"] if r.get("collections") else cfg["paper"]["protocol"]
     return sel
 
 
@@ -224,7 +228,12 @@ def _transfer(ctx: Context) -> str:
 def _clean_warning(ctx: Context) -> str:
     m, labels = ctx.frame("metrics"), ctx.frame("labels")
     ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec()["calibrate"], ["clean"])
-    return tables.tab_clean_warning(ctx.frame("warnings"), ctx.layers(m), ctx.protocol())
+    online = ctx.frame("online")
+    if len(online) and "shift" in online.columns:
+        live = online[(online["response"] == "noop") & (online["shift"] == "clean")]
+        if len(live):
+            ctx.sources["No-op rows"] = sorted({p for ps in live["shards"] for p in ps})
+    return tables.tab_clean_warning(ctx.frame("warnings"), ctx.layers(m), ctx.protocol(), online)
 
 
 def _warnings_writer(kind: str):
@@ -232,8 +241,9 @@ def _warnings_writer(kind: str):
         m, labels = ctx.frame("metrics"), ctx.frame("labels")
         online = ctx.frame("online")
         ctx.sources["Baseline/Replay"] = tables.shards_of(labels, ctx.spec()["evaluate"], [ctx.fit_shift])
-        for resp, paths in (ctx.cfg["warnings"].get("online_shards") or {}).items():
-            ctx.sources[resp] = sorted(paths)
+        if len(online):
+            for resp, g in online[online["monitor"] == kind].groupby("response"):
+                ctx.sources[resp] = sorted({p for ps in g["shards"] for p in ps})
         return tables.tab_warnings(kind, m, ctx.frame("warnings"), ctx.layers(m), ctx.fit_shift, ctx.K,
                                    ctx.cfg["warnings"]["window_factor"], online, ctx.shifts)
     return write
@@ -254,7 +264,7 @@ def _layer_figure(ctx: Context) -> None:
 
 METRICS = Input("metrics")
 PAPER_LABELS = Input("labels")
-WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": Input("online"),
+WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": Input("online", "responses"),
                    "labels": PAPER_LABELS}
 
 register_output("tab_success", _success, {"labels": Input("labels", "all")}, keys=("labels.audit_file",))
@@ -263,7 +273,8 @@ register_output("tab_layer_performance", _layer_performance,
 register_output("tab_transfer", _transfer, {"metrics": METRICS, "labels": PAPER_LABELS},
                 keys=("paper.transfer_layer", "evaluate.transfer_shifts"))
 register_output("tab_clean_warning", _clean_warning,
-                {"metrics": METRICS, "warnings": Input("warnings"), "labels": PAPER_LABELS}, keys=("warnings",))
+                {"metrics": METRICS, "warnings": Input("warnings"), "labels": PAPER_LABELS,
+                 "online": Input("online", "responses")}, keys=("warnings", "responses"))
 register_output("tab_layer_performance_heldout", _layer_performance_heldout,
                 {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout"),
                  "monitors": Input("monitors", "heldout")},

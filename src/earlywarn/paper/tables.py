@@ -208,11 +208,17 @@ def tab_transfer(metrics: pd.DataFrame, layer: int, fit_shift: str, others: Sequ
                  tabcolsep="2.6pt")
 
 
-def tab_clean_warning(warnings: pd.DataFrame, layers: Sequence[int], protocol: str) -> str:
-    """Onsets per episode and % of steps under warning on the clean calibration episodes."""
+def tab_clean_warning(warnings: pd.DataFrame, layers: Sequence[int], protocol: str,
+                      online: pd.DataFrame | None = None) -> str:
+    """Onsets per episode and % of steps under warning on the clean calibration episodes
+    (replayed), and on clean no-op rollouts that ran the controller live (``online``: the
+    online stage's rows with response noop and shift clean; a row per layer that ran)."""
     w = warnings[(warnings["partition"] == "calibrate") & (warnings["shift"] == "clean")]
     w = w[w["fold"] == first_fold(w)]
     kinds = kinds_in(w)
+    live = None
+    if online is not None and len(online) and "shift" in online.columns:
+        live = online[(online["response"] == "noop") & (online["shift"] == "clean")]
     act = {(r.monitor, r.layer): r.pct_active for r in w.itertuples()}
     finite_act = [v for k, v in act.items() if k[0] in kinds and k[1] in layers and finite(v)]
     best = min(finite_act) if finite_act else None
@@ -227,10 +233,22 @@ def tab_clean_warning(warnings: pd.DataFrame, layers: Sequence[int], protocol: s
                 a = f"\\textbf{{{a}}}"
             cells += [fmt(val(r, "onsets_per_ep"), 2), a]
         body.append(f"L{l} & " + " & ".join(cells) + " \\\\")
+    live_layers = sorted(set(live["layer"])) if live is not None and len(live) else []
+    if live_layers:
+        body.append("\\midrule")
+        for i, l in enumerate(live_layers):
+            cells = []
+            for kind in kinds:
+                r = row(live, monitor=kind, layer=int(l))
+                cells += [fmt(val(r, "onsets_per_ep"), 2), pct(val(r, "pct_active"))]
+            body.append(f"No-op L{l} & " + " & ".join(cells) + " \\\\")
     same = "the threshold uses these same rollouts, so the values are calibration checks" if protocol == "matched_reset" \
         else "the threshold uses these calibration rollouts"
     cap = ("Warnings replayed on clean calibration rollouts. ``Onsets/ep'' counts warning onsets per episode; "
            f"``Active'' gives the percentage of warned steps; {same}.")
+    if live_layers:
+        cap += (" No-op rows: clean rollouts that ran the controller live with the no-op response (zero arm "
+                "motion, gripper unchanged) on scenes and seeds of their own; a dash: that monitor did not run live.")
     return table(cap, "tab:clean_warning", "@{}l" + "c" * (2 * len(kinds)) + "@{}", body, size="\\footnotesize",
                  tabcolsep="2.7pt")
 
@@ -262,6 +280,8 @@ def tab_warnings(kind: str, metrics: pd.DataFrame, warnings: pd.DataFrame, layer
         w = row(warnings, fold=wf, monitor=kind, layer=l, partition="evaluate", shift=shift)
         body.append(line("Replay (passive)" if i == 0 else "", l, val(r, "auroc"), val(r, "auprc"),
                          val(w, "lead_mean"), val(w, "detected"), val(w, "onsets_per_ep"), val(w, "false_per_ep")))
+    if online is not None and len(online) and "shift" in online.columns:
+        online = online[online["shift"] == shift]         # the clean no-op rows are tab_clean_warning's
     for resp, name in RESPONSES:
         body.append("\\midrule")
         for i, l in enumerate(layers):
