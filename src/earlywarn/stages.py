@@ -246,7 +246,7 @@ def score(input, output, params, log_files):
         lab = pd.concat([pd.read_parquet(p) for p in input.labels], ignore_index=True)
         lab = lab.drop_duplicates(["episode_id", "t"])
         ts = _traces(input.shards)
-        layers = sorted({int(m.meta.layer) for m in mons})
+        layers = sorted({int(m.meta.layer) for m in mons if m.source == "layer"})   # observation monitors: -1
         _verify_layers(ts, layers)
         df = score_split(ts, lab, load_split(input.split), mons, layers, progress=True)
         _write_parquet(df, output.scores)

@@ -340,7 +340,7 @@ properties:
         description: monitors fitted (all registered ones, or a list of their kinds)
         oneOf:
           - {type: string, enum: [all]}
-          - {type: array, items: {type: string, enum: [direction, logistic]}, minItems: 1, uniqueItems: true}
+          - {type: array, items: {type: string, enum: [direction, logistic, obsstate, obsimage, safemlp, taufree]}, minItems: 1, uniqueItems: true}
         default: all
       logistic_c:
         description: inverse L2 strength C of the logistic probe
@@ -358,6 +358,123 @@ properties:
           the fit shift only; with them the mean direction mostly measures shifted vs clean)
         type: boolean
         default: false
+  baselines:
+    description: >-
+      the baselines beside the activation probes (earlywarn.analysis.baselines): observation-only
+      probes (obsstate, obsimage), a SAFE-style MLP (safemlp) and an outcome-only contrastive
+      monitor (taufree); reported together in tab_baselines
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      layers:
+        description: >-
+          layers at which the learned layer baselines (safemlp, taufree) are fitted and at which
+          tab_baselines reports every layer monitor: deepest (the last analysed layer), all, or a list
+        oneOf:
+          - {type: string, enum: [deepest, all]}
+          - {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
+        default: deepest
+      image:
+        description: features of the image baseline (obsimage), from the stored frames (capture.frames)
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          size:
+            description: side of the box-filter downsample of the policy's input image (size x size x 3 values)
+            type: integer
+            minimum: 1
+            maximum: 32
+            default: 8
+          dark:
+            description: a pixel is dark when its grey level (in [0, 1]) is below this (the dark-fraction feature)
+            type: number
+            exclusiveMinimum: 0
+            exclusiveMaximum: 1
+            default: 0.1
+      mlp:
+        description: the SAFE-style MLP (safemlp) on one layer, trained from episode outcomes
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          hidden:
+            description: width of its one hidden layer
+            type: integer
+            minimum: 1
+            default: 32
+          epochs:
+            description: full-batch Adam steps
+            type: integer
+            minimum: 1
+            default: 300
+          lr:
+            description: Adam learning rate
+            type: number
+            exclusiveMinimum: 0
+            default: 0.01
+          weight_decay:
+            description: L2 penalty on the weights
+            type: number
+            minimum: 0
+            default: 0.001
+          margin:
+            description: hinge margin of the running score (failed above +margin, successful below -margin)
+            type: number
+            exclusiveMinimum: 0
+            default: 1.0
+          seed:
+            description: seed of the weight initialisation
+            type: integer
+            minimum: 0
+            default: 0
+          running:
+            description: score column = the max-so-far of the per-step outputs (max, as SAFE) or the outputs (none)
+            type: string
+            enum: [max, none]
+            default: max
+      contrast:
+        description: the outcome-only contrastive monitor (taufree) on one layer, trained without failure times
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          epochs:
+            description: full-batch Adam steps
+            type: integer
+            minimum: 1
+            default: 300
+          lr:
+            description: Adam learning rate
+            type: number
+            exclusiveMinimum: 0
+            default: 0.05
+          l2:
+            description: L2 penalty on the projection
+            type: number
+            minimum: 0
+            default: 0.01
+          margin:
+            description: margin of the inter-trajectory objective (failed episode score above successful)
+            type: number
+            minimum: 0
+            default: 1.0
+          intra:
+            description: weight of the intra-trajectory objective (later steps of a failed episode above earlier)
+            type: number
+            minimum: 0
+            default: 1.0
+          pairs:
+            description: step pairs drawn (once, seeded) per failed fitting episode for the intra-trajectory objective
+            type: integer
+            minimum: 1
+            default: 64
+          seed:
+            description: seed of the step-pair draw
+            type: integer
+            minimum: 0
+            default: 0
   evaluate:
     description: evaluation beyond the fit shift
     type: object
@@ -464,9 +581,11 @@ properties:
             type: [string, "null"]
             default: null
           kind:
-            description: which monitor of that file runs
+            description: >-
+              which monitor of that file runs (a layer monitor: the observation-only probes
+              obsstate and obsimage read no activations and are refused)
             type: string
-            enum: [direction, logistic]
+            enum: [direction, logistic, obsstate, obsimage, safemlp, taufree]
             default: logistic
           layer:
             description: its layer (a captured one), needed when enabled

@@ -5,14 +5,17 @@ Steps of one rollout are correlated, so the unit of resampling is the episode: a
 enters with weight = its count. The metrics of a draw are the *weighted* AUROC and average
 precision, identical to scikit-learn's with ``sample_weight`` (and to the metrics of the data
 with repeated episodes), computed for many draws at once by :func:`weighted_auroc_ap`.
-The interval is the percentile interval of the draws where the metric is defined.
+The interval is the percentile interval of the draws where the metric is defined. The
+episode-level variant (``variant = "episode"``, one row per episode scored by its maximum
+step score, :func:`earlywarn.analysis.evaluate.episode_rows`) is resampled the same way (each
+episode is then one row).
 """
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 
-from earlywarn.analysis.evaluate import VARIANTS, binary_metrics, monitor_columns
+from earlywarn.analysis.evaluate import EPISODE, VARIANTS, binary_metrics, episode_rows, monitor_columns
 from earlywarn.analysis.labels import eval_rows
 
 
@@ -93,16 +96,20 @@ def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95
     """Intervals and task/seed summaries for every monitor column on the evaluate partition.
 
     Rows: ``group = "episodes"`` (point estimate + bootstrap interval), ``group = "task"`` and
-    ``group = "seed"`` (point estimate within each task / seed, ``group_value``). Folds are
-    pooled. The same episode draws (seeded) serve every monitor of one (shift, variant).
+    ``group = "seed"`` (point estimate within each task / seed, ``group_value``), for the step
+    variants and the episode-level one. Folds are pooled. The same episode draws (seeded)
+    serve every monitor of one (shift, variant).
     """
     ev = scores[scores["partition"] == "evaluate"]
     cols = monitor_columns(scores)
     rows = []
     for si, shift in enumerate(sorted(set(ev["shift"]))):
         sub = ev[ev["shift"] == shift]
-        for vi, variant in enumerate(VARIANTS):
-            r = eval_rows(sub, with_successes=(variant == "with_successes"))
+        for vi, variant in enumerate(VARIANTS + (EPISODE,)):
+            if variant == EPISODE:
+                r = episode_rows(eval_rows(sub, with_successes=True), [c for _, _, c in cols])
+            else:
+                r = eval_rows(sub, with_successes=(variant == "with_successes"))
             y = r["y"].to_numpy()
             svec = {col: r[col].to_numpy(float) for _, _, col in cols}
             ci = bootstrap_ci(y, svec, r["episode_id"].to_numpy(), draws, level,

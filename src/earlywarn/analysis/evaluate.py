@@ -3,7 +3,17 @@
 Variants
 --------
 * ``failed`` (main): the labelled steps (t ≤ τ) of failed episodes of one shift;
-* ``with_successes``: the same plus every step of that shift's successful episodes (negatives).
+* ``with_successes``: the same plus every step of that shift's successful episodes (negatives);
+* ``episode`` (episode level, as SAFE reports): one row per episode of that shift, failed or
+  successful, scored by the maximum of its step scores over its kept steps (for a failed
+  episode the steps up to τ, never after: the protocol's no-leak rule), labelled 1 iff the
+  episode failed; its AUROC is the episode-level ROC-AUC, its AUPRC the episode-level average
+  precision.
+
+Score columns: ``{kind}_L{layer}`` for a layer monitor, ``{kind}`` for an observation monitor
+(``source`` ``state``/``image``, layer -1), ``disagreement`` from the trace. A monitor with
+``running = "max"`` gets the max-so-far of its step scores within each episode (causal: step t
+sees steps ≤ t only).
 
 A metric is undefined (NaN in data files, ``--`` in tables) when the rows hold only one class or
 the monitor is undefined; the positive prevalence (AUPRC's chance level) is reported beside it.
@@ -17,12 +27,17 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from earlywarn.analysis import baselines  # noqa: F401  (registers the baseline monitors)
 from earlywarn.analysis.labels import eval_rows
 from earlywarn.analysis.monitors import MONITORS, Monitor
+from earlywarn.analysis.observations import FeaturesUnavailable
 
 log = logging.getLogger(__name__)
 
+#: step-level variants (rows = labelled steps)
 VARIANTS = ("failed", "with_successes")
+#: the episode-level variant (rows = episodes, score = max over the kept steps)
+EPISODE = "episode"
 #: scores read from the trace itself (not fitted), with their display names; layer -1
 TRACE_SCORES = {"disagreement": "Action disagreement"}
 META_COLS = ["fold", "partition", "episode_id", "shard", "row", "shift", "task_id", "seed",
@@ -30,7 +45,32 @@ META_COLS = ["fold", "partition", "episode_id", "shard", "row", "shift", "task_i
 
 
 def score_col(kind: str, layer: int) -> str:
+    """The score column of monitor ``kind`` at ``layer`` (just ``kind`` for an observation monitor)."""
+    if kind in MONITORS and MONITORS[kind].source != "layer":
+        return kind
     return f"{kind}_L{int(layer):02d}"
+
+
+def episode_rows(rows: pd.DataFrame, cols: Sequence[str]) -> pd.DataFrame:
+    """One row per (fold, episode) of step rows ``rows``: ``y`` = 1 iff the episode failed, each
+    column of ``cols`` = the maximum of its step scores (NaN if any of them is NaN), and the
+    episode's ``task_id``, ``seed``, ``episode_id``."""
+    keys = ["fold", "episode_id"] if "fold" in rows.columns else ["episode_id"]
+    g = rows.groupby(keys, sort=True)
+    out = g[["task_id", "seed", "success"]].first()
+    for c in cols:
+        v = rows[c].astype(float)
+        mx = v.groupby([rows[k] for k in keys], sort=True).max()
+        bad = v.isna().groupby([rows[k] for k in keys], sort=True).any()
+        out[c] = mx.where(~bad)
+    out["y"] = (~out["success"].astype(bool)).astype(np.int8)
+    return out.reset_index()
+
+
+def _running_max(df: pd.DataFrame, col: str) -> pd.Series:
+    """Max-so-far of ``df[col]`` within each (fold, partition, episode), in t order."""
+    order = df.sort_values(["fold", "partition", "episode_id", "t"], kind="stable")
+    return order.groupby(["fold", "partition", "episode_id"], sort=False)[col].cummax().reindex(df.index)
 
 
 def binary_metrics(y: np.ndarray, s: np.ndarray) -> dict:
@@ -104,7 +144,7 @@ def score_split(traces, labels: pd.DataFrame, split: Mapping, monitors: Sequence
         from tqdm import tqdm
         it = tqdm(layers, desc="score layers", unit="layer")
     for layer in it:
-        mons = [m for m in monitors if int(m.meta.layer) == int(layer)]
+        mons = [m for m in monitors if m.source == "layer" and int(m.meta.layer) == int(layer)]
         scores = score_rows(traces, layer, uniq, mons)
         for kind in dict.fromkeys(m.kind for m in mons):
             col = np.full(len(df), np.nan)
@@ -114,6 +154,28 @@ def score_split(traces, labels: pd.DataFrame, split: Mapping, monitors: Sequence
                 sel = (df["fold"] == m.meta.fold).to_numpy()
                 col[sel] = scores[i][inv[sel]]
             df[score_col(kind, layer)] = col
+    # observation monitors: their features read once for every distinct row
+    obs = [m for m in monitors if m.source != "layer"]
+    for kind in dict.fromkeys(m.kind for m in obs):
+        mons = [m for m in obs if m.kind == kind]
+        col = np.full(len(df), np.nan)
+        live = [m for m in mons if m.defined_]
+        if live:
+            try:
+                F = live[0].features(traces, uniq)
+            except FeaturesUnavailable as err:
+                log.warning("%s: no scores: %s", kind, err)
+                F = None
+            for m in live if F is not None else []:
+                sel = (df["fold"] == m.meta.fold).to_numpy()
+                col[sel] = m.score(F[inv[sel]])
+        df[score_col(kind, -1)] = col
+    done = set()
+    for m in monitors:
+        c = score_col(m.kind, m.meta.layer)
+        if m.running == "max" and c in df.columns and c not in done:
+            df[c] = _running_max(df, c).to_numpy()
+            done.add(c)
     return df
 
 
@@ -125,6 +187,8 @@ def monitor_columns(scores: pd.DataFrame) -> list[tuple[str, int, str]]:
         kind, _, layer = c.partition("_L")
         if kind in MONITORS and layer.isdigit():
             out.append((kind, int(layer), c))
+        elif c in MONITORS and MONITORS[c].source != "layer":
+            out.append((c, -1, c))
     out += [(name, -1, name) for name in TRACE_SCORES if name in scores.columns]
     return out
 
@@ -154,4 +218,10 @@ def metrics_table(scores: pd.DataFrame, protocol: str = "") -> pd.DataFrame:
                     rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
                                  "shift": shift, "variant": variant, "n_episodes": n_eps,
                                  "n_failed": n_failed, **m})
+            er = episode_rows(eval_rows(sub, with_successes=True), [c for _, _, c in cols])
+            for kind, layer, col in cols:
+                m = binary_metrics(er["y"].to_numpy(), er[col].to_numpy())
+                rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
+                             "shift": shift, "variant": EPISODE, "n_episodes": len(er),
+                             "n_failed": int(er["y"].sum()), **m})
     return pd.DataFrame(rows)

@@ -2,8 +2,16 @@
 
 For each fold of a split the fitting episodes' kept label rows are taken once; each monitor
 then learns from the rows its :attr:`~earlywarn.analysis.monitors.Monitor.fit_rows` names
-(every kept step with y = episode failed, or the capped label subset with y = the label), read
-lazily from the traces (:meth:`~earlywarn.traces.traceset.TraceSet.rows`).
+(every kept step with y = episode failed, the capped label subset with y = the label, or every
+step of the fitting episodes, post-failure ones included, with y = episode failed), read lazily
+from the traces (:meth:`~earlywarn.traces.traceset.TraceSet.rows`).
+
+Which layers: a monitor with ``sweep`` set (the activation probes) at every layer; a layer
+monitor without it (the learned baselines of :mod:`earlywarn.analysis.baselines`) only at the
+layers ``baselines.layers`` names (:func:`~earlywarn.analysis.monitors.baseline_layers`); an
+observation monitor (``source`` ``state`` or ``image``) once per fold, on the rows its
+:meth:`~earlywarn.analysis.monitors.Monitor.features` returns (layer -1; undefined, with the
+reason logged, when the traces do not record that observation).
 
 A mean direction fitted on shifted episodes may mostly measure the shift itself (a constant
 within the failed episodes it ranks) rather than failure. So for every mean direction the fit
@@ -19,8 +27,10 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
+from earlywarn.analysis import baselines  # noqa: F401  (registers the baseline monitors)
 from earlywarn.analysis.labels import fit_subset
-from earlywarn.analysis.monitors import MONITORS, MeanDirection, Monitor, MonitorMeta
+from earlywarn.analysis.monitors import MONITORS, MeanDirection, Monitor, MonitorMeta, baseline_layers
+from earlywarn.analysis.observations import FeaturesUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +47,7 @@ def config_keys() -> list[str]:
     registered monitor's own parameters."""
     own = [k for cls in MONITORS.values() for k in cls.config_keys]
     return list(dict.fromkeys(["labels.horizon_k", "labels.negative_cap", "labels.seed", "capture.layers",
-                               "fit.monitors", "fit.shift"] + own))
+                               "fit.monitors", "fit.shift", "baselines.layers"] + own))
 
 
 def _grows(traces, rows: pd.DataFrame, index: Mapping[str, int]) -> np.ndarray:
@@ -60,7 +70,8 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
 
     Returns
     -------
-    list of fitted monitors, ordered by fold, layer, then registry order.
+    list of fitted monitors, ordered by fold, layer, then registry order; each fold's
+    observation monitors (layer -1) come after its layers.
     """
     index = {str(p): i for i, p in enumerate(traces.paths)}
     K = int(cfg["labels"]["horizon_k"])
@@ -73,8 +84,10 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
         offset_rows = held[(held["shift"] == "clean") & held["task_id"].isin(set(fe["task_id"]))]
         offset_rows = pd.concat([fe[fe["shift"] == fit_shift], offset_rows]).drop_duplicates(["episode_id", "t"])
         sub = fit_subset(fe, None, cfg["labels"]["negative_cap"], cfg["labels"]["seed"])
+        fa = labels[labels["episode_id"].isin(set(fold["fit"])) & labels["shard"].isin(set(index))]
         rows = {"episodes": (fe, (~fe["success"].to_numpy(bool)).astype(np.int8), fe["episode_id"].to_numpy()),
-                "labelled": (sub, sub["y"].to_numpy(), sub["episode_id"].to_numpy())}
+                "labelled": (sub, sub["y"].to_numpy(), sub["episode_id"].to_numpy()),
+                "trajectories": (fa, (~fa["success"].to_numpy(bool)).astype(np.int8), fa["episode_id"].to_numpy())}
         grows = {k: _grows(traces, r, index) for k, (r, _, _) in rows.items()}
         log.info("fold %s: %d episodes, %d kept rows, labelled subset %d pos / %d neg rows",
                  fold["name"], fe["episode_id"].nunique(), len(fe), int(sub["y"].sum()),
@@ -84,9 +97,12 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
         if progress:
             from tqdm import tqdm
             it = tqdm(layers, desc=f"fit {protocol}/{fold['name']}", unit="layer")
+        at = set(baseline_layers(cfg, layers))
         for layer in it:
             for kind in kinds:
                 cls = MONITORS[kind]
+                if cls.source != "layer" or not (cls.sweep or int(layer) in at):
+                    continue
                 meta = MonitorMeta(policy=traces.policy, site=traces.site, layer=int(layer), d=traces.d, K=K,
                                    protocol=protocol, fold=fold["name"], fit_episodes=eps)
                 _, y, groups = rows[cls.fit_rows]
@@ -99,6 +115,29 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
                     log.info("layer %d fold %s: direction . (%s - clean offset) cosine %.3f", layer,
                              fold["name"], fit_shift, c)
                 out.append(m)
+        for kind in kinds:
+            cls = MONITORS[kind]
+            if cls.source == "layer":
+                continue
+            meta = MonitorMeta(policy=traces.policy, site=cls.source, layer=-1, K=K, protocol=protocol,
+                               fold=fold["name"], fit_episodes=eps)
+            m = cls.from_config(meta, cfg)
+            _, y, groups = rows[cls.fit_rows]
+            try:
+                X = m.features(traces, grows[cls.fit_rows])
+            except FeaturesUnavailable as err:
+                m.meta.d = 0
+                m.defined_, m.reason_ = False, f"no {cls.source} features: {err}"
+                m.fit(np.zeros((0, 0)), np.zeros(0, np.int8), np.zeros(0))   # sets its undefined arrays
+                m.defined_, m.reason_ = False, f"no {cls.source} features: {err}"
+            else:
+                m.fit(X, y, groups)
+            if not m.defined_:
+                log.warning("fold %s: %s undefined: %s", fold["name"], m.kind, m.reason_)
+            else:
+                log.info("fold %s: %s fitted on %d rows of %d %s features", fold["name"], m.kind, len(y),
+                         X.shape[1], cls.source)
+            out.append(m)
     return out
 
 

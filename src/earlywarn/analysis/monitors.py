@@ -14,7 +14,19 @@ monitor's :attr:`Monitor.fit_rows`:
 * ``"episodes"``: every kept step of the fitting episodes; ``y`` = 1 iff the step's episode
   failed, ``groups`` = episode ids (the mean direction averages each episode first);
 * ``"labelled"``: the capped label subset (:func:`earlywarn.analysis.labels.fit_subset`:
-  positives, far negatives, band omitted); ``y`` = the step label, ``groups`` unused.
+  positives, far negatives, band omitted); ``y`` = the step label, ``groups`` unused;
+* ``"trajectories"``: every step of the fitting episodes, the post-failure steps included, in
+  time order within each episode; ``y`` = 1 iff the episode failed, ``groups`` = episode ids.
+  Nothing of τ reaches such a monitor (``"episodes"`` rows end at τ in failed episodes).
+
+What a monitor reads is its :attr:`~Monitor.source`: ``"layer"`` (one layer's activations, the
+default) or an observation the trace records without the policy (``"state"``, ``"image"``,
+:mod:`earlywarn.analysis.observations`); a monitor of another source is fitted once per fold (not
+per layer) on the rows its :meth:`~Monitor.features` returns and has one score column named by
+its kind. A layer monitor with ``sweep = False`` is fitted only at the layers ``baselines.layers``
+names (:func:`baseline_layers`), and ``running = "max"`` makes its score column the
+max-so-far of its per-step scores within each episode. The learned baselines (observation-only
+probes, a SAFE-style MLP, a τ-free contrastive monitor) live in :mod:`earlywarn.analysis.baselines`.
 
 A new monitor is one class decorated with :func:`register_monitor`: the fit stage fits it at
 every layer, the score, metrics, bootstrap and warning stages give it a column, and the paper
@@ -95,6 +107,14 @@ class Monitor:
     fit_rows = "labelled"
     config_keys: tuple = ()
     warning_table = False
+    #: what it reads: "layer" (activations) or an observation source ("state", "image")
+    source = "layer"
+    #: fitted at every layer (True) or only at the layers of ``baselines.layers`` (False)
+    sweep = True
+    #: None: the score column holds the per-step scores; "max": their max-so-far per episode
+    running: str | None = None
+    #: what it reads, for tables ("" = the layer)
+    reads = ""
 
     def __init__(self, meta: MonitorMeta | None = None):
         self.meta = meta or MonitorMeta()
@@ -130,6 +150,12 @@ class Monitor:
     def _score_block(self, block: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def features(self, traces, grows: np.ndarray) -> np.ndarray:
+        """The (n, d) rows an observation monitor (``source != "layer"``) reads at global rows
+        ``grows`` of ``traces`` (raises
+        :class:`~earlywarn.analysis.observations.FeaturesUnavailable` when the traces lack them)."""
+        raise MonitorError(f"monitor: {self.kind} reads layer activations, not observation features")
+
     def score(self, X) -> np.ndarray:
         """Scores (n,) of rows ``X`` (n, d); NaN everywhere if the monitor is undefined."""
         self._check_X(X)
@@ -158,14 +184,46 @@ class Monitor:
 
 #: every registered monitor class by kind, in registration order (the order of tables/figures)
 MONITORS: dict[str, type[Monitor]] = {}
+#: the rows a monitor may be fitted on (module docstring) and the feature sources it may read
+FIT_ROWS = ("episodes", "labelled", "trajectories")
+SOURCES = ("layer", "state", "image")
+
+
+def sweep_kinds(kinds=None) -> list[str]:
+    """The registered kinds (of ``kinds``, default all) fitted at every layer: the monitors of
+    the layer tables and the layer figure."""
+    return [k for k in (MONITORS if kinds is None else kinds)
+            if k in MONITORS and MONITORS[k].source == "layer" and MONITORS[k].sweep]
+
+
+def baseline_layers(cfg: Mapping, layers: Sequence[int]) -> list[int]:
+    """The layers of ``layers`` that ``baselines.layers`` names: ``deepest`` (the default: the
+    last of them), ``all``, or a list (each must be among ``layers``)."""
+    layers = sorted(int(l) for l in layers)
+    want = (cfg.get("baselines") or {}).get("layers", "deepest")
+    if not layers:
+        return []
+    if want == "deepest":
+        return [layers[-1]]
+    if want == "all":
+        return layers
+    bad = [int(l) for l in want if int(l) not in layers]
+    if bad:
+        from earlywarn.config import ConfigError
+
+        raise ConfigError(f"config: baselines.layers has {bad[0]}, which is not an analysed layer "
+                          f"(allowed values: deepest, all, or a list of {', '.join(map(str, layers))})")
+    return sorted(int(l) for l in want)
 
 
 def register_monitor(cls: type[Monitor]) -> type[Monitor]:
     """Class decorator: add a :class:`Monitor` subclass to :data:`MONITORS` under its ``kind``."""
     if not cls.kind or cls.kind in ("monitor", "disagreement") or "_" in cls.kind:
         raise ValueError(f"monitor: kind {cls.kind!r} is not allowed (a new word without '_')")
-    if cls.fit_rows not in ("episodes", "labelled"):
-        raise ValueError(f"monitor: {cls.kind}.fit_rows = {cls.fit_rows!r} (allowed: episodes, labelled)")
+    if cls.fit_rows not in FIT_ROWS:
+        raise ValueError(f"monitor: {cls.kind}.fit_rows = {cls.fit_rows!r} (allowed: {', '.join(FIT_ROWS)})")
+    if cls.source not in SOURCES:
+        raise ValueError(f"monitor: {cls.kind}.source = {cls.source!r} (allowed: {', '.join(SOURCES)})")
     MONITORS[cls.kind] = cls
     return cls
 

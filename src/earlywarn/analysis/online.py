@@ -56,6 +56,12 @@ class OnlineWarnings:
                 raise ConfigError(f"config: warnings.online.{key} is null but warnings.online.enabled "
                                   f"is true (set it: monitors = a monitors .npz, layer = a captured "
                                   f"layer, threshold = a number)")
+        from earlywarn.analysis.monitors import MONITORS
+
+        if ow.get("kind") in MONITORS and MONITORS[ow["kind"]].source != "layer":
+            raise ConfigError(f"config: warnings.online.kind = {ow['kind']!r} reads no activations (source "
+                              f"{MONITORS[ow['kind']].source!r}); the online monitor scores a captured layer "
+                              f"(allowed values: {', '.join(k for k in MONITORS if MONITORS[k].source == 'layer')})")
         layers = list(layers)
         layer = int(ow["layer"])
         if layer not in layers:

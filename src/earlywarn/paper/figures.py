@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from earlywarn.analysis.evaluate import TRACE_SCORES
-from earlywarn.analysis.monitors import MONITORS
+from earlywarn.analysis.monitors import MONITORS, sweep_kinds
 from earlywarn.paper.latex import main_fold
 
 DISAGREEMENT_COLOR = "#3d3d3d"
@@ -45,7 +45,7 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
             out.append(float(r[metric].iloc[0]) if len(r) else np.nan)
         return np.asarray(out)
 
-    kinds = [k for k in MONITORS if k in set(m["monitor"])]
+    kinds = sweep_kinds([k for k in MONITORS if k in set(m["monitor"])])   # the baselines: tab_baselines
     dis = m[m["monitor"] == "disagreement"]
     prev = vals(kinds[-1], "prevalence") if kinds else np.full(len(layers), np.nan)
     for ax, metric, title in ((axes[0], "auroc", "AUROC"), (axes[1], "auprc", "AUPRC")):

@@ -247,6 +247,16 @@ def _k_sweep(ctx: Context) -> str:
     return tables.tab_k_sweep(by_k, ctx.transfer_layer(layers), ctx.fit_shift, proto, ctx.K, ctx.shifts)
 
 
+def _baselines(ctx: Context) -> str:
+    from earlywarn.analysis.monitors import baseline_layers
+
+    boot, labels = ctx.frame("bootstrap"), ctx.frame("labels")
+    spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
+    ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
+    layers = baseline_layers(ctx.cfg, ctx.layers(boot))
+    return tables.tab_baselines(boot, layers, ctx.fit_shift, ctx.K, spec, b["level"], b["draws"], ctx.shifts)
+
+
 def _layer_figure(ctx: Context) -> None:
     m = ctx.frame("metrics")
     layer_figure(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.outputs)
@@ -271,6 +281,9 @@ register_output("tab_layer_performance_heldout", _layer_performance_heldout,
 register_output("tab_k_sweep", _k_sweep,
                 {"metrics": Input("metrics", "sweep", "sweep"), "labels": Input("labels", "sweep")},
                 keys=("labels.k_sweep", "paper.transfer_layer"))
+register_output("tab_baselines", _baselines,
+                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout")},
+                keys=("bootstrap", "baselines.layers"), when=lambda cfg: "heldout" in cfg["protocols"])
 register_output("fig_layer_performance", _layer_figure, {"metrics": METRICS, "labels": PAPER_LABELS},
                 exts=("pdf", "png"))
 

@@ -21,7 +21,8 @@ from typing import Mapping, Sequence
 import pandas as pd
 
 from earlywarn.analysis.evaluate import TRACE_SCORES
-from earlywarn.analysis.monitors import MONITORS
+from earlywarn.analysis.baselines import supervision
+from earlywarn.analysis.monitors import MONITORS, sweep_kinds
 from earlywarn.paper.latex import finite, first_fold, fmt, interval, main_fold, pct, rate, row, table, val
 
 RESPONSES = (("noop", "No-op"), ("abort", "Abort"), ("hold_last", "Hold last"))
@@ -35,11 +36,13 @@ def shift_label(shifts: Mapping[str, str] | None, name: str) -> str:
     return (shifts or {}).get(name, name)
 
 
-def kinds_in(df: pd.DataFrame | None) -> list[str]:
+def kinds_in(df: pd.DataFrame | None, sweep_only: bool = True) -> list[str]:
     """Registered monitor kinds with rows in ``df`` (a metrics/bootstrap/warnings table), in
-    registry order."""
+    registry order; by default only those fitted at every layer (the layer tables' monitors;
+    the baselines, fitted at one layer or on observations, have :func:`tab_baselines`)."""
     have = set(df["monitor"]) if df is not None and "monitor" in df.columns else set()
-    return [k for k in MONITORS if k in have]
+    kinds = [k for k in MONITORS if k in have]
+    return sweep_kinds(kinds) if sweep_only else kinds
 
 
 def group_header(titles: Sequence[str], first: int, sub: Sequence[str], lead: str = "& ",
@@ -299,3 +302,56 @@ def tab_k_sweep(metrics_by_k: Mapping[int, pd.DataFrame], layer: int, shift: str
            f"bold: the study's fixed $K={main_k}$. Prevalence is AUPRC's chance level.")
     return table(cap, "tab:k_sweep", "@{}l" + "c" * (1 + 2 * len(titles)) + "@{}", body, size="\\footnotesize",
                  tabcolsep="2.6pt")
+
+
+def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int, spec: Mapping[str, str],
+                  level: float, draws: int, shifts: Mapping[str, str] | None = None) -> str:
+    """Every monitor and baseline held out, on failed ``shift`` episodes: step-level AUROC and
+    AUPRC (labelled steps of failed episodes, the main variant) and the episode-level ROC-AUC
+    (failed vs successful episodes, each scored by its maximum step score up to τ), each with
+    its episode-bootstrap interval from ``boot`` (the bootstrap table, ``group = "episodes"``).
+
+    Rows: every registered layer monitor at each layer of ``layers`` (those of
+    ``baselines.layers``), then the observation monitors, then the trace scores (action
+    disagreement). ``Reads`` says what a row's monitor reads, ``Learns from`` its supervision.
+    """
+    src = boot[boot["group"] == "episodes"] if "group" in boot.columns else boot
+    present = kinds_in(src, sweep_only=False)
+
+    def cells(kind, layer):
+        out = []
+        for variant, metric in (("failed", "auroc"), ("failed", "auprc"), ("episode", "auroc")):
+            r = row(src, monitor=kind, layer=layer, shift=shift, variant=variant)
+            out.append(interval(val(r, metric), val(r, f"{metric}_lo"), val(r, f"{metric}_hi")))
+        return " & ".join(out)
+
+    body = ["Monitor & Reads & Learns from & AUROC & AUPRC & Episode ROC-AUC \\\\", "\\midrule"]
+    for j, l in enumerate(layers):
+        if j:
+            body.append("\\addlinespace")
+        for kind in present:
+            cls = MONITORS[kind]
+            if cls.source == "layer":
+                body.append(f"{cls.name} & layer {l} & {supervision(cls)} & {cells(kind, l)} \\\\")
+    obs = [k for k in present if MONITORS[k].source != "layer"]
+    dis = DISAGREEMENT in set(src["monitor"])
+    if obs or dis:
+        body.append("\\midrule")
+    for kind in obs:
+        cls = MONITORS[kind]
+        body.append(f"{cls.name} & {cls.reads} & {supervision(cls)} & {cells(kind, -1)} \\\\")
+    if dis:
+        body.append(f"{TRACE_SCORES[DISAGREEMENT]} & policy samples & none & {cells(DISAGREEMENT, -1)} \\\\")
+    first = row(src, shift=shift, variant="failed")
+    ep = row(src, shift=shift, variant="episode")
+    n_fail, n_eps = val(first, "n_episodes"), val(ep, "n_episodes")
+    cap = (f"Every monitor and baseline held out on {shift_label(shifts, shift).lower()} episodes: fit on collection "
+           f"{spec['fit']}, evaluation on {spec['evaluate']} (disjoint resets and seeds; $K={K}$). AUROC and "
+           f"AUPRC rank the labelled steps of the {n_fail if n_fail is not None else '--'} failed episodes; the "
+           f"episode-level ROC-AUC ranks all {n_eps if n_eps is not None else '--'} episodes (failed vs successful), "
+           "each scored by its highest step score up to $\\tau$ (never after it). ``Learns from'': the $\\tau$ "
+           "window (labelled steps), the episode outcome with steps up to $\\tau$, or the outcome only (every step, "
+           "no $\\tau$). The SAFE-style MLP is scored max-so-far, which can only rise within an episode and so "
+           "favours late steps in step-level AUROC. Brackets: "
+           f"{100 * level:.0f}\\% episode-bootstrap intervals ({draws} draws); a dash marks an undefined value.")
+    return table(cap, "tab:baselines", "@{}lllccc@{}", body, size="\\scriptsize", tabcolsep="3pt")

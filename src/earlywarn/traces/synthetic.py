@@ -6,6 +6,14 @@ carry ``signal[layer] · ramp(t) · v`` along a fixed unit vector ``v``, with
 post-failure rows carry ``post_signal · v`` (so treating post-failure steps wrongly changes the
 metrics). A layer with ``signal = 0`` is a null layer (AUROC ≈ 0.5). Everything is drawn from
 ``numpy.random.SeedSequence((seed, task, reset, shift index))``: same arguments, same bytes.
+
+The steps also record a robot state (:data:`~earlywarn.traces.shard.ROBOT_STATE_COLS`, trace
+version 2): a slow random walk of the end effector, a unit quaternion and two finger joints, all
+uninformative unless ``state_signal`` lowers ``eef_z`` by ``state_signal · ramp(t)`` (plus
+``state_signal`` after τ). The frames (:func:`synthetic_frames`) may likewise carry the failure
+signal (``image_signal``: a dark square that grows with ``ramp(t)``), so the observation-only
+baselines can be tested against a trace whose activations carry nothing. The state and the
+frames draw from their own seed sequences, so the activations do not depend on them.
 """
 from __future__ import annotations
 
@@ -16,7 +24,7 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from earlywarn.traces.shard import ACTION_COLS, EXECUTED_COLS, episode_id, shard_dir, write_shard
+from earlywarn.traces.shard import ACTION_COLS, EXECUTED_COLS, ROBOT_STATE_COLS, episode_id, shard_dir, write_shard
 
 SHIFT_INDEX = {"clean": 0, "occlusion": 1, "jitter": 2, "color": 3}
 #: default success probability per shift (color: never fails, as in the study)
@@ -28,10 +36,11 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
                signal: Mapping[int, float] | None = None, post_signal: float = 2.0,
                success_p: float | None = None, steps_range: tuple[int, int] = (40, 70),
                ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35,
-               shift_offset: float = 0.0):
+               shift_offset: float = 0.0, state_signal: float = 0.0):
     """→ (episodes, steps, activations) DataFrames/arrays for one shard. ``shift_offset`` adds
     ``shift_offset · u`` to every row (a fixed unit vector ``u``: what the shift itself does to
-    the activations, the same in failed and successful episodes)."""
+    the activations, the same in failed and successful episodes); ``state_signal`` plants the
+    failure signal in the robot state's ``eef_z`` (module docstring)."""
     signal = dict(signal) if signal is not None else {l: (0.0 if i == 0 else 1.5 * i) for i, l in enumerate(layers)}
     p = DEFAULT_SUCCESS.get(shift, 0.5) if success_p is None else success_p
     vrng = np.random.default_rng(12345)
@@ -73,6 +82,8 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
         st["event"] = [("drop" if (not success and kind == "drop" and ti == tau) else None) for ti in t]
         if disagreement:
             st["disagreement"] = (0.3 * ramp + 0.5 * rng.random(n)).astype(np.float32)
+        for c, col in zip(ROBOT_STATE_COLS, _robot_state(seed, task, reset, shift, n, ramp, post, state_signal).T):
+            st[c] = col
         step_frames.append(st)
         for l in layers:
             x = rng.standard_normal((n, d))
@@ -88,24 +99,67 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
     return episodes, steps, {l: np.concatenate(a) for l, a in acts.items()}
 
 
-def synthetic_frames(steps: pd.DataFrame, size: int = 32) -> list[bytes]:
+def _robot_state(seed: int, task: int, reset: int, shift: str, n: int, ramp: np.ndarray, post: np.ndarray,
+                 state_signal: float) -> np.ndarray:
+    """(n, 9) float32 robot state of one episode (columns of ROBOT_STATE_COLS), from its own seed
+    sequence: a random-walk end effector, a unit quaternion, two finger joints; ``eef_z`` is
+    lowered by ``state_signal · ramp`` before τ and by ``state_signal`` after it."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset),
+                                                        SHIFT_INDEX.get(shift, 9), 1]))
+    pos = np.array([0.0, 0.0, 1.0]) + np.cumsum(0.005 * rng.standard_normal((n, 3)), axis=0)
+    pos[:, 2] -= state_signal * (ramp + post)
+    q = np.array([0.0, 1.0, 0.0, 0.0]) + 0.02 * rng.standard_normal((n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    fingers = 0.02 + 0.01 * rng.random((n, 1)) * np.array([[1.0, -1.0]])
+    return np.hstack([pos, q, fingers]).astype(np.float32)
+
+
+def failure_ramp(episodes: pd.DataFrame, steps: pd.DataFrame, ramp_steps: int = 15) -> tuple[np.ndarray, np.ndarray]:
+    """``(ramp, post)`` of every row of ``steps`` (n,): ``ramp(t)`` of the module docstring
+    before τ (0 in successful episodes) and whether the row is after τ, from ``failure_t``."""
+    ft = episodes.set_index("episode_id")["failure_t"]
+    tau = pd.to_numeric(ft.reindex(steps["episode_id"]), errors="coerce").to_numpy(float)
+    t = steps["t"].to_numpy(float)
+    with np.errstate(invalid="ignore"):
+        ramp = np.where(np.isfinite(tau), np.clip(1.0 - (tau - t) / ramp_steps, 0.0, 1.0) * (t <= tau), 0.0)
+        post = np.isfinite(tau) & (t > tau)
+    return ramp, post
+
+
+def synthetic_frames(steps: pd.DataFrame, size: int = 32, episodes: pd.DataFrame | None = None,
+                     image_signal: float = 0.0, ramp_steps: int = 15, seed: int = 0) -> list[bytes]:
     """JPEG frames for the rows of ``steps``: a flat image whose colour encodes the step (for
-    the label audit's contact sheets on synthetic shards)."""
+    the label audit's contact sheets on synthetic shards).
+
+    With ``image_signal`` > 0 (and ``episodes``, for τ) each frame also gets pixel noise and a
+    black square in its top-left corner whose side is ``image_signal · ramp(t) · size / 2``
+    pixels (``size / 2 · image_signal`` after τ): the failure signal lives in the image alone.
+    """
     from earlywarn.traces.shard import encode_frame
 
+    if image_signal and episodes is not None:
+        ramp, post = failure_ramp(episodes, steps, ramp_steps)
+        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 2]))
+    else:
+        ramp = post = None
     out = []
-    for t in steps["t"].to_numpy():
+    for i, t in enumerate(steps["t"].to_numpy()):
         img = np.zeros((size, size, 3), np.uint8)
         img[..., 0] = (7 * int(t)) % 256
         img[size // 4: 3 * size // 4, size // 4: 3 * size // 4, 1] = 200
+        if ramp is not None:
+            img = np.clip(img.astype(np.int16) + 60 + rng.integers(-40, 41, img.shape), 0, 255).astype(np.uint8)
+            side = int(round(image_signal * (1.0 if post[i] else ramp[i]) * size / 2))
+            img[:side, :side] = 0
         out.append(encode_frame(img))
     return out
 
 
 def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2), d: int = 16,
-                **kw) -> list[Path]:
+                image_signal: float = 0.0, **kw) -> list[Path]:
     """Write one synthetic shard for every (collection, shift, task) of a validated config at
-    ``{root}/{policy}/{shift}/task{t}/seed{s}`` (the rollout stage's layout). Returns the paths."""
+    ``{root}/{policy}/{shift}/task{t}/seed{s}`` (the rollout stage's layout), with frames when
+    ``capture.frames`` is set (``image_signal``: see :func:`synthetic_frames`). Returns the paths."""
     policy = cfg["policy"]["backend"]
     out = []
     for name, col in cfg["collections"].items():
@@ -118,7 +172,8 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                 e, s, a = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw)
                 manifest = {"policy": policy, "site": cfg["capture"]["site"], "checkpoint_sha256": "synthetic",
                             "synthetic": True, "created": "1970-01-01T00:00:00+00:00"}
-                frames = synthetic_frames(s) if cfg.get("capture", {}).get("frames") else None
+                frames = (synthetic_frames(s, episodes=e, image_signal=image_signal, seed=col["seed"])
+                          if cfg.get("capture", {}).get("frames") else None)
                 out.append(write_shard(path, e, s, a, manifest, frames=frames))
     return out
 

@@ -1,0 +1,105 @@
+"""Observation-only features: what a monitor can read without the policy's activations.
+
+Two feature sources of the trace (trace version 2), each a function of global rows ``grows``
+of a :class:`~earlywarn.traces.traceset.TraceSet`:
+
+* ``state`` (:func:`state_features`): the robot state the policy saw at each step
+  (``steps.parquet``'s :data:`~earlywarn.traces.shard.ROBOT_STATE_COLS`: end-effector position,
+  orientation quaternion, two finger joints) plus the time index ``t / max_steps``;
+* ``image`` (:func:`image_features`): the policy's input image as it saw it (after the shift),
+  decoded from the shard's ``frames.parquet`` (stored when ``capture.frames`` is true),
+  downsampled to ``size × size × 3`` (box filter, pixel values in [0, 1]) plus three simple
+  statistics of the full-resolution image: mean and variance of the grey level and the
+  fraction of dark pixels (grey level below ``dark``).
+
+A trace that lacks the source (no state columns, or no frames) raises
+:class:`FeaturesUnavailable`: the monitor that needs it is then undefined (its scores NaN).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from earlywarn.traces.shard import ROBOT_STATE_COLS
+
+#: grey level = the ITU-R 601 luma of RGB in [0, 1]
+LUMA = np.array([0.299, 0.587, 0.114])
+
+
+class FeaturesUnavailable(ValueError):
+    """The traces do not record the observation a feature source reads."""
+
+
+def state_names() -> list[str]:
+    """Names of the :func:`state_features` columns."""
+    return list(ROBOT_STATE_COLS) + ["t_frac"]
+
+
+def state_features(traces, grows: np.ndarray, max_steps: int) -> np.ndarray:
+    """Robot state + time index of global rows ``grows`` → (len(grows), 10) float64.
+
+    Parameters
+    ----------
+    traces : :class:`~earlywarn.traces.traceset.TraceSet`.
+    grows : (n,) global rows.
+    max_steps : the episode step limit (``env.max_steps``): the time index is ``t / max_steps``.
+    """
+    st = traces.steps
+    missing = [c for c in ROBOT_STATE_COLS if c not in st.columns]
+    if missing:
+        raise FeaturesUnavailable(f"the traces record no robot state (steps.parquet lacks {missing[0]}; "
+                                  "trace version 1)")
+    by = st.set_index("grow")
+    sub = by.reindex(np.asarray(grows, dtype=np.int64))
+    X = sub[ROBOT_STATE_COLS].to_numpy(np.float64)
+    if not np.isfinite(X).all():
+        raise FeaturesUnavailable("the robot state is missing (NaN) at some steps")
+    t = sub["t"].to_numpy(np.float64) / float(max_steps)
+    return np.column_stack([X, t])
+
+
+def image_names(size: int) -> list[str]:
+    """Names of the :func:`image_features` columns."""
+    px = [f"px_{c}_{i}_{j}" for i in range(size) for j in range(size) for c in "rgb"]
+    return px + ["grey_mean", "grey_var", "dark_frac"]
+
+
+def frame_features(img: np.ndarray, size: int = 8, dark: float = 0.1) -> np.ndarray:
+    """One image (S, S, 3) uint8 → (3·size² + 3,) float64: the ``size × size × 3`` box-filter
+    downsample (row-major, channels last, values in [0, 1]), then the grey level's mean and
+    variance and the fraction of pixels darker than ``dark`` (full resolution)."""
+    x = np.asarray(img, dtype=np.float64) / 255.0
+    S = x.shape[0]
+    if x.ndim != 3 or x.shape[1] != S or x.shape[2] != 3:
+        raise ValueError(f"observations: expected a square (S, S, 3) image, got {x.shape}")
+    if S % size == 0:
+        small = x.reshape(size, S // size, size, S // size, 3).mean(axis=(1, 3))
+    else:
+        edges = np.linspace(0, S, size + 1).round().astype(int)
+        small = np.empty((size, size, 3))
+        for i in range(size):
+            for j in range(size):
+                small[i, j] = x[edges[i]:edges[i + 1], edges[j]:edges[j + 1]].mean(axis=(0, 1))
+    grey = x @ LUMA
+    return np.concatenate([small.ravel(), [grey.mean(), grey.var(), float((grey < dark).mean())]])
+
+
+def image_features(traces, grows: np.ndarray, size: int = 8, dark: float = 0.1) -> np.ndarray:
+    """Image features (:func:`frame_features`) of global rows ``grows`` → (len(grows), 3·size² + 3)
+    float64, decoding each shard's frames once (their checksum verified against the manifest)."""
+    from earlywarn.traces.shard import read_shard
+
+    grows = np.asarray(grows, dtype=np.int64)
+    out = np.empty((len(grows), 3 * size * size + 3))
+    if not len(grows):
+        return out
+    shard_of = np.searchsorted(traces.offsets, grows, side="right") - 1
+    for s in np.unique(shard_of):
+        sh = read_shard(traces.paths[int(s)], verify=False)
+        if not sh.has_frames:
+            raise FeaturesUnavailable(f"{traces.paths[int(s)]} stores no frames (collected with capture.frames false)")
+        pos = np.flatnonzero(shard_of == s)
+        local = grows[pos] - traces.offsets[int(s)]
+        uniq, inv = np.unique(local, return_inverse=True)
+        feats = np.stack([frame_features(img, size, dark) for img in sh.frames(uniq)])
+        out[pos] = feats[inv]
+    return out
