@@ -80,7 +80,7 @@ fit:
 baselines:                    # earlywarn.analysis.baselines, reported in tab_baselines (held out)
   layers: deepest             # layers of the learned baselines (safemlp, taufree): deepest | all | list
   image: {size: 8, dark: 0.1} # obsimage: size x size x 3 downsample + grey mean/variance/dark fraction
-  mlp: {hidden: 32, epochs: 300, lr: 0.01, weight_decay: 0.001, margin: 1.0, seed: 0, running: max}
+  mlp: {hidden: 32, epochs: 300, lr: 0.01, weight_decay: 0.01, margin: 1.0, seed: 0, running: max}
   contrast: {epochs: 300, lr: 0.05, l2: 0.01, margin: 1.0, intra: 1.0, pairs: 64, seed: 0}
 
 evaluate:

@@ -11,7 +11,8 @@ import pytest
 from offline_fixtures import _BUILT, built_study, snakemake
 
 TARGETS = ["tab_success", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
-           "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_k_sweep"]
+           "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_k_sweep",
+           "tab_baselines"]
 
 
 @pytest.fixture(scope="module")

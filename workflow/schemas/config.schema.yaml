@@ -418,9 +418,9 @@ properties:
             description: L2 penalty on the weights
             type: number
             minimum: 0
-            default: 0.001
+            default: 0.01
           margin:
-            description: hinge margin of the running score (failed above +margin, successful below -margin)
+            description: margin of the soft hinge on the final running score (failed above +margin, successful below -margin)
             type: number
             exclusiveMinimum: 0
             default: 1.0

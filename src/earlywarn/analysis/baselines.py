@@ -167,11 +167,15 @@ class SafeMLP(Monitor):
 
     Model: rows standardised on the fitting rows, ``z_t = w2 · relu(W1 x_t + b1) + b2`` (hidden
     width ``hidden``). Running score: the max-so-far ``S_t = max_{u ≤ t} z_u`` within an episode.
-    Loss (full batch, Adam, ``epochs`` steps at rate ``lr``): for each fitting episode, the mean
-    over its steps of the hinge ``relu(margin − σ_e S_t)`` with σ_e = +1 for a failed episode
-    and −1 for a successful one (failed episodes' running scores pushed above ``margin``,
-    successful ones' below ``−margin``), episodes weighted so the two outcomes weigh the same,
-    plus ``weight_decay · (‖W1‖² + ‖w2‖²)``.
+    Loss (full batch, Adam, ``epochs`` steps at rate ``lr``): for each fitting episode the
+    soft hinge ``softplus(margin − σ_e S_T)`` on its final running score ``S_T`` (the max over
+    the episode), σ_e = +1 for a failed episode and −1 for a successful one: a failed episode's
+    score is pushed above ``margin`` at some step, a successful one's below ``−margin``
+    throughout; episodes weighted so the two outcomes weigh the same, plus
+    ``weight_decay · (‖W1‖² + ‖w2‖²)``. (On synthetic traces a hinge on every ``S_t``, early
+    steps included, asked failed episodes to look failed from their first step and overfitted,
+    and a hard hinge stopped learning once the margin was met; the soft hinge on ``S_T`` was
+    steadier across seeds, though a small MLP on few episodes still varies with its seed.)
 
     ``fit_rows = "episodes"``: the kept steps of the fitting episodes (up to τ in failed ones),
     ``y`` = episode failed, ``groups`` = episode ids, rows of an episode in time order. The
@@ -192,7 +196,7 @@ class SafeMLP(Monitor):
     config_keys = ("baselines.mlp",)
 
     def __init__(self, meta: MonitorMeta | None = None, hidden: int = 32, epochs: int = 300, lr: float = 0.01,
-                 weight_decay: float = 1e-3, margin: float = 1.0, seed: int = 0, running: str | None = "max"):
+                 weight_decay: float = 1e-2, margin: float = 1.0, seed: int = 0, running: str | None = "max"):
         super().__init__(meta)
         self.hidden, self.epochs, self.lr = int(hidden), int(epochs), float(lr)
         self.weight_decay, self.margin, self.seed = float(weight_decay), float(margin), int(seed)
@@ -240,16 +244,14 @@ class SafeMLP(Monitor):
             w2 = (torch.randn(h, generator=g, dtype=torch.float64) / np.sqrt(h)).requires_grad_()
             b2 = torch.zeros(1, dtype=torch.float64, requires_grad=True)
             Zt, It = torch.from_numpy(Z), torch.from_numpy(idx)
-            Mt = torch.from_numpy(mask.astype(np.float64))
             St, Wt = torch.from_numpy(sign), torch.from_numpy(w)
-            lens = Mt.sum(1)
             opt = torch.optim.Adam([W1, b1, w2, b2], lr=self.lr)
             for _ in range(self.epochs):
                 opt.zero_grad()
                 z = torch.relu(Zt @ W1 + b1) @ w2 + b2
-                S = torch.cummax(z[It], dim=1).values
-                hinge = torch.relu(self.margin - St[:, None] * S) * Mt
-                loss = (Wt * hinge.sum(1) / lens).sum() + self.weight_decay * ((W1 ** 2).sum() + (w2 ** 2).sum())
+                final = torch.cummax(z[It], dim=1).values[:, -1]       # S_T: the padding repeats the last row
+                soft = torch.nn.functional.softplus(self.margin - St * final)
+                loss = (Wt * soft).sum() + self.weight_decay * ((W1 ** 2).sum() + (w2 ** 2).sum())
                 loss.backward()
                 opt.step()
             self.W1_, self.b1_ = W1.detach().numpy().copy(), b1.detach().numpy().copy()

@@ -254,7 +254,10 @@ def _baselines(ctx: Context) -> str:
     spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
     ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
     layers = baseline_layers(ctx.cfg, ctx.layers(boot))
-    return tables.tab_baselines(boot, layers, ctx.fit_shift, ctx.K, spec, b["level"], b["draws"], ctx.shifts)
+    running = [MONITORS[k].name for k in MONITORS if k == "safemlp" and
+               (ctx.cfg.get("baselines") or {}).get("mlp", {}).get("running", "max") == "max"]
+    return tables.tab_baselines(boot, layers, ctx.fit_shift, ctx.K, spec, b["level"], b["draws"], ctx.shifts,
+                                running_max=running)
 
 
 def _layer_figure(ctx: Context) -> None:

@@ -305,7 +305,8 @@ def tab_k_sweep(metrics_by_k: Mapping[int, pd.DataFrame], layer: int, shift: str
 
 
 def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int, spec: Mapping[str, str],
-                  level: float, draws: int, shifts: Mapping[str, str] | None = None) -> str:
+                  level: float, draws: int, shifts: Mapping[str, str] | None = None,
+                  running_max: Sequence[str] = ()) -> str:
     """Every monitor and baseline held out, on failed ``shift`` episodes: step-level AUROC and
     AUPRC (labelled steps of failed episodes, the main variant) and the episode-level ROC-AUC
     (failed vs successful episodes, each scored by its maximum step score up to τ), each with
@@ -313,7 +314,8 @@ def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int,
 
     Rows: every registered layer monitor at each layer of ``layers`` (those of
     ``baselines.layers``), then the observation monitors, then the trace scores (action
-    disagreement). ``Reads`` says what a row's monitor reads, ``Learns from`` its supervision.
+    disagreement). ``Reads`` says what a row's monitor reads, ``Learns from`` its supervision;
+    ``running_max`` names the monitors whose score column is a max-so-far (a caption note).
     """
     src = boot[boot["group"] == "episodes"] if "group" in boot.columns else boot
     present = kinds_in(src, sweep_only=False)
@@ -351,7 +353,10 @@ def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int,
            f"episode-level ROC-AUC ranks all {n_eps if n_eps is not None else '--'} episodes (failed vs successful), "
            "each scored by its highest step score up to $\\tau$ (never after it). ``Learns from'': the $\\tau$ "
            "window (labelled steps), the episode outcome with steps up to $\\tau$, or the outcome only (every step, "
-           "no $\\tau$). The SAFE-style MLP is scored max-so-far, which can only rise within an episode and so "
-           "favours late steps in step-level AUROC. Brackets: "
+           "no $\\tau$).")
+    if running_max:
+        cap += (f" {', '.join(running_max)} {'is' if len(running_max) == 1 else 'are'} scored max-so-far, which "
+                "can only rise within an episode and so favours late steps in step-level AUROC.")
+    cap += (" Brackets: "
            f"{100 * level:.0f}\\% episode-bootstrap intervals ({draws} draws); a dash marks an undefined value.")
     return table(cap, "tab:baselines", "@{}lllccc@{}", body, size="\\scriptsize", tabcolsep="3pt")
