@@ -67,20 +67,24 @@ def frame_features(img: np.ndarray, size: int = 8, dark: float = 0.1) -> np.ndar
     """One image (S, S, 3) uint8 → (3·size² + 3,) float64: the ``size × size × 3`` box-filter
     downsample (row-major, channels last, values in [0, 1]), then the grey level's mean and
     variance and the fraction of pixels darker than ``dark`` (full resolution)."""
-    x = np.asarray(img, dtype=np.float64) / 255.0
+    x = np.asarray(img, dtype=np.float32)
     S = x.shape[0]
     if x.ndim != 3 or x.shape[1] != S or x.shape[2] != 3:
         raise ValueError(f"observations: expected a square (S, S, 3) image, got {x.shape}")
     if S % size == 0:
-        small = x.reshape(size, S // size, size, S // size, 3).mean(axis=(1, 3))
+        k = S // size                                         # two one-axis sums: much faster than mean((1, 3))
+        small = x.reshape(size, k, size, k, 3).sum(axis=1).sum(axis=2).astype(np.float64) / (k * k)
     else:
         edges = np.linspace(0, S, size + 1).round().astype(int)
         small = np.empty((size, size, 3))
         for i in range(size):
             for j in range(size):
-                small[i, j] = x[edges[i]:edges[i + 1], edges[j]:edges[j + 1]].mean(axis=(0, 1))
-    grey = x @ LUMA
-    return np.concatenate([small.ravel(), [grey.mean(), grey.var(), float((grey < dark).mean())]])
+                small[i, j] = x[edges[i]:edges[i + 1], edges[j]:edges[j + 1]].mean(axis=(0, 1), dtype=np.float64)
+    small /= 255.0
+    grey = (x @ LUMA.astype(np.float32)) / np.float32(255.0)
+    gm = float(grey.mean(dtype=np.float64))
+    gv = float(((grey - gm) ** 2).mean(dtype=np.float64))
+    return np.concatenate([small.ravel(), [gm, gv, float((grey < dark).mean())]])
 
 
 def image_features(traces, grows: np.ndarray, size: int = 8, dark: float = 0.1) -> np.ndarray:
