@@ -244,3 +244,13 @@ def test_tab_baselines_through_the_paper_stage(image_study, tmp_path):
     assert line.count("[") == 3                               # three metrics, each with its interval
     prov = json.loads((tmp_path / "tab_baselines.tex.prov.json").read_text())
     assert prov["config"]["baselines"]["layers"] == "deepest" and prov["row_shards"]["all rows"]
+
+
+def test_an_observation_probe_cannot_run_online():
+    from earlywarn.analysis.online import OnlineWarnings
+    from earlywarn.config import ConfigError
+
+    cfg = {"warnings": {"online": {"enabled": True, "kind": "obsimage", "monitors": "m.npz", "layer": 1,
+                                   "threshold": 0.5, "response": "none"}}}
+    with pytest.raises(ConfigError, match="warnings.online.kind = 'obsimage' reads no activations"):
+        OnlineWarnings.from_config(cfg, [0, 1])

@@ -70,6 +70,12 @@ def test_every_paper_target_with_provenance(work):
     for ext in ("pdf", "png"):
         assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000
         assert (out / f"fig_layer_performance.{ext}.prov.json").is_file()
+    # the synthetic study stores frames and the robot state: every baseline is defined (three intervals a row)
+    base = (out / "tab_baselines.tex").read_text()
+    for name in ("SAFE-style MLP & layer 2", "Outcome-only contrastive & layer 2", "Robot state + time",
+                 "Input image (logistic)"):
+        line = next(x for x in base.splitlines() if x.strip().startswith(name))
+        assert line.count("[") == 3, line
     # layers come from the traces (0, 1, 2), not the study's 8/10/16
     assert "Layer 0 & Layer 1 & Layer 2" in (out / "tab_layer_performance.tex").read_text()
 

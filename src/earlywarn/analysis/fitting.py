@@ -126,9 +126,7 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
             try:
                 X = m.features(traces, grows[cls.fit_rows])
             except FeaturesUnavailable as err:
-                m.meta.d = 0
-                m.defined_, m.reason_ = False, f"no {cls.source} features: {err}"
-                m.fit(np.zeros((0, 0)), np.zeros(0, np.int8), np.zeros(0))   # sets its undefined arrays
+                m.fit(np.zeros((0, 0)), np.zeros(0, np.int8), np.zeros(0))   # no rows: undefined, with its arrays
                 m.defined_, m.reason_ = False, f"no {cls.source} features: {err}"
             else:
                 m.fit(X, y, groups)
