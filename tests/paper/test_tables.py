@@ -178,3 +178,34 @@ def test_success_rates_round_half_up():
     assert [latex.rate(k, 40) for k in (5, 7, 1, 0, 40)] == ["13\\%", "18\\%", "3\\%", "0\\%", "100\\%"]
     assert latex.rate(1, 8) == "13\\%" and latex.rate(1, 3) == "33\\%" and latex.rate(2, 3) == "67\\%"
     assert latex.rate(0, 0) == "--"
+
+
+def _boot_rows(kind, layer, auroc, episode_auroc, variant_rows=("failed", "episode")):
+    out = []
+    for variant in variant_rows:
+        a = auroc if variant == "failed" else episode_auroc
+        out.append({"protocol": "heldout", "monitor": kind, "layer": layer, "shift": "occlusion", "variant": variant,
+                    "group": "episodes", "group_value": "all", "n_episodes": 12 if variant == "failed" else 20,
+                    "auroc": a, "auroc_lo": a - 0.05, "auroc_hi": min(a + 0.05, 1.0), "auprc": 0.3, "auprc_lo": 0.2,
+                    "auprc_hi": 0.4, "prevalence": 0.1})
+    return out
+
+
+def test_tab_baselines_lists_every_monitor_with_intervals_and_dashes():
+    rows = []
+    for kind in ("direction", "logistic", "safemlp", "taufree"):
+        rows += _boot_rows(kind, 2, 0.7, 0.8) + _boot_rows(kind, 1, 0.6, 0.6)
+    rows += _boot_rows("obsstate", -1, 0.65, np.nan) + _boot_rows("obsimage", -1, 0.9, 0.95)
+    rows += _boot_rows("disagreement", -1, 0.5, 0.55)
+    t = tables.tab_baselines(pd.DataFrame(rows), [2], "occlusion", 15, {"fit": "main", "evaluate": "test"}, 0.95,
+                             2000, SHIFTS, running_max=["SAFE-style MLP"])
+    _booktabs(t)
+    body = [x.strip() for x in t.splitlines() if " & " in x and "Monitor & Reads" not in x]
+    assert [b.split(" & ")[0] for b in body] == [
+        "Mean direction", "Logistic probe", "SAFE-style MLP", "Outcome-only contrastive",
+        "Robot state + time (logistic)", "Input image (logistic)", "Action disagreement"]
+    assert all(" & layer 2 & " in b for b in body[:4]) and "layer 1" not in t      # only baselines.layers
+    assert body[1].endswith("0.700 [0.650, 0.750] & 0.300 [0.200, 0.400] & 0.800 [0.750, 0.850] \\\\")
+    assert body[4].endswith("& -- \\\\")                       # undefined episode AUROC
+    assert "$\\tau$ window" in body[1] and "outcome only" in body[3] and "outcome (to $\\tau$)" in body[2]
+    assert "12 failed episodes" in t and "all 20 episodes" in t and "SAFE-style MLP is scored max-so-far" in t
