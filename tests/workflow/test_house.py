@@ -147,7 +147,8 @@ def test_schema_enums_equal_the_registries():
     assert _enum(s, "warnings", "online", "response") == list(RESPONSES)
     assert list(s["properties"]["warnings"]["properties"]["online_shards"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
-    assert _enum(s, "responses", "monitors", "items") == list(MONITORS)
+    # monitors that run live are those with a response-policy table of their own
+    assert _enum(s, "responses", "monitors", "items") == [k for k in MONITORS if MONITORS[k].warning_table]
     assert list(s["properties"]["responses"]["properties"]["collections"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
     for resp in RESPONSES[1:]:
