@@ -102,6 +102,16 @@ warnings:
     layer: null               # a captured layer, needed when enabled
     threshold: null           # warning threshold (e.g. the calibrated 95th percentile), needed when enabled
 
+conformal:                    # functional conformal band beside the percentile controller (held-out)
+  alphas: [0.05, 0.1, 0.2]
+  fit_fraction: 0.5           # calibration successes that fit mean(t), sd(t); the rest set c_alpha
+  seed: 0
+  smooth: 9                   # moving-average window of mean(t), sd(t) (1: none)
+  min_episodes: 5             # fewer fit episodes running at t: mean, sd hold their last value
+  examples: 3                 # fig_score_traces: failed and successful episodes each
+  monitor: logistic
+  figure_alpha: 0.1
+
 paper:
   layers: all                 # layers shown in tables/figures: all recorded, or a list
   protocol: matched_reset     # protocol of the study-layout tables (the heldout table is separate)

@@ -296,6 +296,33 @@ def warnings(input, output, params, log_files):
         _prov(output.warnings, input, params, "warnings")
 
 
+def conformal(input, output, params, log_files):
+    """Score table → the functional conformal band beside the percentile controller (every
+    monitor column, every evaluate shift) and the per-step traces of a few fit-shift evaluate
+    episodes (the score-trace figure); see :mod:`earlywarn.analysis.conformal`."""
+    with logging_to(log_files[0]):
+        import pandas as pd
+
+        from earlywarn.analysis.conformal import conformal_table, example_traces
+        from earlywarn.analysis.evaluate import monitor_columns
+
+        c = _cfg(params)
+        sc = pd.read_parquet(input.scores)
+        cols = monitor_columns(sc)
+        w, b = c["warnings"], c["conformal"]
+        common = dict(alphas=b["alphas"], percentile=w["percentile"], consecutive=w["consecutive"],
+                      active_steps=w["active_steps"], cooldown=w["cooldown"], fit_fraction=b["fit_fraction"],
+                      seed=b["seed"], smooth=b["smooth"], min_episodes=b["min_episodes"])
+        tab = conformal_table(sc, cols, c["labels"]["horizon_k"], window_factor=w["window_factor"], **common)
+        tr = example_traces(sc, cols, c["fit"]["shift"], b["examples"], **common)
+        _write_parquet(tab, output.conformal)
+        _write_parquet(tr, output.traces)
+        log.info("%d band/controller rows; %d example-trace rows of %d episodes", len(tab), len(tr),
+                 tr["episode_id"].nunique())
+        _prov(output.conformal, input, params, "conformal")
+        _prov(output.traces, input, params, "conformal")
+
+
 def online(input, output, params, log_files):
     """Online-response shards + monitors → one summary row per (response, monitor, layer)."""
     with logging_to(log_files[0]):

@@ -96,7 +96,7 @@ def test_small_n_band_is_infinite_and_never_flags():
 def test_band_is_mean_plus_c_sigma_and_holds_past_the_longest_fit_episode():
     rng = np.random.default_rng(3)
     S = _curves(rng, 40, t_range=(20, 30))
-    band = cf.fit_band(S, [0.1], seed=1)
+    band = cf.fit_band(S, [0.1], seed=1, smooth=1, min_episodes=2)
     b = band.threshold(0.1, 50)
     assert len(b) == 50
     np.testing.assert_allclose(b[:30], band.mu[:30] + band.c[0.1] * band.sigma[:30])

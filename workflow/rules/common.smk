@@ -42,7 +42,7 @@ ROLLOUT_PARTIAL = f"{ROLLOUTS}/.partial"   # finished episodes of unfinished sha
 SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}"
 OFFLINE = {
     stage: f"{RESULTS}/{stage}/{POLICY}/K{{k}}"
-    for stage in ("labels", "splits", "monitors", "scores", "metrics", "bootstrap", "warnings", "online")
+    for stage in ("labels", "splits", "monitors", "scores", "metrics", "bootstrap", "warnings", "online", "conformal")
 }
 LABELS = f"{OFFLINE['labels']}/{{collection}}.parquet"
 SPLIT = f"{OFFLINE['splits']}/{{protocol}}.json"
@@ -52,6 +52,8 @@ METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
 BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
 WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
+CONFORMAL = f"{OFFLINE['conformal']}/{{protocol}}.parquet"
+CONFORMAL_TRACES = f"{OFFLINE['conformal']}/{{protocol}}_traces.parquet"
 AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
 AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
@@ -61,7 +63,8 @@ LOGS = "logs"
 OFFLINE_LOGS = f"{LOGS}/offline/{POLICY}/K{{k}}"
 PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
 STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
-               "bootstrap": BOOTSTRAP, "online": ONLINE}
+               "bootstrap": BOOTSTRAP, "online": ONLINE, "conformal": CONFORMAL,
+               "conformal_traces": CONFORMAL_TRACES}
 
 
 def package_files(files):
@@ -87,6 +90,9 @@ def stage_code(name):
 # config keys that reach the fit and warnings stages (the monitors' own parameters included)
 FIT_KEYS = fit_config_keys()
 WARNING_KEYS = [f"warnings.{k}" for k in ("percentile", "consecutive", "active_steps", "cooldown", "window_factor")]
+# config keys that reach the conformal stage (the figure-only conformal.monitor/figure_alpha do not)
+CONFORMAL_KEYS = ["labels.horizon_k", "fit.shift"] + WARNING_KEYS + [
+    f"conformal.{k}" for k in ("alphas", "fit_fraction", "seed", "smooth", "min_episodes", "examples")]
 
 
 # ---- shards and collections ----------------------------------------------------------------
@@ -154,6 +160,8 @@ def paper_inputs(wc):
     named = {}
     for key, inp in out.inputs.items():
         proto = paper_registry.resolve_protocol(inp.protocol, EW)
+        if inp.optional and proto not in EW["protocols"]:
+            continue                                  # e.g. the layer figure's held-out points
         ks = paper_registry.ks_of(inp, EW)
         if inp.stage == "labels":
             cols = list(EW["collections"]) if inp.protocol == "all" else PROTO_COLS[proto]

@@ -1,6 +1,7 @@
 # evaluate stage: per-step scores of every monitor (+ action disagreement from the trace),
-# AUROC/AUPRC tables (failed episodes; with successes), the offline warning replay, and the
-# summaries of online-response rollouts (warnings.online_shards).
+# AUROC/AUPRC tables (failed episodes; with successes), the offline warning replay, the
+# functional conformal band beside it, and the summaries of online-response rollouts
+# (warnings.online_shards).
 
 
 rule score:
@@ -61,6 +62,26 @@ rule warnings:
         runtime=10,
     run:
         stages.warnings(input, output, params, log)
+
+
+rule conformal:
+    input:
+        scores=SCORES,
+        code=stage_code("conformal"),
+    output:
+        conformal=CONFORMAL,
+        traces=CONFORMAL_TRACES,
+    params:
+        protocol=lambda wc: wc.protocol,
+        cfg=lambda wc: with_k(subset(EW, CONFORMAL_KEYS), wc.k),
+    log:
+        f"{OFFLINE_LOGS}/conformal_{{protocol}}.log",
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    run:
+        stages.conformal(input, output, params, log)
 
 
 rule online:

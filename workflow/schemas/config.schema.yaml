@@ -477,6 +477,61 @@ properties:
             description: warning threshold (e.g. the calibrated 95th percentile), needed when enabled
             type: [number, "null"]
             default: null
+  conformal:
+    description: >-
+      functional conformal warning band (earlywarn.analysis.conformal): a time-varying threshold
+      mean(t) + c_alpha * sd(t) calibrated on the successful clean episodes of the calibration
+      collection, reported beside the percentile controller (tab_conformal, fig_score_traces)
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      alphas:
+        description: miscoverage levels alpha; a new exchangeable success is flagged with probability <= alpha
+        type: array
+        items: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 1}
+        minItems: 1
+        uniqueItems: true
+        default: [0.05, 0.1, 0.2]
+      fit_fraction:
+        description: share of the calibration successes that fit mean(t) and sd(t); the rest calibrate c_alpha
+        type: number
+        exclusiveMinimum: 0
+        exclusiveMaximum: 1
+        default: 0.5
+      seed:
+        description: seed of the random fit/calibration split of the calibration successes
+        type: integer
+        minimum: 0
+        default: 0
+      smooth:
+        description: >-
+          window (steps) of the centred moving average of mean(t) and sd(t); 1 = none (any window
+          keeps the guarantee: the fit half alone sets mean and sd)
+        type: integer
+        minimum: 1
+        default: 9
+      min_episodes:
+        description: mean(t), sd(t) need this many fit episodes running at t; past that they hold their last value
+        type: integer
+        minimum: 1
+        default: 5
+      examples:
+        description: failed and successful held-out episodes (each) drawn in fig_score_traces
+        type: integer
+        minimum: 0
+        default: 3
+      monitor:
+        description: monitor drawn in fig_score_traces (at the layer of paper.transfer_layer)
+        type: string
+        enum: [direction, logistic]
+        default: logistic
+      figure_alpha:
+        description: the alpha whose band fig_score_traces draws (one of conformal.alphas)
+        type: number
+        exclusiveMinimum: 0
+        exclusiveMaximum: 1
+        default: 0.1
   demos:
     description: scripted-expert demonstrations for the mini-VLA (rule demos)
     type: object

@@ -182,7 +182,7 @@ class Band:
 
 
 def fit_band(S: np.ndarray, alphas: Iterable[float], fit_fraction: float = 0.5, seed: int = 0,
-             smooth: int = 1, min_episodes: int = 2) -> Band:
+             smooth: int = 9, min_episodes: int = 5) -> Band:
     """Fit the band on successful calibration episodes.
 
     Parameters
@@ -293,7 +293,7 @@ def conformal_table(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]
                     alphas: Sequence[float] = (0.05, 0.1, 0.2), percentile: float = 95,
                     consecutive: int = 2, active_steps: int = 3, cooldown: int = 5,
                     window_factor: float = 3, fit_fraction: float = 0.5, seed: int = 0,
-                    smooth: int = 1, min_episodes: int = 2) -> pd.DataFrame:
+                    smooth: int = 9, min_episodes: int = 5) -> pd.DataFrame:
     """The conformal band and the percentile controller side by side, on every evaluate shift.
 
     For each fold and monitor column: the band (:func:`fit_band`) from the fold's successful
@@ -358,8 +358,8 @@ def pick_examples(episodes: pd.DataFrame, n: int) -> list[str]:
 def example_traces(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]], shift: str, n: int,
                    alphas: Sequence[float] = (0.05, 0.1, 0.2), percentile: float = 95,
                    consecutive: int = 2, active_steps: int = 3, cooldown: int = 5,
-                   fit_fraction: float = 0.5, seed: int = 0, smooth: int = 1,
-                   min_episodes: int = 2) -> pd.DataFrame:
+                   fit_fraction: float = 0.5, seed: int = 0, smooth: int = 9,
+                   min_episodes: int = 5) -> pd.DataFrame:
     """Per-step scores of a few evaluate episodes of ``shift`` (:func:`pick_examples`, per
     fold) with the percentile threshold, its replayed warning state and onsets, and the band
     and first flag at every α: one row per (fold, episode, t, monitor column, α), columns

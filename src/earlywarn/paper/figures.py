@@ -1,11 +1,21 @@
-"""The layer figure: two panels (AUROC, AUPRC) over layers, one marker per monitor.
+"""The paper figures: the layer figure and the score-trace figure.
 
+Layer figure: two panels (AUROC, AUPRC) over layers, one marker per monitor.
 Each registered monitor the metrics hold is drawn with its registered marker and colour
 (:data:`earlywarn.analysis.monitors.MONITORS`: circles for the mean direction, squares for the
 logistic probe); a thin grey segment joins the monitors at each layer (their difference).
 Dashed line: action disagreement (drawn only when defined); dotted: chance (0.5 for AUROC, the
 positive prevalence for AUPRC). Undefined points are left out. One shared legend sits below the
-panels. Uses the pooled fold when there are several folds.
+panels. Uses the pooled fold when there are several folds. With a held-out bootstrap table the
+held-out estimates sit beside each layer's points (open markers, right of the filled ones) with
+their bootstrap interval as a vertical bar.
+
+Score-trace figure (:func:`score_traces_figure`): small multiples of the per-step score of a few
+failed (top row) and successful (bottom row) held-out episodes, with the percentile threshold,
+the conformal band, the failure step τ, the label window [τ − K, τ] and the warning onsets.
+
+Both save with fixed metadata (no creation date, no software string), so equal inputs give
+equal bytes.
 """
 from __future__ import annotations
 
@@ -21,28 +31,46 @@ from earlywarn.paper.latex import main_fold
 DISAGREEMENT_COLOR = "#3d3d3d"
 
 
+def _save(fig, outputs: Sequence[str]) -> None:
+    for out in outputs:
+        fig.savefig(out, dpi=200, metadata={"CreationDate": None} if str(out).endswith(".pdf") else {"Software": None})
+
+
 def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: int, outputs: Sequence[str],
-                 variant: str = "failed") -> list[str]:
+                 variant: str = "failed", boot: pd.DataFrame | None = None, protocol: str = "matched_reset",
+                 boot_protocol: str = "heldout") -> list[str]:
     """Draw the figure into every path of ``outputs`` (format from the suffix); returns the
-    legend's entries as (label, marker) pairs (marker ``"None"`` for lines)."""
+    legend's entries as (label, marker) pairs (marker ``"None"`` for lines).
+
+    ``boot``: a bootstrap table (:func:`earlywarn.analysis.bootstrap.bootstrap_table`) of protocol
+    ``boot_protocol``; its ``episodes`` rows are drawn beside the ``metrics`` points (of
+    ``protocol``) with their intervals."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from matplotlib.lines import Line2D
+
     fold = main_fold(metrics)
     m = metrics[(metrics["fold"] == fold) & (metrics["shift"] == shift) & (metrics["variant"] == variant)]
+    b = None
+    if boot is not None and len(boot):
+        b = boot[(boot["group"] == "episodes") & (boot["shift"] == shift) & (boot["variant"] == variant)]
     layers = list(layers)
     x = np.arange(len(layers)) if len(layers) <= 12 else np.asarray(layers, float)
+    step = float(np.min(np.diff(x))) if len(x) > 1 else 1.0
+    dx = 0.17 * step if b is not None else 0.0
     width = max(6.4, min(12.0, 3.2 + 0.28 * len(layers)))
     plt.rcParams.update({"font.size": 9, "axes.spines.top": False, "axes.spines.right": False})
     fig, axes = plt.subplots(1, 2, figsize=(width, 3.3), constrained_layout=True)
 
-    def vals(kind, metric):
+    def vals(kind, metric, src=None):
+        src = m if src is None else src
         out = []
         for l in layers:
-            r = m[(m["monitor"] == kind) & (m["layer"] == l)]
-            out.append(float(r[metric].iloc[0]) if len(r) else np.nan)
+            r = src[(src["monitor"] == kind) & (src["layer"] == l)]
+            out.append(float(r[metric].iloc[0]) if len(r) and np.isfinite(r[metric].iloc[0]) else np.nan)
         return np.asarray(out)
 
     kinds = [k for k in MONITORS if k in set(m["monitor"])]
@@ -50,28 +78,42 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
     prev = vals(kinds[-1], "prevalence") if kinds else np.full(len(layers), np.nan)
     for ax, metric, title in ((axes[0], "auroc", "AUROC"), (axes[1], "auprc", "AUPRC")):
         per = np.array([vals(k, metric) for k in kinds]).reshape(len(kinds), len(layers))
-        for xi, col in zip(x, per.T):
+        for xi, col in zip(x - dx, per.T):
             fin = col[np.isfinite(col)]
             if len(fin) >= 2 and len(fin) == len(col):
                 ax.plot([xi] * len(fin), fin, color="#b0b0b0", lw=1.2, zorder=1)
         for k, v in zip(kinds, per):
             cls = MONITORS[k]
-            ax.plot(x, v, cls.marker, ms=6, color=cls.color, label=cls.name, zorder=3)
+            ax.plot(x - dx, v, cls.marker, ms=6, color=cls.color, label=cls.name, zorder=3)
+        bounds = [per.ravel()]
+        if b is not None:
+            for k in kinds:
+                cls = MONITORS[k]
+                v, lo, hi = (vals(k, c, b) for c in (metric, f"{metric}_lo", f"{metric}_hi"))
+                ok = np.isfinite(v)
+                both = ok & np.isfinite(lo) & np.isfinite(hi)
+                if both.any():
+                    ax.errorbar(x[both] + dx, v[both], yerr=[v[both] - lo[both], hi[both] - v[both]], fmt="none",
+                                ecolor=cls.color, elinewidth=1.0, capsize=2, zorder=2)
+                ax.plot(x[ok] + dx, v[ok], cls.marker, ms=5.5, color=cls.color, mfc="white", mew=1.3, zorder=3)
+                bounds += [lo, hi, v]
+        allv = np.concatenate(bounds)
         if len(dis) and np.isfinite(dis[metric].iloc[0]):
             v = float(dis[metric].iloc[0])
+            allv = np.r_[allv, v]
             ax.axhline(v, ls="--", lw=1.2, color=DISAGREEMENT_COLOR, label=TRACE_SCORES["disagreement"], zorder=2)
             ax.annotate(f"{v:.3f}", (1.0, v), xycoords=("axes fraction", "data"), xytext=(-2, 2),
                         textcoords="offset points", ha="right", va="bottom", fontsize=7,
                         color=DISAGREEMENT_COLOR)
         if metric == "auroc":
             ax.axhline(0.5, ls=":", lw=1.0, color="#888888", label="Chance (AUROC 0.5, AUPRC prevalence)", zorder=0)
-            lo = np.nanmin(np.r_[per.ravel(), 0.5]) if np.isfinite(per).any() else 0.4
+            lo = np.nanmin(np.r_[allv, 0.5]) if np.isfinite(allv).any() else 0.4
             ax.set_ylim(max(0.0, min(0.45, lo - 0.05)), 1.0)
         else:
             p = np.nanmean(prev) if np.isfinite(prev).any() else np.nan
             if np.isfinite(p):
                 ax.axhline(p, ls=":", lw=1.0, color="#888888", label="Chance (AUROC 0.5, AUPRC prevalence)", zorder=0)
-            hi = np.nanmax(np.r_[per.ravel(), p if np.isfinite(p) else 0, 0.1]) if np.isfinite(per).any() else 1
+            hi = np.nanmax(np.r_[allv, p if np.isfinite(p) else 0, 0.1]) if np.isfinite(allv).any() else 1
             ax.set_ylim(0.0, min(1.0, hi * 1.15 + 0.02))
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("Decoder layer")
@@ -85,10 +127,119 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
+    title = f"Layer-wise discrimination on failed {shift} episodes (K={K})"
+    if b is not None:
+        handles += [Line2D([], [], marker="o", ls="none", color="#555555", ms=6),
+                    Line2D([], [], marker="o", ls="none", color="#555555", mfc="white", mew=1.3, ms=5.5)]
+        labels += [f"{_proto(protocol).capitalize()} (filled)",
+                   f"{_proto(boot_protocol).capitalize()}, {_level(b)} bootstrap interval (open)"]
+        title += f", {_proto(protocol)} and {_proto(boot_protocol)}"
     entries = [(lab, str(h.get_marker())) for h, lab in zip(handles, labels)]
-    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4), frameon=False, fontsize=7)
-    fig.suptitle(f"Layer-wise discrimination on failed {shift} episodes (K={K})", fontsize=10)
-    for out in outputs:
-        fig.savefig(out, dpi=200, metadata={"CreationDate": None} if str(out).endswith(".pdf") else {"Software": None})
+    fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 4 if b is None else 3),
+               frameon=False, fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    _save(fig, outputs)
     plt.close(fig)
     return entries
+
+
+def _proto(protocol: str) -> str:
+    """Display name of a protocol (``heldout`` → ``held-out``, ``matched_reset`` → ``matched-reset``)."""
+    return "held-out" if protocol == "heldout" else protocol.replace("_", "-")
+
+
+def _level(boot: pd.DataFrame) -> str:
+    lv = boot["level"].dropna() if "level" in boot.columns else []
+    return f"{100 * float(lv.iloc[0]):.0f}%" if len(lv) else "95%"
+
+
+BAND_COLOR = "#d95f02"
+THRESHOLD_COLOR = "#555555"
+TAU_COLOR = "#b2182b"
+
+
+def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: float, K: int,
+                        outputs: Sequence[str], shift_label: str = "", percentile: float = 95) -> list[tuple[str, str]]:
+    """Small multiples of per-step scores (``traces``: the conformal stage's example table,
+    :data:`earlywarn.analysis.conformal.TRACE_COLUMNS`) of ``monitor`` at ``layer``: failed
+    episodes in the top row, successful ones below (first fold). Each panel: the score, the
+    P``percentile`` threshold (dashed) and its warning onsets (triangles), the band at ``alpha``
+    (dash-dot; a note when it is infinite) and its first crossing (star), τ (vertical line) and
+    the label window [τ − K, τ] (shaded). Returns the legend's (label, marker) entries."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = traces[(traces["monitor"] == monitor) & (traces["layer"] == int(layer))]
+    if len(tr):
+        folds = set(tr["fold"])
+        tr = tr[tr["fold"] == ("all" if "all" in folds else sorted(folds)[0])]
+    tr = tr[(tr["alpha"] - float(alpha)).abs() < 1e-12]
+    groups = {False: [], True: []}
+    for eid, g in tr.groupby("episode_id", sort=True):
+        groups[bool(g["success"].iloc[0])].append(g.sort_values("t"))
+    ncol = max(1, len(groups[False]), len(groups[True]))
+    plt.rcParams.update({"font.size": 8, "axes.spines.top": False, "axes.spines.right": False})
+    fig, axes = plt.subplots(2, ncol, figsize=(max(6.4, 2.6 * ncol), 4.6), sharey=True, squeeze=False,
+                             constrained_layout=True)
+    cls = MONITORS.get(monitor)
+    color = cls.color if cls is not None else "#1f77b4"
+    name = cls.name if cls is not None else TRACE_SCORES.get(monitor, monitor)
+    handles: dict = {}
+
+    def keep(h, label):
+        if label not in handles:
+            handles[label] = h
+
+    for r, success in enumerate((False, True)):
+        for c in range(ncol):
+            ax = axes[r, c]
+            if c >= len(groups[success]):
+                ax.axis("off")
+                continue
+            g = groups[success][c]
+            t, s = g["t"].to_numpy(float), g["score"].to_numpy(float)
+            tau = float(g["tau"].iloc[0])
+            if not success and np.isfinite(tau):
+                keep(ax.axvspan(tau - K, tau, color=TAU_COLOR, alpha=0.10, lw=0, zorder=0), f"Label window [τ−{K}, τ]")
+                keep(ax.axvline(tau, color=TAU_COLOR, lw=1.2, zorder=1), "Failure step τ")
+            keep(ax.plot(t, s, color=color, lw=1.1, zorder=3)[0], f"{name} score (L{layer})")
+            theta = float(g["p95"].iloc[0])
+            if np.isfinite(theta):
+                keep(ax.axhline(theta, color=THRESHOLD_COLOR, ls="--", lw=1.0, zorder=2),
+                     f"P{percentile:g} threshold")
+            band = g["band"].to_numpy(float)
+            if np.isfinite(band).any():
+                keep(ax.plot(t, band, color=BAND_COLOR, ls="-.", lw=1.2, zorder=2)[0], f"Conformal band (α={alpha:g})")
+            elif np.isinf(band).any():
+                ax.text(0.98, 0.96, f"band α={alpha:g}: +∞", transform=ax.transAxes, ha="right", va="top",
+                        fontsize=6.5, color=BAND_COLOR)
+            on = g["p95_onset"].to_numpy(bool)
+            if on.any():
+                keep(ax.plot(t[on], s[on], "v", ms=5, color=THRESHOLD_COLOR, zorder=4)[0],
+                     f"P{percentile:g} warning onset")
+            fl = g["flag"].to_numpy(bool)
+            if fl.any():
+                keep(ax.plot(t[fl], s[fl], "*", ms=9, color=BAND_COLOR, mec="black", mew=0.4, zorder=5)[0],
+                     "Band crossing (first)")
+            eid = str(g["episode_id"].iloc[0])
+            short = "/".join(eid.split("/")[-3:])
+            ax.set_title(f"{'Failed' if not success else 'Successful'}: {short}", fontsize=8)
+            ax.set_xlabel("Step t")
+            if c == 0:
+                ax.set_ylabel("Score")
+            ax.grid(axis="y", color="#eeeeee", lw=0.6, zorder=0)
+            ax.set_axisbelow(True)
+    labels = list(handles)
+    fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncol=min(len(labels), 4),
+               frameon=False, fontsize=7)
+    fig.suptitle(f"Per-step {name.lower()} scores of held-out {shift_label or 'evaluation'} episodes "
+                 f"(layer {layer}, K={K})", fontsize=9)
+    _save(fig, outputs)
+    plt.close(fig)
+
+    def marker(h):
+        return str(h.get_marker()) if hasattr(h, "get_marker") else "None"
+
+    return [(k, marker(handles[k])) for k in labels]

@@ -23,7 +23,7 @@ import pandas as pd
 
 from earlywarn.analysis.monitors import MONITORS
 from earlywarn.paper import tables
-from earlywarn.paper.figures import layer_figure
+from earlywarn.paper.figures import layer_figure, score_traces_figure
 
 #: config values that reach every paper output
 SHARED_KEYS = ("labels.horizon_k", "labels.band_factor", "fit.shift", "capture.layers", "paper.layers",
@@ -34,15 +34,18 @@ SHARED_KEYS = ("labels.horizon_k", "labels.band_factor", "fit.shift", "capture.l
 class Input:
     """One intermediate input of a paper output.
 
-    stage : ``labels`` | ``metrics`` | ``warnings`` | ``monitors`` | ``bootstrap`` | ``online``.
+    stage : ``labels`` | ``metrics`` | ``warnings`` | ``monitors`` | ``bootstrap`` | ``online`` |
+        ``conformal`` | ``conformal_traces``.
     protocol : ``paper`` (``paper.protocol``), ``heldout``, ``sweep`` (heldout when configured,
         else the paper protocol) or, for labels only, ``all`` (every collection).
     ks : ``main`` (``labels.horizon_k``) or ``sweep`` (every K of :func:`sweep_ks`).
+    optional : left out (absent from ``ctx.inputs``) when the config has no such protocol.
     """
 
     stage: str
     protocol: str = "paper"
     ks: str = "main"
+    optional: bool = False
 
 
 @dataclass(frozen=True)
@@ -249,7 +252,37 @@ def _k_sweep(ctx: Context) -> str:
 
 def _layer_figure(ctx: Context) -> None:
     m = ctx.frame("metrics")
-    layer_figure(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.outputs)
+    boot = None
+    if ctx.inputs.get("bootstrap") and ctx.protocol() != "heldout":    # held-out points beside the paper's
+        boot = ctx.frame("bootstrap")
+        ctx.sources["held-out points"] = tables.shards_of(ctx.frame("heldout_labels"), ctx.spec("heldout")["evaluate"],
+                                                          [ctx.fit_shift])
+    ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), ctx.spec()["evaluate"], [ctx.fit_shift])
+    layer_figure(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.outputs, boot=boot, protocol=ctx.protocol())
+
+
+def _conformal(ctx: Context) -> str:
+    conf, labels = ctx.frame("conformal"), ctx.frame("labels")
+    spec = ctx.spec("heldout")
+    ctx.sources["evaluation rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift, "clean"])
+    ctx.sources["calibration rows"] = tables.shards_of(labels, spec["calibrate"], ["clean"])
+    layer = ctx.transfer_layer(ctx.layers(conf))
+    return tables.tab_conformal(conf, layer, ctx.fit_shift, ctx.K, spec, ctx.shifts)
+
+
+def _score_traces(ctx: Context) -> None:
+    from earlywarn.config import ConfigError
+
+    tr, conf, labels = ctx.frame("traces"), ctx.frame("conformal"), ctx.frame("labels")
+    c = ctx.cfg["conformal"]
+    if c["monitor"] not in set(tr["monitor"]):
+        raise ConfigError(f"config: conformal.monitor = {c['monitor']!r} is not a fitted monitor "
+                          f"(allowed values: {', '.join(k for k in MONITORS if k in set(tr['monitor']))})")
+    layer = ctx.transfer_layer(ctx.layers(conf))
+    ctx.sources["all rows"] = tables.shards_of(labels[labels["episode_id"].isin(set(tr["episode_id"]))],
+                                               ctx.spec("heldout")["evaluate"])
+    score_traces_figure(tr, c["monitor"], layer, c["figure_alpha"], ctx.K, ctx.outputs,
+                        tables.shift_label(ctx.shifts, ctx.fit_shift).lower(), ctx.cfg["warnings"]["percentile"])
 
 
 METRICS = Input("metrics")
@@ -271,8 +304,21 @@ register_output("tab_layer_performance_heldout", _layer_performance_heldout,
 register_output("tab_k_sweep", _k_sweep,
                 {"metrics": Input("metrics", "sweep", "sweep"), "labels": Input("labels", "sweep")},
                 keys=("labels.k_sweep", "paper.transfer_layer"))
-register_output("fig_layer_performance", _layer_figure, {"metrics": METRICS, "labels": PAPER_LABELS},
-                exts=("pdf", "png"))
+register_output("fig_layer_performance", _layer_figure,
+                {"metrics": METRICS, "labels": PAPER_LABELS,
+                 "bootstrap": Input("bootstrap", "heldout", optional=True),
+                 "heldout_labels": Input("labels", "heldout", optional=True)},
+                keys=("bootstrap",), exts=("pdf", "png"))
+HELDOUT = lambda cfg: "heldout" in cfg["protocols"]      # noqa: E731
+CONFORMAL_KEYS = ("conformal", "warnings.percentile", "warnings.consecutive", "warnings.active_steps",
+                  "warnings.cooldown", "warnings.window_factor", "paper.transfer_layer")
+register_output("tab_conformal", _conformal,
+                {"conformal": Input("conformal", "heldout"), "labels": Input("labels", "heldout")},
+                keys=CONFORMAL_KEYS, when=HELDOUT)
+register_output("fig_score_traces", _score_traces,
+                {"traces": Input("conformal_traces", "heldout"), "conformal": Input("conformal", "heldout"),
+                 "labels": Input("labels", "heldout")},
+                keys=CONFORMAL_KEYS, exts=("pdf", "png"), when=HELDOUT)
 
 
 def build(name: str, inputs: Mapping[str, Sequence[str]], outputs_: Sequence[str], cfg: Mapping,

@@ -299,3 +299,69 @@ def tab_k_sweep(metrics_by_k: Mapping[int, pd.DataFrame], layer: int, shift: str
            f"bold: the study's fixed $K={main_k}$. Prevalence is AUPRC's chance level.")
     return table(cap, "tab:k_sweep", "@{}l" + "c" * (1 + 2 * len(titles)) + "@{}", body, size="\\footnotesize",
                  tabcolsep="2.6pt")
+
+
+def _c_cell(c) -> str:
+    """The band's multiplier c_α: ``$\\infty$`` when too few calibration episodes, ``--`` if undefined."""
+    try:
+        if float(c) == float("inf"):
+            return "$\\infty$"
+    except (TypeError, ValueError):
+        pass
+    return fmt(c, 2)
+
+
+def tab_conformal(conformal: pd.DataFrame, layer: int, fit_shift: str, K: int, spec: Mapping[str, str],
+                  shifts: Mapping[str, str] | None = None) -> str:
+    """The functional conformal band (one row per α) beside the percentile controller, per
+    monitor of ``layer`` (and action disagreement when defined), on held-out evaluation episodes
+    of the fit shift and of clean (``conformal``: the conformal stage's table; first fold)."""
+    conf = conformal[conformal["fold"] == first_fold(conformal)]
+    kinds = kinds_in(conf)
+    mons = [(k, layer, MONITORS[k].name) for k in kinds]
+    dis = conf[(conf["monitor"] == DISAGREEMENT) & (conf["layer"] == -1)]
+    if len(dis) and dis["tpr"].notna().any():
+        mons.append((DISAGREEMENT, -1, TRACE_SCORES[DISAGREEMENT]))
+    alphas = sorted(set(conf.loc[conf["method"] == "conformal", "alpha"].dropna()))
+    pcts = conf.loc[conf["method"] == "percentile", "percentile"].dropna()
+    p = float(pcts.iloc[0]) if len(pcts) else 95.0
+    present = list(dict.fromkeys(s for s in (fit_shift, "clean") if s in set(conf["shift"])))
+    ncol = 8
+    body = ["Monitor & Rule & $c_\\alpha$ & TPR & TNR & Bal.\\ acc. & Det.\\ time & Early \\\\"]
+    for shift in present:
+        r0 = row(conf, shift=shift)
+        body += ["\\midrule", f"\\multicolumn{{{ncol}}}{{@{{}}l}}{{\\emph{{{shift_label(shifts, shift)}: "
+                              f"{int(val(r0, 'n_failed') or 0)} failed, {int(val(r0, 'n_success') or 0)} successful "
+                              f"episodes}}}} \\\\"]
+        for j, (kind, l, name) in enumerate(mons):
+            if j:
+                body.append("\\addlinespace")
+            rules = [("percentile", None, f"P{p:g} controller")] + [("conformal", a, f"Band $\\alpha={a:g}$")
+                                                                     for a in alphas]
+            for i, (method, a, label) in enumerate(rules):
+                where = dict(monitor=kind, layer=l, shift=shift, method=method)
+                sub = conf
+                if a is not None:
+                    sub = conf[(conf["alpha"] - a).abs() < 1e-12]
+                r = row(sub, **where)
+                cval = "--" if method == "percentile" else _c_cell(val(r, "c"))
+                body.append(f"{name if i == 0 else ''} & {label} & {cval} & {fmt(val(r, 'tpr'), 2)} & "
+                            f"{fmt(val(r, 'tnr'), 2)} & {fmt(val(r, 'bal_acc'), 2)} & "
+                            f"{fmt(val(r, 'det_time'), 2)} & {fmt(val(r, 'early'), 2)} \\\\")
+    r0 = row(conf, method="conformal")
+    n_calib, n_fit, n_cal = (int(val(r0, k) or 0) for k in ("n_calibration", "n_fit", "n_cal"))
+    W = val(r0, "window")
+    W = f"{float(W):g}" if finite(W) else "--"
+    cap = (f"Functional conformal warning band beside the P{p:g} controller (layer {layer}, $K={K}$; fit on "
+           f"collection {spec['fit']}, calibration on the clean episodes of {spec['calibrate']}, evaluation on "
+           f"{spec['evaluate']}: disjoint episodes, resets and seeds). Band $\\mu(t)+c_\\alpha\\sigma(t)$: $\\mu$, "
+           f"$\\sigma$ from {n_fit} of the {n_calib} successful calibration episodes, $c_\\alpha$ the "
+           f"$\\lceil (n+1)(1-\\alpha)\\rceil$-th smallest of the other $n={n_cal}$ episodes' largest standardised "
+           f"score (split functional conformal, as in SAFE and FAIL-Detect); $\\infty$: $n$ is too small for that "
+           f"$\\alpha$, the band never fires. The controller's threshold is the P{p:g} of all clean calibration "
+           f"steps. TPR: failed episodes flagged at a step $t\\le\\tau$ (the band: first crossing; the controller: "
+           f"first warning onset); TNR: successful episodes never flagged; Bal.\\ acc.: their mean; Det.\\ time: "
+           f"mean $t_1/\\tau$ over detected episodes; Early: failed episodes first flagged before $\\tau-{W}$ "
+           f"(false alarms in the warning tables). A new success exchangeable with the calibration ones is "
+           f"flagged with probability at most $\\alpha$; the clean rows check this.")
+    return table(cap, "tab:conformal", "@{}llcccccc@{}", body, size="\\scriptsize", tabcolsep="3pt")
