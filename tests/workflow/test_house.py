@@ -144,6 +144,7 @@ def test_schema_enums_equal_the_registries():
     assert _enum(s, "evaluate", "transfer_shifts", "items") == shifted
     assert s["properties"]["fit"]["properties"]["monitors"]["oneOf"][1]["items"]["enum"] == list(MONITORS)
     assert _enum(s, "warnings", "online", "kind") == list(MONITORS)
+    assert _enum(s, "conformal", "monitor") == list(MONITORS)
     assert _enum(s, "warnings", "online", "response") == list(RESPONSES)
     assert list(s["properties"]["warnings"]["properties"]["online_shards"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
@@ -157,8 +158,11 @@ def test_stage_code_inputs_are_what_the_stage_imports():
     assert not any(f.startswith(("collect/", "policies/", "training/", "paper/")) for f in fit)
     score = code_files("earlywarn.stages:score")
     assert {"analysis/splits.py", "analysis/labels.py", "analysis/evaluate.py"} <= set(score)
-    for stage in ("metrics", "bootstrap", "warnings"):
+    for stage in ("metrics", "bootstrap", "warnings", "conformal"):
         assert "analysis/monitors.py" in code_files(f"earlywarn.stages:{stage}"), stage
+    conformal = code_files("earlywarn.stages:conformal")
+    assert {"analysis/conformal.py", "analysis/warnings.py", "analysis/evaluate.py"} <= set(conformal)
+    assert not any(f.startswith(("collect/", "policies/", "training/", "paper/")) for f in conformal)
     paper = code_files("earlywarn.stages:paper")
     assert "paper/registry.py" in paper and "collect/shifts.py" in paper and "analysis/fitting.py" not in paper
 

@@ -11,7 +11,9 @@ import pytest
 from offline_fixtures import _BUILT, built_study, snakemake
 
 TARGETS = ["tab_success", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
-           "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_k_sweep"]
+           "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_k_sweep",
+           "tab_conformal"]
+FIGURES = ["fig_layer_performance", "fig_score_traces"]
 
 
 @pytest.fixture(scope="module")
@@ -66,9 +68,24 @@ def test_every_paper_target_with_provenance(work):
         assert prov["inputs"] and all(re.fullmatch(r"[0-9a-f]{64}", h) for h in prov["inputs"].values())
         assert prov["versions"]["scikit-learn"] and prov["versions"]["numpy"]
         assert any("rollouts" in s for s in prov["shards"])
-    for ext in ("pdf", "png"):
-        assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000
-        assert (out / f"fig_layer_performance.{ext}.prov.json").is_file()
+    for fig in FIGURES:
+        for ext in ("pdf", "png"):
+            assert (out / f"{fig}.{ext}").stat().st_size > 1000
+            assert (out / f"{fig}.{ext}.prov.json").is_file()
+    # the conformal outputs read the held-out protocol's conformal stage; the layer figure reads
+    # the held-out bootstrap beside the matched-reset metrics
+    conf = "results/conformal/minivla/K5/heldout.parquet"
+    assert conf in json.loads((out / "tab_conformal.tex.prov.json").read_text())["inputs"]
+    traces = json.loads((out / "fig_score_traces.png.prov.json").read_text())
+    assert {conf, "results/conformal/minivla/K5/heldout_traces.parquet"} <= set(traces["inputs"])
+    assert traces["config"]["conformal"]["alphas"] == [0.05, 0.1, 0.2]          # through the stage's sidecar
+    assert traces["config_own"]["conformal"] == {"monitor": "logistic", "figure_alpha": 0.1}
+    layer = json.loads((out / "fig_layer_performance.png.prov.json").read_text())["inputs"]
+    assert {"results/metrics/minivla/K5/matched_reset.parquet", "results/bootstrap/minivla/K5/heldout.parquet"} <= set(layer)
+    stage = json.loads((work / (conf + ".prov.json")).read_text())
+    assert stage["rule"] == "conformal" and stage["config"]["conformal"]["fit_fraction"] == 0.5
+    text = (out / "tab_conformal.tex").read_text()
+    assert "P95 controller" in text and "Band $\\alpha=0.1$" in text and "calibration on the clean episodes of calib" in text
     # layers come from the traces (0, 1, 2), not the study's 8/10/16
     assert "Layer 0 & Layer 1 & Layer 2" in (out / "tab_layer_performance.tex").read_text()
 
@@ -97,9 +114,9 @@ def test_new_horizon_reruns_label_onward_but_no_rollout(work, how):
     _skip_if_rollout_code_edited(res)
     jobs = _jobs(res)
     print(f"\nhorizon_k=20 dry run ({how}): {jobs}")
-    for rule in ("label", "split", "fit", "score", "metrics", "bootstrap", "warnings", "online"):
+    for rule in ("label", "split", "fit", "score", "metrics", "bootstrap", "warnings", "online", "conformal"):
         assert jobs.get(rule, 0) >= 1, (rule, jobs)
-    assert jobs.get("paper") == len(TARGETS) + 2, jobs          # every table and both figure files
+    assert jobs.get("paper") == len(TARGETS) + 2 * len(FIGURES), jobs          # every table and figure file
     for name in ("tab_layer_performance", "tab_layer_performance_heldout", "tab_transfer", "tab_success"):
         assert f"paper_outputs/{name}.tex" in res.stdout
     assert "rollout" not in jobs and "train_policy" not in jobs, jobs
@@ -113,3 +130,16 @@ def test_table_only_setting_reruns_only_that_table(work):
     jobs = _jobs(res)
     assert jobs == {"paper": 1, "all": 1}, jobs
     assert re.search(r"output: paper_outputs/tab_transfer\.tex\b", res.stdout), res.stdout[-2000:]
+
+
+@pytest.mark.parametrize("setting, expected", [
+    ("conformal={figure_alpha: 0.2}", {"paper": 2, "all": 1}),                       # the figure only
+    ("conformal={alphas: [0.1, 0.2]}", {"conformal": 1, "paper": 3, "all": 1}),      # stage, table, figure
+])
+def test_conformal_settings_rerun_what_they_reach(work, setting, expected):
+    res = snakemake(work, "-n", "--config", setting, configfile=_BUILT["config"])
+    assert res.returncode == 0, res.stderr[-3000:]
+    _skip_if_rollout_code_edited(res)
+    jobs = _jobs(res)
+    assert jobs == expected, jobs
+    assert "paper_outputs/fig_score_traces.png" in res.stdout

@@ -310,15 +310,17 @@ register_output("fig_layer_performance", _layer_figure,
                  "heldout_labels": Input("labels", "heldout", optional=True)},
                 keys=("bootstrap",), exts=("pdf", "png"))
 HELDOUT = lambda cfg: "heldout" in cfg["protocols"]      # noqa: E731
-CONFORMAL_KEYS = ("conformal", "warnings.percentile", "warnings.consecutive", "warnings.active_steps",
-                  "warnings.cooldown", "warnings.window_factor", "paper.transfer_layer")
+# the conformal stage's own settings reach these through its sidecar; the keys here are those the
+# writers read (conformal.monitor and figure_alpha reach only the figure, not the stage)
 register_output("tab_conformal", _conformal,
                 {"conformal": Input("conformal", "heldout"), "labels": Input("labels", "heldout")},
-                keys=CONFORMAL_KEYS, when=HELDOUT)
+                keys=("conformal.alphas", "warnings.percentile", "warnings.window_factor", "paper.transfer_layer"),
+                when=HELDOUT)
 register_output("fig_score_traces", _score_traces,
                 {"traces": Input("conformal_traces", "heldout"), "conformal": Input("conformal", "heldout"),
                  "labels": Input("labels", "heldout")},
-                keys=CONFORMAL_KEYS, exts=("pdf", "png"), when=HELDOUT)
+                keys=("conformal.monitor", "conformal.figure_alpha", "warnings.percentile", "paper.transfer_layer"),
+                exts=("pdf", "png"), when=HELDOUT)
 
 
 def build(name: str, inputs: Mapping[str, Sequence[str]], outputs_: Sequence[str], cfg: Mapping,
