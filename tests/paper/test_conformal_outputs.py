@@ -172,3 +172,11 @@ def test_layer_figure_output_reads_the_heldout_bootstrap_only_when_configured():
     cfg2 = load_config(tiny_config(protocols={"matched_reset": {"fit": "main", "calibrate": "main",
                                                                  "evaluate": "main"}}))
     assert not {"tab_conformal", "fig_score_traces"} & set(registry.outputs(cfg2))
+
+
+def test_figure_alpha_must_be_one_of_the_alphas():
+    from earlywarn.config import ConfigError
+
+    with pytest.raises(ConfigError, match="conformal.figure_alpha"):
+        _cfg(conformal={"alphas": [0.05, 0.2], "figure_alpha": 0.1})
+    assert _cfg(conformal={"alphas": [0.05, 0.2], "figure_alpha": 0.2})["conformal"]["smooth"] == 9

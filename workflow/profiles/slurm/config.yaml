@@ -30,7 +30,7 @@ default-resources:
 
 # Light rules share a job (connected jobs of one group run in DAG order inside one allocation):
 # all labels and splits of one horizon K are one job, and everything of one protocol after its
-# split (fit, score, metrics, warnings, bootstrap, online) is one job per protocol and K.
+# split (fit, score, metrics, warnings, conformal, bootstrap, online) is one job per protocol and K.
 groups:
   label: prepare
   split: prepare
@@ -38,5 +38,6 @@ groups:
   score: protocol
   metrics: protocol
   warnings: protocol
+  conformal: protocol
   bootstrap: protocol
   online: protocol
