@@ -198,6 +198,10 @@ def check_semantics(cfg: dict) -> None:
                 f"config: evaluate.transfer_shifts has {shift!r}, which no collection records "
                 f"(allowed values: {', '.join(sorted({s for c in cols.values() for s in c['shifts']}))})")
     conf = cfg["conformal"]
+    mons = cfg["fit"]["monitors"]
+    if mons != "all" and conf["monitor"] not in mons:
+        raise ConfigError(f"config: conformal.monitor = {conf['monitor']!r} is not fitted "
+                          f"(allowed values: {', '.join(mons)}, the monitors of fit.monitors)")
     if not any(abs(float(conf["figure_alpha"]) - float(a)) < 1e-12 for a in conf["alphas"]):
         raise ConfigError(f"config: conformal.figure_alpha = {conf['figure_alpha']} is not among conformal.alphas "
                           f"(allowed values: {', '.join(str(a) for a in conf['alphas'])})")

@@ -129,9 +129,9 @@ def test_fig_score_traces_through_the_paper_stage(study, tmp_path):
     _paper("fig_score_traces", {"traces": [out.traces], "conformal": [out.conformal],
                                 "labels": [str(study["labels"])]}, tmp_path, cfg, ("png",))
     assert open(files[1], "rb").read() == png                        # deterministic bytes
-    bad = _cfg(fit={"monitors": ["direction"]})
+    bad = _cfg(conformal={"monitor": "direction"})               # traces without it: a one-line error
     tr = pd.read_parquet(out.traces)
-    tr[tr.monitor != "logistic"].to_parquet(tmp_path / "t2.parquet")
+    tr[tr.monitor != "direction"].to_parquet(tmp_path / "t2.parquet")
     with pytest.raises(Exception, match="conformal.monitor"):
         _paper("fig_score_traces", {"traces": [str(tmp_path / "t2.parquet")], "conformal": [out.conformal],
                                     "labels": [str(study["labels"])]}, tmp_path, bad, ("png",))
@@ -180,3 +180,5 @@ def test_figure_alpha_must_be_one_of_the_alphas():
     with pytest.raises(ConfigError, match="conformal.figure_alpha"):
         _cfg(conformal={"alphas": [0.05, 0.2], "figure_alpha": 0.1})
     assert _cfg(conformal={"alphas": [0.05, 0.2], "figure_alpha": 0.2})["conformal"]["smooth"] == 9
+    with pytest.raises(ConfigError, match="conformal.monitor = 'logistic' is not fitted"):
+        _cfg(fit={"monitors": ["direction"]})
