@@ -182,3 +182,9 @@ def test_figure_alpha_must_be_one_of_the_alphas():
     assert _cfg(conformal={"alphas": [0.05, 0.2], "figure_alpha": 0.2})["conformal"]["smooth"] == 9
     with pytest.raises(ConfigError, match="conformal.monitor = 'logistic' is not fitted"):
         _cfg(fit={"monitors": ["direction"]})
+
+
+def test_score_traces_figure_without_episodes_is_an_empty_figure(tmp_path):
+    empty = pd.DataFrame({c: [] for c in TRACE_COLUMNS})
+    assert score_traces_figure(empty, "logistic", 3, 0.1, 15, [str(tmp_path / "e.png")]) == []
+    assert (tmp_path / "e.png").stat().st_size > 1000

@@ -232,8 +232,11 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
             ax.grid(axis="y", color="#eeeeee", lw=0.6, zorder=0)
             ax.set_axisbelow(True)
     labels = list(handles)
-    fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncol=min(len(labels), 4),
-               frameon=False, fontsize=7)
+    if labels:
+        fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncol=min(len(labels), 4),
+                   frameon=False, fontsize=7)
+    else:
+        fig.text(0.5, 0.5, "no held-out episodes of this shift", ha="center", va="center", fontsize=9)
     fig.suptitle(f"Per-step {name.lower()} scores of held-out {shift_label or 'evaluation'} episodes "
                  f"(layer {layer}, K={K})", fontsize=9)
     _save(fig, outputs)

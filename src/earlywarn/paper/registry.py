@@ -275,7 +275,7 @@ def _score_traces(ctx: Context) -> None:
 
     tr, conf, labels = ctx.frame("traces"), ctx.frame("conformal"), ctx.frame("labels")
     c = ctx.cfg["conformal"]
-    if c["monitor"] not in set(tr["monitor"]):
+    if len(tr) and c["monitor"] not in set(tr["monitor"]):       # (no traces: empty panels, no error)
         raise ConfigError(f"config: conformal.monitor = {c['monitor']!r} is not a fitted monitor "
                           f"(allowed values: {', '.join(k for k in MONITORS if k in set(tr['monitor']))})")
     layer = ctx.transfer_layer(ctx.layers(conf))
