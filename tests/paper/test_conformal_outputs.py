@@ -188,3 +188,11 @@ def test_score_traces_figure_without_episodes_is_an_empty_figure(tmp_path):
     empty = pd.DataFrame({c: [] for c in TRACE_COLUMNS})
     assert score_traces_figure(empty, "logistic", 3, 0.1, 15, [str(tmp_path / "e.png")]) == []
     assert (tmp_path / "e.png").stat().st_size > 1000
+
+
+def test_an_infinite_band_is_a_legend_note(study, tmp_path):
+    out = _conformal_stage(study, tmp_path)
+    tr = pd.read_parquet(out.traces).assign(band=np.inf, flag=False)
+    entries = dict(score_traces_figure(tr, "logistic", 1, 0.1, 5, [str(tmp_path / "f.png")], "occlusion"))
+    assert "Conformal band (α=0.1) = +∞: too few calibration successes" in entries
+    assert "Conformal band (α=0.1)" not in entries and "Band crossing (first)" not in entries

@@ -164,7 +164,7 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
     :data:`earlywarn.analysis.conformal.TRACE_COLUMNS`) of ``monitor`` at ``layer``: failed
     episodes in the top row, successful ones below (first fold). Each panel: the score, the
     P``percentile`` threshold (dashed) and its warning onsets (triangles), the band at ``alpha``
-    (dash-dot; a note when it is infinite) and its first crossing (star), τ (vertical line) and
+    (dash-dot; a legend note when it is infinite) and its first crossing (star), τ (vertical line) and
     the label window [τ − K, τ] (shaded). Returns the legend's (label, marker) entries."""
     import matplotlib
 
@@ -212,9 +212,11 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
             band = g["band"].to_numpy(float)
             if np.isfinite(band).any():
                 keep(ax.plot(t, band, color=BAND_COLOR, ls="-.", lw=1.2, zorder=2)[0], f"Conformal band (α={alpha:g})")
-            elif np.isinf(band).any():
-                ax.text(0.98, 0.96, f"band α={alpha:g}: +∞", transform=ax.transAxes, ha="right", va="top",
-                        fontsize=6.5, color=BAND_COLOR)
+            elif np.isinf(band).any():                 # too few calibration episodes: a legend note
+                from matplotlib.lines import Line2D
+
+                keep(Line2D([], [], color=BAND_COLOR, ls="-.", lw=1.2),
+                     f"Conformal band (α={alpha:g}) = +∞: too few calibration successes")
             on = g["p95_onset"].to_numpy(bool)
             if on.any():
                 keep(ax.plot(t[on], s[on], "v", ms=5, color=THRESHOLD_COLOR, zorder=4)[0],
