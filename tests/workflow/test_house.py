@@ -144,7 +144,7 @@ def test_schema_enums_equal_the_registries():
     assert _enum(s, "evaluate", "transfer_shifts", "items") == shifted
     assert s["properties"]["fit"]["properties"]["monitors"]["oneOf"][1]["items"]["enum"] == list(MONITORS)
     assert _enum(s, "warnings", "online", "kind") == list(MONITORS)
-    assert _enum(s, "conformal", "monitor") == list(MONITORS)
+    assert _enum(s, "conformal", "monitor") == [k for k in MONITORS if MONITORS[k].warning_table]
     assert _enum(s, "warnings", "online", "response") == list(RESPONSES)
     assert list(s["properties"]["warnings"]["properties"]["online_shards"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
