@@ -165,12 +165,12 @@ def test_online_response_rollouts_fill_the_warning_rows(built):
     assert (on["threshold"] == theta).all() and (on["n_episodes"] == 1).all()
     tex = (work / "paper_outputs/tab_logistic_warnings.tex").read_text()
     lines = tex.splitlines()
-    start = next(i for i, l in enumerate(lines) if l.startswith("No-op &"))
+    start = next(i for i, l in enumerate(lines) if l.strip().startswith("No-op &"))
     noop = next(l for l in lines[start:] if f"& L{ow['layer']} &" in l)
     assert noop.split("&")[6].strip() != "--", noop        # onsets/ep measured live
     assert lines[start].split("&")[6].strip() == "--"      # a layer that did not run live: a dash
     clean = (work / "paper_outputs/tab_clean_warning.tex").read_text()
-    assert any(l.startswith("No-op L") for l in clean.splitlines()), clean
+    assert any(l.strip().startswith("No-op L") for l in clean.splitlines()), clean
     prov = json.loads((work / "paper_outputs/tab_logistic_warnings.tex.prov.json").read_text())
     assert any("seed17_noop_logistic_Ldeepest" in json.dumps(v) for v in prov.values())
 
