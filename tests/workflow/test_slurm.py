@@ -247,13 +247,17 @@ def test_openvla_rollout_asks_slurm_for_a_gpu(frozen, cluster):
 
 
 def _rule_source(wf, rule) -> str:
-    """The text of ``rule``'s block in its rule file (from its ``rule`` line to the next rule)."""
-    lineno = wf.linemaps[rule.snakefile][rule.lineno]          # compiled line -> rule file line
-    lines = Path(rule.snakefile).read_text().splitlines()[lineno - 1:]
-    assert re.match(rf"rule {rule.name}\s*:", lines[0]), (rule.snakefile, lineno, lines[0])
-    end = next((i for i, line in enumerate(lines[1:], 1) if re.match(r"(rule|checkpoint)\s+\w+\s*:", line)),
-               len(lines))
-    return "\n".join(lines[:end])
+    """The text of ``rule``'s block in the rule files: from its ``rule NAME:`` (or ``use rule ...
+    as NAME with:``) line to the next rule."""
+    start = re.compile(rf"^(rule {rule.name}\s*:|use rule \w+ as {rule.name}\s+with\s*:)")
+    nxt = re.compile(r"^(rule|checkpoint)\s+\w+\s*:|^use rule ")
+    for f in [ROOT / "Snakefile", *sorted((ROOT / "workflow" / "rules").glob("*.smk"))]:
+        lines = f.read_text().splitlines()
+        for i, line in enumerate(lines):
+            if start.match(line):
+                end = next((j for j in range(i + 1, len(lines)) if nxt.match(lines[j])), len(lines))
+                return "\n".join(lines[i:end])
+    raise AssertionError(f"rule {rule.name}: no block found in the rule files")
 
 
 def test_every_job_rule_declares_threads_memory_and_runtime(tmp_path):

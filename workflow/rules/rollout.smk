@@ -43,3 +43,4 @@ use rule rollout as rollout_live with:
         spec=live_spec,
     log:
         f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}.log",
+    threads: EW["rollout"]["envs"]
