@@ -38,6 +38,9 @@ collections:
   main:  {seed: 7, resets: [0, 20],  shifts: [clean, occlusion, jitter, color]}
   test:  {seed: 8, resets: [20, 40], shifts: [clean, occlusion, jitter, color]}
   calib: {seed: 9, resets: [40, 50], shifts: [clean]}
+  # fresh placements (LIBERO's own sampler, env.seed(r) for r in resets; no demonstration and no
+  # benchmark init state): the policy's clean success on scenes it never saw, beside main's
+  fresh: {seed: 10, resets: [2000, 2010], placement: fresh, shifts: [clean]}
 
 shift:
   strength: 0.35

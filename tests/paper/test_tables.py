@@ -105,10 +105,12 @@ def test_tab_success():
                         "seed": [7, 7, 7, 7, 9, 9], "task_id": 0, "success": [True, False, False, False, True, True],
                         "shard": "s"})
     src = {}
-    t = tables.tab_success(lab, ["main", "calib"], src, SHIFTS)
+    specs = {"main": {"seed": 7, "resets": [0, 20]}, "calib": {"seed": 9, "resets": [2000, 2010], "placement": "fresh"}}
+    t = tables.tab_success(lab, ["main", "calib"], src, SHIFTS, specs=specs)
     _booktabs(t)
-    assert "main & 7 & Clean & 1/2 & 50\\%" in t and "& Occlusion & 0/2 & 0\\%" in t
-    assert "calib & 9 & Clean & 2/2 & 100\\%" in t
+    assert "main & 7 & benchmark 0--19 & Clean & 1/2 & 50\\%" in t and "&  &  & Occlusion & 0/2 & 0\\%" in t
+    assert "calib & 9 & fresh 2000--2009 & Clean & 2/2 & 100\\%" in t
+    assert "fresh placements drawn by LIBERO's sampler" in t
     assert src["main/clean"] == ["s"]
 
 

@@ -197,7 +197,8 @@ def _success(ctx: Context) -> str:
             excluded += int(json.loads(side.read_text()).get("audit", {}).get("exclude", 0))
     audit = {"file": ctx.cfg["labels"].get("audit_file"), "failed": int((~eps["success"].astype(bool)).sum()),
              "ok": int(verdicts.get("ok", 0)), "wrong": int(verdicts.get("wrong", 0)), "exclude": excluded}
-    return tables.tab_success(labels, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, audit)
+    return tables.tab_success(labels, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, audit,
+                              ctx.cfg["collections"])
 
 
 def _layer_performance(ctx: Context) -> str:

@@ -78,13 +78,23 @@ def audit_note(audit: Mapping | None) -> str:
             f"{audit.get('exclude', 0)} excluded).")
 
 
+def scenes_label(col: Mapping | None) -> str:
+    """``benchmark 0--19`` (init states) or ``fresh 2000--2019`` (placement seeds) of a collection."""
+    if not col:
+        return "--"
+    lo, hi = (int(x) for x in col["resets"])
+    return f"{col.get('placement', 'benchmark')} {lo}--{hi - 1}"
+
+
 def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
-                shifts: Mapping[str, str] | None = None, audit: Mapping | None = None) -> str:
+                shifts: Mapping[str, str] | None = None, audit: Mapping | None = None,
+                specs: Mapping[str, Mapping] | None = None) -> str:
     """Successful episodes per (collection, shift); shifts in the order of ``shifts``, then any
     other recorded shift by name. ``audit`` (see :func:`audit_note`) says in the caption how
-    many failure times a person checked."""
+    many failure times a person checked; ``specs`` (the config's collections) gives each
+    collection's scenes: benchmark init states, or fresh placements no demonstration used."""
     eps = labels.drop_duplicates("episode_id")
-    body = ["Collection & Seed & Condition & Successful episodes & Success rate \\\\", "\\midrule"]
+    body = ["Collection & Seed & Scenes & Condition & Successful episodes & Success rate \\\\", "\\midrule"]
     first = True
     for c in collections:
         e = eps[eps["collection"] == c]
@@ -99,13 +109,17 @@ def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
         for i, shift in enumerate(order):
             g = e[e["shift"] == shift]
             k, n = int(g["success"].sum()), len(g)
-            body.append(f"{c if i == 0 else ''} & {seed if i == 0 else ''} & {shift_label(shifts, shift)} & "
+            scenes = scenes_label((specs or {}).get(c)) if i == 0 else ""
+            body.append(f"{c if i == 0 else ''} & {seed if i == 0 else ''} & {scenes} & {shift_label(shifts, shift)} & "
                         f"{k}/{n} & {rate(k, n)} \\\\")
             sources[f"{c}/{shift}"] = shards_of(labels, c, [shift])
     n_tasks = eps["task_id"].nunique()
+    fresh = any((specs or {}).get(c, {}).get("placement") == "fresh" for c in collections)
+    note = (" Scenes: LIBERO benchmark init states, or fresh placements drawn by LIBERO's sampler from those "
+            "placement seeds (no demonstration used them).") if fresh else " Scenes: LIBERO benchmark init states."
     return table(f"Task success per collection and condition ({n_tasks} LIBERO-10 tasks; "
-                 "each collection has its own seed and reset range)." + audit_note(audit), "tab:success",
-                 "@{}lllcc@{}", body)
+                 "each collection has its own seed and reset range)." + note + audit_note(audit), "tab:success",
+                 "@{}llllcc@{}", body)
 
 
 def offset_note(cosines: Mapping[int, float] | None, layers: Sequence[int], shift: str,
