@@ -111,3 +111,24 @@ def test_a_fresh_collection_and_a_benchmark_collection_may_share_numbers(work):
     cfg = write_config(work, tiny_config(**over), "fresh_ok.yaml")
     res = snakemake(work, "-n", configfile=cfg, timeout=120)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+
+
+def test_the_reference_config_has_the_reference_scale(work):
+    """config/reference.yaml: tasks 0-4, 20 trials per task and condition (100 per condition) in
+    main and test, fresh placements beside them, online responses on test's scenes; it plans
+    every shard (no job runs)."""
+    from offline_fixtures import ROOT
+
+    from earlywarn.config import load_config, study_config
+
+    cfg = load_config(study_config(ROOT / "config.yaml", [ROOT / "config" / "reference.yaml"]))
+    tasks = cfg["env"]["tasks"]
+    assert tasks == [0, 1, 2, 3, 4]
+    per_condition = {n: len(tasks) * (c["resets"][1] - c["resets"][0]) for n, c in cfg["collections"].items()}
+    assert per_condition["main"] == per_condition["test"] == 100 and per_condition["fresh"] == 100
+    assert cfg["collections"]["fresh"]["placement"] == "fresh"
+    res = snakemake(work, "-n", "--forceall", configfile=ROOT / "config" / "reference.yaml", timeout=300)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out[-2000:]
+    live = set(re.findall(r"results/rollouts/minivla/(\w+)/task(\d)/seed(\d+)_(noop|hold_last|abort)_(\w+)_Ldeepest", out))
+    assert len(live) == 5 * 4 * 2                    # (noop x 2 shifts, hold_last, abort) x 5 tasks x 2 monitors
