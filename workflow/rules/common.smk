@@ -186,7 +186,7 @@ def live_inputs(wc):
 def live_spec(wc, output):
     """The job spec of an online-response shard (:func:`earlywarn.collect.job.live_config`)."""
     return shard_spec(EW, wc.shift, wc.task, wc.seed, output[0], ROLLOUT_PARTIAL,
-                      live={"kind": wc.kind, "layer": wc.layer, **live_inputs(wc)})
+                      live={"kind": wc.kind, "layer": wc.layer, "response": wc.response, **live_inputs(wc)})
 
 
 def paper_inputs(wc):

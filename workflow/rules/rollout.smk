@@ -39,7 +39,7 @@ use rule rollout as rollout_live with:
         directory(LIVE_SHARD),
     params:
         cfg=lambda wc, input: live_config(EW, wc.shift, int(wc.seed), wc.kind, wc.layer, input.monitors,
-                                          input.warnings),
+                                          input.warnings, wc.response),
         spec=live_spec,
     log:
         f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}.log",

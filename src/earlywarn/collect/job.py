@@ -117,7 +117,8 @@ def collection_of(cfg: Mapping, seed: int) -> tuple[str, Mapping] | None:
     return None
 
 
-def live_config(cfg: Mapping, shift: str, seed: int, kind: str, layer, monitors: str, warnings: str) -> dict:
+def live_config(cfg: Mapping, shift: str, seed: int, kind: str, layer, monitors: str, warnings: str,
+                response: str | None = None) -> dict:
     """The shard config of an online-response shard: :func:`shard_config` plus
     ``warnings.online`` (enabled, the collection's response, monitor ``kind`` at ``layer`` from
     the fit stage's ``monitors`` file, the threshold the warnings stage wrote to ``warnings``)
@@ -127,6 +128,9 @@ def live_config(cfg: Mapping, shift: str, seed: int, kind: str, layer, monitors:
     if key is None or not key.startswith("responses."):
         from earlywarn.config import ConfigError
         raise ConfigError(f"config: no responses.collections entry has seed {seed}")
+    if response is not None and key.rsplit(".", 1)[1] != response:
+        from earlywarn.config import ConfigError
+        raise ConfigError(f"config: seed {seed} is {key}'s, not responses.collections.{response}'s")
     out = shard_config(cfg, shift, seed)
     w = cfg["warnings"]
     out["warnings"] = {"consecutive": w["consecutive"], "active_steps": w["active_steps"], "cooldown": w["cooldown"],
