@@ -149,6 +149,14 @@ def test_score_traces_figure_marks_tau_window_threshold_band_and_onsets(study, t
     if tr[(tr.monitor == "logistic") & (tr.layer == 1) & (tr.alpha == 0.2)]["flag"].any():
         assert entries["Band crossing (first)"] == "*"
     assert (tmp_path / "f.png").stat().st_size > 1000
+    # with no successful episodes the figure has one row of panels, not an empty second one
+    import matplotlib.image as mpimg
+
+    failed_only = tr[~tr["success"].astype(bool)]
+    assert len(failed_only) and len(failed_only) < len(tr)
+    score_traces_figure(failed_only, "logistic", 1, 0.2, 5, [str(tmp_path / "g.png")], "occlusion")
+    h2, h1 = mpimg.imread(tmp_path / "f.png").shape[0], mpimg.imread(tmp_path / "g.png").shape[0]
+    assert h1 < 0.75 * h2, (h1, h2)
 
 
 def test_layer_figure_draws_heldout_points_with_intervals(study, tmp_path):

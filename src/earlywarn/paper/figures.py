@@ -180,9 +180,11 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
     for eid, g in tr.groupby("episode_id", sort=True):
         groups[bool(g["success"].iloc[0])].append(g.sort_values("t"))
     ncol = max(1, len(groups[False]), len(groups[True]))
+    rows = [ok for ok in (False, True) if groups[ok]] or [False]     # no empty row of blank panels
+    missing = [("failed", "successful")[ok] for ok in (False, True) if not groups[ok]]
     plt.rcParams.update({"font.size": 8, "axes.spines.top": False, "axes.spines.right": False})
-    fig, axes = plt.subplots(2, ncol, figsize=(max(6.4, 2.6 * ncol), 4.6), sharey=True, squeeze=False,
-                             constrained_layout=True)
+    fig, axes = plt.subplots(len(rows), ncol, figsize=(max(6.4, 2.6 * ncol), 1.0 + 2.2 * len(rows)), sharey=True,
+                             squeeze=False, constrained_layout=True)
     cls = MONITORS.get(monitor)
     color = cls.color if cls is not None else "#1f77b4"
     name = cls.name if cls is not None else TRACE_SCORES.get(monitor, monitor)
@@ -192,7 +194,7 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
         if label not in handles:
             handles[label] = h
 
-    for r, success in enumerate((False, True)):
+    for r, success in enumerate(rows):
         for c in range(ncol):
             ax = axes[r, c]
             if c >= len(groups[success]):
@@ -235,12 +237,13 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
             ax.set_axisbelow(True)
     labels = list(handles)
     if labels:
-        fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncol=min(len(labels), 4),
+        fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncol=min(len(labels), 3),
                    frameon=False, fontsize=7)
     else:
         fig.text(0.5, 0.5, "no held-out episodes of this shift", ha="center", va="center", fontsize=9)
+    note = f"; no {' or '.join(missing)} held-out episodes" if missing and labels else ""
     fig.suptitle(f"Per-step {name.lower()} scores of held-out {shift_label or 'evaluation'} episodes "
-                 f"(layer {layer}, K={K})", fontsize=9)
+                 f"(layer {layer}, K={K}{note})", fontsize=9)
     _save(fig, outputs)
     plt.close(fig)
 
