@@ -1,14 +1,20 @@
-"""Scripted expert in real LIBERO (physics only) and noisy demo recording (rendered)."""
+"""Scripted expert: its geometry (pure), its skills in real LIBERO (physics only) and noisy demo
+recording (rendered)."""
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from earlywarn.config import load_config
-from earlywarn.training.expert import (TASK_PLANS, ScriptedExpert, make_physics_env, rotvec_from_mat, rotz,
-                              run_expert_episode, yaw_for_closing_axis)
+from earlywarn.training.expert import (TASK_PLANS, YAW_RANGE, PickPlace, ScriptedExpert, TurnKnob, box_sdf,
+                                       clearance, closing_yaw, eef_frame, geom_points, gripper_boxes,
+                                       make_physics_env, rotvec_from_mat, rotz, run_expert_episode,
+                                       yaw_for_closing_axis)
 
-TASK = 4          # the mug task: the expert's most reliable plan (see docs/policy.md)
+TASK = 4          # the mug task: the gripper-label and demo tests use it
 
 
+# --- geometry (no simulator) ---------------------------------------------------------------
 def test_geometry_helpers():
     R = rotz(0.7)
     assert np.allclose(rotvec_from_mat(R), [0, 0, 0.7])
@@ -18,10 +24,121 @@ def test_geometry_helpers():
     assert np.isclose(yaw_for_closing_axis(0.1, np.pi / 2), 0.1)
 
 
+def test_closing_yaw_never_turns_the_wrist_by_pi():
+    # closing along world x: yaw 0 or pi. From yaw ~pi the wrist stays there (a ~pi turn has an
+    # ill-defined axis and tilted the gripper); yaw 0 is outside the wrist's range anyway
+    assert np.isclose(closing_yaw(0.0, current=3.1), np.pi)
+    assert np.isclose(closing_yaw(np.pi, current=-3.1), np.pi)
+    assert np.isclose(closing_yaw(0.0, current=np.pi / 2), np.pi)
+    # closing along y from the start pose: stay at pi/2
+    assert np.isclose(closing_yaw(-np.pi / 2, current=np.pi / 2), np.pi / 2)
+    for a in np.linspace(-np.pi, np.pi, 25):
+        for cur in np.linspace(-np.pi, np.pi, 9):
+            y = closing_yaw(a, cur)
+            assert YAW_RANGE[0] <= y <= YAW_RANGE[1]
+            assert np.isclose(np.cos(2 * (y - a)), 1.0)        # closes along a (mod pi)
+
+
+def test_box_sdf_and_gripper_sweep():
+    box = np.array([[[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]])
+    q = np.array([[0, 0, 0], [2, 0, 0], [0, 0, -3], [2, 2, 0], [0.5, 0, 0]], float)
+    assert np.allclose(box_sdf(q, box), [-1, 1, 2, np.sqrt(2), -0.5])
+    # eef frame, -z is up: a point 2.5 cm above the hand is clear of the gripper at its pose
+    # but inside the volume swept by descending from 10 cm above
+    above_hand = np.array([[0.09, 0.0, -0.15]])
+    assert np.isclose(box_sdf(above_hand, gripper_boxes(sweep=0.0))[0], 0.025)
+    assert box_sdf(above_hand, gripper_boxes(sweep=0.10))[0] < 0
+    # between the open fingers at pad height: 3 cm below the hand, 3.9 cm from each finger
+    assert np.isclose(box_sdf(np.zeros((1, 3)), gripper_boxes())[0], 0.03)
+    # clearance in world coordinates: an obstacle 1 cm beside the outer face of a finger
+    R = eef_frame(0.0)                            # fingers close along world x
+    P = np.array([[0.039 + 0.026 + 0.01, 0.0, 0.5]])
+    assert np.isclose(clearance(P, np.array([0.0, 0.0, 0.5]), R, gripper_boxes()), 0.01, atol=1e-6)
+
+
+def test_geom_points_lie_on_the_geom_surface():
+    model = SimpleNamespace(geom_type=np.array([6, 5]), geom_size=np.array([[0.02, 0.03, 0.01], [0.04, 0.05, 0]]))
+    box = geom_points(model, 0, spacing=0.01)
+    assert np.allclose(np.abs(box / [0.02, 0.03, 0.01]).max(1), 1.0)
+    assert (np.ptp(box, 0) > [0.039, 0.059, 0.019]).all()
+    cyl = geom_points(model, 1, spacing=0.01)
+    r = np.linalg.norm(cyl[:, :2], axis=1)
+    on_side = np.isclose(r, 0.04)
+    on_cap = np.isclose(np.abs(cyl[:, 2]), 0.05)
+    assert (on_side | on_cap).all() and on_side.sum() > 50
+
+
 def test_unknown_task_is_one_line_error():
     with pytest.raises(ValueError, match="no scripted plan for libero_10 task 7"):
         ScriptedExpert(None, 7)
     assert sorted(TASK_PLANS) == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="release must be 'drop' or 'lower', got 'fling'"):
+        PickPlace("a", ["in", "a", "b"], "b", release="fling")
+
+
+# --- real LIBERO ---------------------------------------------------------------------------
+def _expert_at(env, inits, task, init):
+    env.seed(0)
+    env.reset()
+    env.set_init_state(inits[init])
+    for _ in range(10):
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+    return ScriptedExpert(env.env, task)
+
+
+@pytest.mark.libero
+def test_box_grasp_slides_away_from_a_neighbour():
+    """Task 1, init state 0: the cream cheese box lies 3 cm from the milk carton. Grasped at
+    its middle, an open finger lands on the carton (the old expert's failure); the chosen
+    grasp slides along the box's long side until the fingers clear it."""
+    env, inits, _ = make_physics_env(1)
+    try:
+        ex = _expert_at(env, inits, 1, 0)
+        skill = TASK_PLANS[1][0]
+        cands = skill._score_grasps(ex)
+        box, _ = ex.obj_pose("cream_cheese_1")
+        centre = min(cands, key=lambda g: np.linalg.norm(g.pos[:2] - box[:2]))
+        best = skill.choose_grasp(ex)
+        assert centre.clear < 0 < best.clear
+        milk, _ = ex.obj_pose("milk_1")
+        assert np.linalg.norm(best.pos[:2] - milk[:2]) > np.linalg.norm(centre.pos[:2] - milk[:2]) + 0.005
+    finally:
+        env.close()
+
+
+@pytest.mark.libero
+def test_knob_fingers_close_across_the_fin():
+    """Task 2: the knob's fin is 2.5 cm thick and 9 cm long; the fingers (7.8 cm apart when
+    open) must close across its thickness, i.e. perpendicular to its long side."""
+    env, inits, _ = make_physics_env(2)
+    try:
+        ex = _expert_at(env, inits, 2, 0)
+        knob = next(s for s in TASK_PLANS[2] if isinstance(s, TurnKnob))
+        grasp, angle, fin, _ = knob.knob(ex)
+        P = ex.scene.geom_points(ex.sim, fin)[:, :2] - grasp[:2]
+        u = np.array([np.cos(angle), np.sin(angle)])
+        across, along = P @ u, P @ np.array([-u[1], u[0]])
+        assert np.ptp(across) < 0.03 and np.ptp(along) > 0.07
+    finally:
+        env.close()
+
+
+# tasks 0-3: a benchmark init state each, and a fresh placement (LIBERO's own sampler, as the
+# demos are recorded) for the two kitchen tasks; task 4 below (the noisy-label test)
+@pytest.mark.libero
+@pytest.mark.parametrize("task, init, seed", [(0, 3, None), (1, 5, None), (2, 7, None), (2, None, 1002),
+                                              (3, 1, None), (3, None, 1000)])
+def test_expert_solves_tasks_0_to_3(task, init, seed):
+    env, inits, _ = make_physics_env(task)
+    try:
+        if init is None:
+            r = run_expert_episode(env, None, task, max_steps=520, seed=seed)
+        else:
+            r = run_expert_episode(env, inits[init], task, max_steps=520)
+    finally:
+        env.close()
+    assert r["success"], r
+    assert all(r["goals"].values()), r
 
 
 @pytest.fixture(scope="module")
@@ -31,14 +148,7 @@ def physics_env():
     env.close()
 
 
-@pytest.mark.parametrize("init", [0, 1])
-def test_expert_succeeds_in_real_libero(physics_env, init):
-    env, inits = physics_env
-    r = run_expert_episode(env, inits[init], TASK, max_steps=400)
-    assert r["success"], r
-    assert r["steps"] < 400
-
-
+@pytest.mark.libero
 @pytest.mark.parametrize("init", [0, 2])
 def test_noisy_expert_gripper_labels_do_not_chatter(physics_env, init):
     """Two mugs, one grasp and one release each: the gripper label changes exactly 4 times
@@ -49,12 +159,13 @@ def test_noisy_expert_gripper_labels_do_not_chatter(physics_env, init):
     grip = []
     r = run_expert_episode(env, inits[init], TASK, max_steps=400, noise=0.05, seed=11,
                            on_step=lambda t, obs, label, executed: grip.append(label[6]))
-    assert r["success"], r
+    assert r["success"] and r["steps"] < 400, r
     changes = np.flatnonzero(np.diff(np.asarray(grip)) != 0)
     assert len(changes) == 4, changes
     assert grip[0] == -1.0 and grip[-1] == -1.0
 
 
+@pytest.mark.libero
 def test_expert_does_not_succeed_without_acting(physics_env):
     # the success check is real: holding still for the same budget does not solve the task
     env, inits = physics_env
@@ -66,6 +177,7 @@ def test_expert_does_not_succeed_without_acting(physics_env):
     assert not env.check_success()
 
 
+@pytest.mark.libero
 def test_demo_recording_is_seeded_and_labels_stay_clean():
     from earlywarn.training.demos import record_episode
     from earlywarn.collect.env import LiberoEnv

@@ -335,6 +335,7 @@ class Grasp:
     pref: float = 0.0
     hover: float = HOVER
     score: float = -np.inf
+    clear: float = -np.inf         # clearance of the swept gripper (m, capped at CLEAR_CAP)
 
 
 class ScriptedExpert:
@@ -572,7 +573,8 @@ class PickPlace(Skill):
         footprint, or ``place_z``) and open ``release_below`` above it or on touch-down.
     carry_z : lowest height (m, absolute) of the object's bottom while carrying.
     offset : (2,) preferred xy offset of the placement from the destination's centre.
-    radius : ``body`` destinations: candidates within this xy distance of its centre.
+    radius : ``body`` destinations: candidates within this xy distance of its centre (the
+        BDDL ``on`` an object needs the centres within 3 cm: default 0, the centre only).
     grasp_dirs : preferred world closing-axis angles (rad) of a rim grasp (bowls).
 
     The placement xy is the candidate (a grid over the destination) whose path -- the
@@ -581,7 +583,7 @@ class PickPlace(Skill):
     """
 
     def __init__(self, obj, pred, dest, dest_kind="site", release="lower", carry_z=None,
-                 place_z=None, offset=(0.0, 0.0), radius=0.02, drop_gap=0.02, release_below=0.01,
+                 place_z=None, offset=(0.0, 0.0), radius=0.0, drop_gap=0.02, release_below=0.01,
                  grasp_dirs=None):
         if release not in ("drop", "lower"):
             raise ValueError(f"expert: PickPlace release must be 'drop' or 'lower', got {release!r}")
@@ -691,7 +693,7 @@ class PickPlace(Skill):
                 g.hover = float(np.clip(float(P[close, 2].max()) + FINGERTIP + 0.03 - g.pos[2], HOVER, MAX_HOVER))
             Rc = eef_frame(g.yaw)
             boxes = gripper_boxes(OPEN_WIDTH, sweep=g.hover)
-            c = min(clearance(P, g.pos, Rc, boxes), clearance(tgt, g.pos, Rc, boxes), CLEAR_CAP)
+            c = g.clear = min(clearance(P, g.pos, Rc, boxes), clearance(tgt, g.pos, Rc, boxes), CLEAR_CAP)
             q = (tgt - g.pos) @ Rc                 # something between the pads to squeeze
             slab = (np.abs(q[:, 1]) < 0.012) & (q[:, 2] > -0.02) & (q[:, 2] < 0.012) & (np.abs(q[:, 0]) < OPEN_WIDTH)
             if not slab.any() or np.ptp(q[slab, 0]) < min_extent:
@@ -710,7 +712,7 @@ class PickPlace(Skill):
                 and np.linalg.norm(pos[:2] - g.pos[:2]) < 0.02 and abs(wrap_pi(2 * (yaw - g.yaw))) < 0.6
                 and pos[2] < g.pos[2] + g.hover - 0.02]
         g = min(near, key=lambda g: np.linalg.norm(pos[:2] - g.pos[:2])) if near else best
-        return Grasp(g.pos, g.angle, closing_yaw(g.angle, yaw), g.pref, g.hover, g.score)
+        return Grasp(g.pos, g.angle, closing_yaw(g.angle, yaw), g.pref, g.hover, g.score, g.clear)
 
     # -- placement ---------------------------------------------------------------------------
     def _dest(self, ex):
@@ -746,7 +748,7 @@ class PickPlace(Skill):
         else:
             r = self.radius
             offs = [(x, y) for x in np.arange(-r, r + 1e-9, 0.01) for y in np.arange(-r, r + 1e-9, 0.01)
-                    if x * x + y * y <= r * r + 1e-9]
+                    if x * x + y * y <= r * r + 1e-9] + [(0.0, 0.0)]
         pref_xy = c[:2] + self.offset
         width = ex.finger_width()
 
@@ -779,11 +781,13 @@ class PickPlace(Skill):
             cl = min(clearance(P, e, R, boxes), CLEAR_CAP)
             return (cl - 0.1 * float(np.linalg.norm(cand - pref_xy)), cand, zr, support)
 
-        out = [score(c[:2] + np.array([ox, oy])) for ox, oy in offs]
+        base = c[:2] + (self.offset if half is None else 0.0)   # a region's grid covers it all
+        out = [score(base + np.array([ox, oy])) for ox, oy in offs]
         best = max(out, key=lambda s: s[0])
-        # refine around the best grid point (3 mm steps): windows can be a few mm wide
-        fine = np.arange(-0.009, 0.0091, 0.003)
-        out += [score(best[1] + np.array([dx, dy])) for dx in fine for dy in fine if dx or dy]
+        if half is not None:
+            # refine around the best grid point (3 mm steps): windows can be a few mm wide
+            fine = np.arange(-0.009, 0.0091, 0.003)
+            out += [score(best[1] + np.array([dx, dy])) for dx in fine for dy in fine if dx or dy]
         out.sort(key=lambda s: -s[0])
         if self.release == "drop":
             # drop from as low as the gripper stays clear (the hand is 21 cm wide: over a
@@ -977,16 +981,17 @@ class CloseDrawer(Skill):
         pos, R_now = ex.eef()
         tip = pos + R_now @ tip_local
         e_s, e_l, e_z = float((tip - pt) @ push), float((tip - pt) @ lat), float(tip[2] - pt[2])
-        pre = pt - 0.06 * push
-        if abs(e_l) < 0.02 and abs(e_z) < 0.02 and -0.05 < e_s < 0.02:
+        pre = pt - 0.04 * push               # inside the push window below, with margin
+        if abs(e_l) < 0.02 and abs(e_z) < 0.02 and -0.07 < e_s < 0.02:
             self.phase = "push"
             return Target(pt + 0.04 * push - tip_off, yaw, 1.0, R)
-        if e_s > -0.03 and tip[2] < top + 0.03:
-            self.phase = "clear"               # over or beside the drawer: back off upwards
+        over = e_s > -0.015                  # the fingertips over (or beside) the drawer
+        if over and tip[2] < top + 0.03:
+            self.phase = "clear"               # back off upwards
             return Target(np.array([tip[0], tip[1], top + 0.08]) - 0.04 * push - tip_off, yaw, 1.0, R)
-        if abs(e_l) > 0.015 or e_s > -0.03:
+        if abs(e_l) > 0.015 or over:
             self.phase = "move"                # over the drawer: stay above it
-            z = max(tip[2], pt[2], top + 0.05 if e_s > -0.03 else pt[2])
+            z = max(tip[2], pt[2], top + 0.05 if over else pt[2])
             return Target(np.array([pre[0], pre[1], z]) - tip_off, yaw, 1.0, R)
         self.phase = "descend"
         return Target(np.array([pre[0], pre[1], pt[2]]) - tip_off, yaw, 1.0, R)
@@ -1063,9 +1068,9 @@ TASK_PLANS = {
                   "white_cabinet_1_bottom_region", carry_z=1.0, grasp_dirs=[0.0, np.pi]),
         CloseDrawer()],
     4: [PickPlace("porcelain_mug_1", ["on", "porcelain_mug_1", "plate_1"], "plate_1", dest_kind="body",
-                  place_z=0.505, carry_z=0.56),
+                  carry_z=0.56),
         PickPlace("white_yellow_mug_1", ["on", "white_yellow_mug_1", "plate_2"], "plate_2", dest_kind="body",
-                  place_z=0.505, carry_z=0.56)],
+                  carry_z=0.56)],
 }
 
 
