@@ -7,9 +7,14 @@
 set_init_state(init[i])``). ``--fresh START STOP``: one episode per seed s, on a fresh
 placement drawn by LIBERO's own sampler (``env.seed(s); env.reset()``, no init state), the way
 new demonstrations are recorded. Both use the rollout settings of config.yaml (max_steps 520,
-10 wait steps, no action noise). Prints one line per episode (stderr) and one row per task:
-successes / episodes and where the failed episodes ended (the expert's skill:phase at the last
-step, and how many of the task's BDDL goal predicates then held).
+10 wait steps); ``--noise`` adds the demos' Gaussian noise to the executed arm dims (default
+none; its generator is seeded by the init state / the seed). One env per task serves all its
+episodes: LIBERO re-places the fixtures (cabinet, wine rack) at every reset in a way
+``env.seed`` does not fix (it depends on how many resets came before in the process), so an
+episode's result is reproduced by rerunning the same command, not by running it alone.
+Prints one line per episode (stderr) and one row per task: successes / episodes and where the
+failed episodes ended (the expert's skill:phase at the last step, and how many of the task's
+BDDL goal predicates then held).
 """
 from __future__ import annotations
 
@@ -19,6 +24,8 @@ import json
 import os
 import sys
 import time
+
+import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -32,6 +39,8 @@ def main(argv=None) -> int:
     mode.add_argument("--fresh", type=int, nargs=2, metavar=("SEED_START", "SEED_STOP"),
                       help="fresh placements from LIBERO's sampler, env seeds SEED_START..SEED_STOP-1")
     ap.add_argument("--max-steps", type=int, default=520)
+    ap.add_argument("--noise", type=float, default=0.0,
+                    help="std of Gaussian noise on the executed arm dims, as the demos add (default 0)")
     ap.add_argument("--out", default=None, help="also write the per-episode results as JSON")
     a = ap.parse_args(argv)
     if a.fresh is None and a.inits is None:
@@ -50,9 +59,10 @@ def main(argv=None) -> int:
         ok, fails = 0, collections.Counter()
         for i in rng_:
             if a.fresh:
-                r = run_expert_episode(env, None, task, max_steps=a.max_steps, seed=i)
+                r = run_expert_episode(env, None, task, max_steps=a.max_steps, seed=i, noise=a.noise)
             else:
-                r = run_expert_episode(env, inits[i], task, max_steps=a.max_steps)
+                r = run_expert_episode(env, inits[i], task, max_steps=a.max_steps, noise=a.noise,
+                                       rng=np.random.default_rng(i))
             ok += r["success"]
             held = sum(r["goals"].values())
             if not r["success"]:
@@ -62,7 +72,7 @@ def main(argv=None) -> int:
                   f"steps {r['steps']} phase {r['phase']} goals {r['goals']}", file=sys.stderr, flush=True)
         rows.append((task, ok, len(rng_), time.time() - t0, fails))
         env.close()
-    print(f"\n{label}, max_steps {a.max_steps}\n")
+    print(f"\n{label}, max_steps {a.max_steps}, noise {a.noise}\n")
     print("| task | success | rate | wall s | failed episodes ended in (expert phase, goal predicates holding) |")
     print("|---|---|---|---|---|")
     for task, ok, n, wall, fails in rows:
@@ -71,7 +81,7 @@ def main(argv=None) -> int:
     if a.out:
         with open(a.out, "w") as f:
             json.dump({"mode": "fresh" if a.fresh else "inits", "range": [rng_.start, rng_.stop],
-                       "max_steps": a.max_steps, "episodes": per_ep}, f, indent=1)
+                       "max_steps": a.max_steps, "noise": a.noise, "episodes": per_ep}, f, indent=1)
     return 0
 
 
