@@ -25,9 +25,15 @@ env:
   max_steps: 520
   num_steps_wait: 10
   render_backend: egl         # egl | osmesa
+  render:                     # agentview rendering (docs/rollout.md); upstream: 4, false, 0
+    multisample: 0            # MuJoCo offsamples (LIBERO's models: 4)
+    frustum_cull: true        # skip geoms outside the camera's view (bit-identical images)
+    mesh_cell: 0.004          # visual-mesh vertex clustering grid, metres (0 = original meshes)
+  observables: [agentview_image, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos]   # or all
 
 # Rollout collections: each makes one shard per (shift, task) at its seed over init states
-# [resets[0], resets[1]).
+# [resets[0], resets[1]). Action disagreement is computed only on the shards its tables read
+# (disagreement: auto = fit.shift of the collections a protocol evaluates; or a list of shifts).
 collections:
   main:  {seed: 7, resets: [0, 20],  shifts: [clean, occlusion, jitter, color]}
   test:  {seed: 8, resets: [20, 40], shifts: [clean, occlusion, jitter, color]}
@@ -40,11 +46,15 @@ shift:
 capture:
   site: mlp.down_proj
   layers: all                 # all | list of decoder layer indices
+  frames: true                # store the policy's input images (JPEG) for the label audit
 
 disagreement:
   enabled: true
   samples: 3
   sigma: 5.1                  # 0.02 * 255, on uint8 pixels
+
+rollout:
+  envs: 1                     # env worker processes decoded as one batch per step (1: serial, in-process)
 
 labels:
   horizon_k: 15
@@ -53,6 +63,7 @@ labels:
   post_failure: exclude       # steps after tau: exclude (fit and eval alike)
   k_sweep: [5, 10, 15, 20, 30]
   seed: 0
+  audit_file: null            # CSV of label-audit verdicts (results/audit/... shows the sheets)
 
 protocols:
   matched_reset: {fit: main, calibrate: main, evaluate: main}
@@ -60,11 +71,11 @@ protocols:
   task_holdout:  {fit: main, calibrate: calib, evaluate: test}
 
 fit:
-  shift: occlusion            # monitors are fitted on this shift (plus clean successes)
+  shift: occlusion            # monitors are fitted on this shift's episodes (as the study did)
   monitors: all               # every registered monitor (earlywarn.analysis.monitors), or a list
   logistic_c: 1.0
   max_iter: 1000
-  clean_successes: true       # also fit on the fitting collection's clean successful episodes
+  clean_successes: false      # true: also fit on the fitting collection's clean successful episodes
 
 evaluate:
   transfer_shifts: [jitter, color]

@@ -25,7 +25,10 @@ TARGET = "results/rollouts/minivla/clean/task0/seed7"
 DATA = ["episodes.parquet", "steps.parquet"]
 TINY = {
     "env": {"tasks": [0], "camera_size": 64, "max_steps": 20, "num_steps_wait": 2},
-    "collections": {"main": {"seed": 7, "resets": [0, 2], "shifts": ["clean", "occlusion"]}},
+    "collections": {"main": {"seed": 7, "resets": [0, 2], "shifts": ["clean", "occlusion"],
+                             "disagreement": ["clean"]}},     # the target shard takes the batched path
+    "protocols": {"matched_reset": {"fit": "main", "calibrate": "main", "evaluate": "main"}},
+    "evaluate": {"transfer_shifts": []},
     "disagreement": {"enabled": True, "samples": 2},
 }
 GL = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
@@ -71,10 +74,18 @@ def test_snakemake_rollout_tiny_config(work, sm_shard):
     # a failed episode always has a failure time and kind (untrained policy: no success)
     failed = eps[~eps["success"]]
     assert failed["failure_kind"].isin(trace.FAILURE_KINDS).all() and failed["failure_t"].notna().all()
+    assert np.isfinite(steps["disagreement"]).all() and (steps["disagreement"] >= 0).all()
     m = sh.manifest
     assert m["config"]["env"]["max_steps"] == 20 and m["resets"] == [0, 1]
+    assert m["config"]["env"]["render"] == {"multisample": 0, "frustum_cull": True, "mesh_cell": 0.004}
+    assert m["config"]["env"]["observables"][0] == "agentview_image"
+    assert m["config"]["disagreement"]["enabled"] is True         # resolved for this shard
     assert m["checkpoint_sha256"] and m["git"]["commit"] and m["versions"]["robosuite"]
     assert (work / "logs/rollout/minivla/clean/task0/seed7.log").read_text().count("reset ") == 2
+    # the console gets one summary line per shard; the job's progress bar stays in its log
+    assert f"rollout: {TARGET}: 2 episodes, " in res.stdout and " steps/s" in res.stdout
+    assert "ep/s" not in res.stdout + res.stderr and "it/s" not in res.stdout + res.stderr
+    assert (work / "logs/rollout/minivla/clean/task0/seed7.log.progress").is_file()
     assert not (work / "results/rollouts/.partial/minivla/clean/task0/seed7").exists()
     dry = _snakemake(work, "-n", TARGET)
     assert dry.returncode == 0 and "Nothing to be done" in dry.stdout + dry.stderr
@@ -84,6 +95,12 @@ def test_snakemake_rollout_tiny_config(work, sm_shard):
     dry = _snakemake(work, "-n", TARGET, "--config", "shift={strength: 0.2}")
     assert dry.returncode == 0 and "rule rollout" in dry.stdout + dry.stderr, dry.stdout
     assert "Nothing to be done" not in dry.stdout + dry.stderr
+    # a render setting reruns it; so does dropping disagreement from this shard's collection
+    dry = _snakemake(work, "-n", TARGET, "--config", "env={render: {mesh_cell: 0.0}}")
+    assert dry.returncode == 0 and "rule rollout" in dry.stdout + dry.stderr, dry.stdout
+    dry = _snakemake(work, "-n", TARGET, "--config",
+                     "collections={main: {seed: 7, resets: [0, 2], shifts: [clean, occlusion], disagreement: []}}")
+    assert dry.returncode == 0 and "rule rollout" in dry.stdout + dry.stderr, dry.stdout
 
 
 def test_parse_time_errors_name_the_key(work, tmp_path):
@@ -123,9 +140,10 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
     is finished and the second is under way, rerun, and compare with the Snakemake run."""
     from earlywarn.config import deep_merge, load_config
     base = yaml.safe_load((REPO / "config.yaml").read_text())
+    from earlywarn.collect.job import shard_config
     cfg = load_config(deep_merge(base, yaml.safe_load((work / "tiny.yaml").read_text())))
     out, partial = tmp_path / "shard", tmp_path / ".partial" / "shard"
-    spec = json.dumps({"config": cfg, "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],
+    spec = json.dumps({"config": shard_config(cfg, "clean", 7), "shift": "clean", "task": 0, "seed": 7, "resets": [0, 1],
                        "out": str(out), "partial": str(partial)})
     cmd = [sys.executable, "-m", "earlywarn.collect.job", "--spec", spec, "--no-progress"]
     logf = tmp_path / "killed.log"
@@ -235,15 +253,36 @@ def _warn(response):
                           slot=1, response=response, layer=1)
 
 
-def test_noop_keeps_the_gripper_and_stops_the_arm(env, pol):
-    res = _episode(env, pol, max_steps=7, warnings=_warn("noop"))
+class Closing:
+    """The real (tiny) policy's actions with the gripper commanded closed (+1): a policy that
+    holds something. No-op must keep it closed, never send LIBERO's -1, which opens it (flaw 4)."""
+
+    def __init__(self, pol):
+        self.pol, self.image_size, self.policy_id = pol, pol.image_size, "closing"
+
+    def __getattr__(self, name):
+        return getattr(self.pol, name)
+
+    def act(self, img, ins, state=None):
+        a = np.array(self.pol.act(img, ins, state), dtype=np.float64)
+        a[6] = 1.0
+        return a
+
+
+def test_noop_keeps_a_closed_gripper_closed_and_stops_the_arm(env):
+    pol = Closing(tiny_policy(0))
+    widths = []
+    res = _episode(env, pol, max_steps=7, warnings=_warn("noop"),
+                   on_step=lambda t: widths.append(env.finger_width()))
     s = res.steps
     assert list(s["warning_active"]) == [False, True, True, True, False, False, False]
     act = s[[f"action_{i}" for i in range(7)]].to_numpy()
     exe = s[[f"executed_{i}" for i in range(7)]].to_numpy()
+    assert exe[0, 6] == 1.0                              # the gripper was closed before the warning
     for t in (1, 2, 3):
         assert np.all(exe[t, :6] == 0)
-        assert exe[t, 6] == exe[0, 6]                   # gripper unchanged, never forced to -1
+        assert exe[t, 6] == 1.0                          # kept closed, never forced to -1
+    assert widths[3] <= widths[0] + 1e-4                 # the fingers really stayed shut (real LIBERO)
     assert np.array_equal(exe[[0, 4, 5, 6]], act[[0, 4, 5, 6]])
     # ran to max_steps without success: a timeout at the last step, activations of every step
     assert res.row["n_steps"] == 7 and not res.row["success"] and not res.row["aborted"]

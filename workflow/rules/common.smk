@@ -1,4 +1,4 @@
-# Shared by every rule file: the validated config, every result path, the input functions and
+# Shared by every rules file -- the validated config, every result path, the input functions and
 # get_final_output(). Rule files hold rules only; their logic is one call into earlywarn.
 import json
 import os
@@ -7,10 +7,9 @@ import sys
 from pathlib import Path
 
 from earlywarn import stages
-from earlywarn.collect.job import run_job, shard_spec
-from earlywarn.collect.rollout import BOOKKEEPING, rollout_code, shard_config
+from earlywarn.collect.job import BOOKKEEPING, rollout_code, run_job, shard_config, shard_spec
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
-from earlywarn.config import ConfigError, check_layers, load_config, subset, with_k
+from earlywarn.config import ConfigError, check_layers, load_config, study_config, subset, with_k
 from earlywarn.paper import registry as paper_registry
 from earlywarn.policies import backend
 from earlywarn.provenance import code_files
@@ -24,7 +23,9 @@ def _die(err):
 
 
 try:
-    EW = load_config(dict(config))
+    # config.yaml, then each --configfile, then --config (collections/protocols replaced wholesale)
+    EW = load_config(study_config(Path(workflow.basedir) / "config.yaml", workflow.overwrite_configfiles,
+                                  workflow.config_settings.config))
     BACKEND = backend(EW["policy"]["backend"])
     BACKEND.check(EW)
 except ConfigError as err:
@@ -51,6 +52,8 @@ METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
 BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
 WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
+AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
+AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
 PAPER = "paper_outputs"
@@ -61,14 +64,19 @@ STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "moni
                "bootstrap": BOOTSTRAP, "online": ONLINE}
 
 
+def package_files(files):
+    """Package-relative source files as rule inputs, relative to the working directory (a
+    change to any of them reruns the rule)."""
+    return [os.path.relpath(PKG_DIR / f) for f in files]
+
+
 def code(*entries, skip=()):
-    """The package source files ``entries`` import (earlywarn.provenance.code_files), as rule
-    inputs relative to the working directory: a change to any of them reruns the rule."""
-    return [os.path.relpath(PKG_DIR / f) for f in code_files(*entries, skip=skip, pkg_dir=PKG_DIR)]
+    """The package source files ``entries`` import (earlywarn.provenance.code_files)."""
+    return package_files(code_files(*entries, skip=skip, pkg_dir=PKG_DIR))
 
 
 #: the code a shard's bytes depend on (also its partial episodes' fingerprint)
-ROLLOUT_CODE = [os.path.relpath(PKG_DIR / f) for f in rollout_code(EW, pkg_dir=PKG_DIR)]
+ROLLOUT_CODE = package_files(rollout_code(EW, pkg_dir=PKG_DIR))
 
 
 def stage_code(name):
@@ -107,7 +115,9 @@ def role(protocol, r):
 
 
 def fit_shifts():
-    return [EW["fit"]["shift"]] + (["clean"] if EW["fit"]["clean_successes"] else [])
+    """Shifts of the fitting collection the fit stage reads: the fit shift, and clean (its
+    successes join the fit when fit.clean_successes; the shift-offset diagnostic always)."""
+    return [EW["fit"]["shift"], "clean"]
 
 
 def rollout_spec(wc, output):
@@ -168,8 +178,10 @@ PAPER_FILES = {f: o for o in paper_registry.outputs(EW).values() for f in o.file
 
 
 def get_final_output():
-    """Every paper output the default target builds (one per file of each registry entry)."""
-    return [f"{PAPER}/{f}" for f in PAPER_FILES]
+    """Every paper output the default target builds (one per file of each registry entry), and
+    the label-audit page of every collection when the shards store frames."""
+    audit = [f"{AUDIT}/index.html".format(k=K, collection=c) for c in EW["collections"]] if EW["capture"]["frames"] else []
+    return [f"{PAPER}/{f}" for f in PAPER_FILES] + audit
 
 
 # ---- parse-time checks -----------------------------------------------------------------------
@@ -180,12 +192,3 @@ if _held is not None:
     except ConfigError as err:
         _die(err)
 
-
-wildcard_constraints:
-    k=r"\d+",
-    collection="|".join(EW["collections"]),
-    protocol="|".join(EW["protocols"]),
-    shift="[a-z_]+",
-    task=r"\d+",
-    seed=r"\d+",
-    part=r"\d+",

@@ -106,6 +106,47 @@ properties:
         type: string
         enum: [egl, osmesa]
         default: egl
+      render:
+        description: >-
+          how the agentview camera is rendered (earlywarn.collect.render; docs/rollout.md). Demos,
+          training rollouts and study rollouts all render with these settings, and every shard's
+          manifest records them. None changes the simulation. Upstream LIBERO / OpenVLA renders with
+          multisample 4, frustum_cull false, mesh_cell 0
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          multisample:
+            description: >-
+              MuJoCo vis.quality.offsamples, samples per pixel for edge antialiasing (LIBERO's models
+              ask for 4; 0 = one sample per pixel, which costs ~35% less per rendered step)
+            type: integer
+            minimum: 0
+            maximum: 16
+            default: 0
+          frustum_cull:
+            description: >-
+              leave out of each frame the geoms whose bounding sphere is outside the camera's view
+              (exact: bit-identical images; turned off automatically for models with shadow-casting
+              lights or reflective planes)
+            type: boolean
+            default: true
+          mesh_cell:
+            description: >-
+              vertex-clustering grid of the visual-only meshes, in metres (0 = the original meshes);
+              4 mm is about 0.6 px at the table at 128 px and keeps about half of a scene's triangles
+            type: number
+            minimum: 0
+            maximum: 0.05
+            default: 0.004
+      observables:
+        description: >-
+          robosuite observables computed at each step (all = robosuite's full set); the default is
+          what the study reads: the agentview image and the mini-VLA's proprio keys
+        oneOf:
+          - {type: string, enum: [all]}
+          - {type: array, items: {type: string}, minItems: 1, uniqueItems: true}
+        default: [agentview_image, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos]
   collections:
     description: >-
       rollout collections by name; each makes one shard per (shift, task) at its own seed over
@@ -136,6 +177,15 @@ properties:
           minItems: 1
           uniqueItems: true
           items: {type: string, enum: [clean, occlusion, jitter, color]}
+        disagreement:
+          description: >-
+            shifts of this collection whose rollouts compute action disagreement (with
+            disagreement.enabled): auto = fit.shift if some protocol evaluates on this collection
+            (the only place a table reads it), else none; or an explicit list of its shifts
+          oneOf:
+            - {type: string, enum: [auto]}
+            - {type: array, items: {type: string, enum: [clean, occlusion, jitter, color]}, uniqueItems: true}
+          default: auto
   shift:
     description: the visual shifts' common settings
     type: object
@@ -170,6 +220,12 @@ properties:
           - {type: string, enum: [all]}
           - {type: array, items: {type: integer, minimum: 0}, minItems: 1, uniqueItems: true}
         default: all
+      frames:
+        description: >-
+          also store the policy's input image of every step in the shard (JPEG, frames.parquet):
+          the label audit's contact sheets and the image baselines read them
+        type: boolean
+        default: true
   disagreement:
     description: the action-disagreement baseline (extra policy samples on noisy images, never executed)
     type: object
@@ -177,7 +233,9 @@ properties:
     default: {}
     properties:
       enabled:
-        description: compute disagreement at every step of every collection
+        description: >-
+          compute disagreement at every step of the shards that collections.<name>.disagreement
+          selects (false: nowhere)
         type: boolean
         default: true
       samples:
@@ -190,6 +248,23 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 5.1
+  rollout:
+    description: how the rollout stage runs its episodes (never changes what an episode is)
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      envs:
+        description: >-
+          environments per rollout job: 1 steps one env in the job's own process (the serial
+          path); N > 1 starts N env worker processes whose observations the policy decodes as
+          one batch per step (a GPU box with many cores; docs/rollout.md). Batching can change
+          activation float bits, so N > 1 is part of the shard's config and fingerprint; for a
+          fixed N the shards are deterministic
+        type: integer
+        minimum: 1
+        maximum: 64
+        default: 1
   labels:
     description: step labels around the failure time tau
     type: object
@@ -226,6 +301,12 @@ properties:
         type: integer
         minimum: 0
         default: 0
+      audit_file:
+        description: >-
+          optional CSV of label-audit verdicts (episode_id, verdict ok|wrong|exclude, tau: the
+          corrected failure step for wrong), applied by the label stage and recorded in provenance
+        type: [string, "null"]
+        default: null
   protocols:
     description: >-
       which collection fits the monitors, calibrates the warning threshold and is evaluated, per
@@ -272,9 +353,11 @@ properties:
         minimum: 10
         default: 1000
       clean_successes:
-        description: also fit on the fitting collection's clean successful episodes
+        description: >-
+          also fit on the fitting collection's clean successful episodes (off: the study fitted on
+          the fit shift only; with them the mean direction mostly measures shifted vs clean)
         type: boolean
-        default: true
+        default: false
   evaluate:
     description: evaluation beyond the fit shift
     type: object

@@ -64,10 +64,22 @@ def shards_of(labels: pd.DataFrame, collection: str, shifts: Sequence[str] | Non
     return sorted(set(m["shard"].astype(str)))
 
 
+def audit_note(audit: Mapping | None) -> str:
+    """Caption sentence on the failure times: the detectors' own, or how many a person audited
+    (``audit``: {"file", "failed", "ok", "wrong", "exclude"})."""
+    if not audit or not audit.get("file"):
+        return " Failure times are the detectors' (no label audit file)."
+    looked = audit.get("ok", 0) + audit.get("wrong", 0) + audit.get("exclude", 0)
+    return (f" Label audit: {looked} of {audit.get('failed', 0) + audit.get('exclude', 0)} failed episodes "
+            f"looked at ({audit.get('ok', 0)} confirmed, {audit.get('wrong', 0)} corrected, "
+            f"{audit.get('exclude', 0)} excluded).")
+
+
 def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
-                shifts: Mapping[str, str] | None = None) -> str:
+                shifts: Mapping[str, str] | None = None, audit: Mapping | None = None) -> str:
     """Successful episodes per (collection, shift); shifts in the order of ``shifts``, then any
-    other recorded shift by name."""
+    other recorded shift by name. ``audit`` (see :func:`audit_note`) says in the caption how
+    many failure times a person checked."""
     eps = labels.drop_duplicates("episode_id")
     body = ["Collection & Seed & Condition & Successful episodes & Success rate \\\\", "\\midrule"]
     first = True
@@ -89,16 +101,28 @@ def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
             sources[f"{c}/{shift}"] = shards_of(labels, c, [shift])
     n_tasks = eps["task_id"].nunique()
     return table(f"Task success per collection and condition ({n_tasks} LIBERO-10 tasks; "
-                 "each collection has its own seed and reset range).", "tab:success",
+                 "each collection has its own seed and reset range)." + audit_note(audit), "tab:success",
                  "@{}lllcc@{}", body)
+
+
+def offset_note(cosines: Mapping[int, float] | None, layers: Sequence[int], shift: str,
+                shifts: Mapping[str, str] | None = None) -> str:
+    """Caption sentence: each layer's cosine of the mean direction with the (fit shift − clean)
+    offset of episode means (empty when none is known)."""
+    if not cosines or not any(finite(cosines.get(l)) for l in layers):
+        return ""
+    vals = ", ".join(f"L{l} {fmt(cosines.get(l), 2)}" for l in layers)
+    return (f" Cosine of the mean direction with the offset between {shift_label(shifts, shift).lower()} and clean "
+            f"episode means: {vals} (near 1: the direction mostly separates the shift from clean).")
 
 
 def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], shift: str, K: int,
                           protocol: str, caption: str | None = None, boot: pd.DataFrame | None = None,
                           label: str = "tab:layer_performance",
-                          shifts: Mapping[str, str] | None = None) -> str:
+                          shifts: Mapping[str, str] | None = None, cosines: Mapping[int, float] | None = None) -> str:
     """AUROC/AUPRC per monitor and layer on failed episodes of ``shift`` (main variant).
-    With ``boot`` (bootstrap table) each entry carries its 95% interval."""
+    With ``boot`` (bootstrap table) each entry carries its 95% interval; ``cosines`` ({layer:
+    cosine of the mean direction with the shift-vs-clean offset}) adds a caption sentence."""
     src = boot if boot is not None else metrics
     where = {"shift": shift, "variant": "failed"}
     if boot is not None:
@@ -129,6 +153,7 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
         caption = (f"Ranking over steps from failed {shift_label(shifts, shift).lower()} episodes "
                    f"(protocol {protocol.replace('_', '-')}; one horizon $K={K}$ for fitting and evaluation; "
                    f"{n_fail if n_fail is not None else '--'} failed episodes). Prevalence is AUPRC's chance level.")
+    caption += offset_note(cosines, layers, shift, shifts)
     if len(layers) <= MAX_LAYER_COLUMNS:
         body = ["Monitor & Metric & " + " & ".join(f"Layer {l}" for l in layers) + " \\\\", "\\midrule"]
         for j, kind in enumerate(kinds):

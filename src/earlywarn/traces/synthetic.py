@@ -27,13 +27,18 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
                layers: Sequence[int] = (0, 1, 2), d: int = 16,
                signal: Mapping[int, float] | None = None, post_signal: float = 2.0,
                success_p: float | None = None, steps_range: tuple[int, int] = (40, 70),
-               ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35):
-    """→ (episodes, steps, activations) DataFrames/arrays for one shard."""
+               ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35,
+               shift_offset: float = 0.0):
+    """→ (episodes, steps, activations) DataFrames/arrays for one shard. ``shift_offset`` adds
+    ``shift_offset · u`` to every row (a fixed unit vector ``u``: what the shift itself does to
+    the activations, the same in failed and successful episodes)."""
     signal = dict(signal) if signal is not None else {l: (0.0 if i == 0 else 1.5 * i) for i, l in enumerate(layers)}
     p = DEFAULT_SUCCESS.get(shift, 0.5) if success_p is None else success_p
     vrng = np.random.default_rng(12345)
     v = vrng.standard_normal(d)
     v /= np.linalg.norm(v)
+    u = np.random.default_rng(54321).standard_normal(d)
+    u /= np.linalg.norm(u)
     ep_rows, step_frames, acts = [], [], {l: [] for l in layers}
     row0 = 0
     for reset in resets:
@@ -73,12 +78,28 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
             x = rng.standard_normal((n, d))
             x += signal.get(l, 0.0) * ramp[:, None] * v[None, :]
             x[post] += post_signal * v
+            if shift_offset:
+                x += shift_offset * u
             acts[l].append(x.astype(np.float16))
         row0 += n
     episodes = pd.DataFrame(ep_rows)
     episodes["failure_t"] = episodes["failure_t"].astype("Int64")
     steps = pd.concat(step_frames, ignore_index=True)
     return episodes, steps, {l: np.concatenate(a) for l, a in acts.items()}
+
+
+def synthetic_frames(steps: pd.DataFrame, size: int = 32) -> list[bytes]:
+    """JPEG frames for the rows of ``steps``: a flat image whose colour encodes the step (for
+    the label audit's contact sheets on synthetic shards)."""
+    from earlywarn.traces.shard import encode_frame
+
+    out = []
+    for t in steps["t"].to_numpy():
+        img = np.zeros((size, size, 3), np.uint8)
+        img[..., 0] = (7 * int(t)) % 256
+        img[size // 4: 3 * size // 4, size // 4: 3 * size // 4, 1] = 200
+        out.append(encode_frame(img))
+    return out
 
 
 def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2), d: int = 16,
@@ -97,7 +118,8 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                 e, s, a = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw)
                 manifest = {"policy": policy, "site": cfg["capture"]["site"], "checkpoint_sha256": "synthetic",
                             "synthetic": True, "created": "1970-01-01T00:00:00+00:00"}
-                out.append(write_shard(path, e, s, a, manifest))
+                frames = synthetic_frames(s) if cfg.get("capture", {}).get("frames") else None
+                out.append(write_shard(path, e, s, a, manifest, frames=frames))
     return out
 
 

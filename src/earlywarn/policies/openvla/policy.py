@@ -57,6 +57,7 @@ warning, as upstream's own check does.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import io
@@ -69,13 +70,13 @@ from typing import Optional
 import numpy as np
 
 from earlywarn.policies.base import Policy
-from earlywarn.policies.openvla import CAMERA_SIZE   # upstream renders agentview at 256 x 256
 
 log = logging.getLogger("earlywarn.policies.openvla.policy")
 
 PINNED_TRANSFORMERS = "4.40.1"
 BROKEN_TRANSFORMERS = (4, 50)        # first release where OpenVLA silently drops the image
 IMAGE_SIZE = 224                     # OpenVLA's input side
+CAMERA_SIZE = 256                    # upstream renders agentview at 256 x 256
 JPEG_QUALITY = 95                    # tf.image.encode_jpeg's default quality
 CROP_SCALE = 0.9                     # area of the centre crop
 N_ACTION = 7
@@ -255,6 +256,64 @@ def prompt_for(instruction: str) -> str:
     return PROMPT.format(instruction.lower())
 
 
+def model_crop(image: np.ndarray) -> np.ndarray:
+    """Canonical (224, 224, 3) uint8 → the image the model sees: centre crop 0.9 resized to 224."""
+    image = _check_rgb(image, "image")
+    if image.shape[:2] != (IMAGE_SIZE, IMAGE_SIZE):
+        raise ValueError(f"openvla: image must be ({IMAGE_SIZE}, {IMAGE_SIZE}, 3), got {image.shape}")
+    return center_crop_resize(image, CROP_SCALE, IMAGE_SIZE)
+
+
+def encode_row(processor, empty_token_id: int, image: np.ndarray, instruction: str) -> dict:
+    """One step's model inputs on the CPU, as numpy: the centre crop of the canonical (224, 224,
+    3) image (``crop``), then ``processor(prompt, crop)`` with the "▁" token appended to
+    ``input_ids`` (1, T) int64 (and ``attention_mask``) when the prompt does not end in it, as
+    ``predict_action`` does; ``pixel_values`` (1, C, 224, 224) float32 as the processor gives
+    them (cast to the model dtype on the device)."""
+    from PIL import Image
+
+    crop = model_crop(image)
+    enc = processor(prompt_for(instruction), Image.fromarray(crop).convert("RGB"))
+    ids = np.asarray(enc["input_ids"], dtype=np.int64)
+    mask = enc.get("attention_mask")
+    mask = None if mask is None else np.asarray(mask, dtype=np.int64)
+    if not bool((ids[:, -1] == empty_token_id).all()):
+        ids = np.concatenate([ids, np.full((ids.shape[0], 1), empty_token_id, dtype=np.int64)], axis=1)
+        if mask is not None:
+            mask = np.concatenate([mask, np.ones_like(mask[:, :1])], axis=1)
+    return {"input_ids": ids, "attention_mask": mask, "crop": crop,
+            "pixel_values": np.asarray(enc["pixel_values"], dtype=np.float32)}
+
+
+class RowEncoder:
+    """Picklable :func:`encode_row` for env worker processes (``Frontend.encode_fn``): holds the
+    processor, or the checkpoint directory to load it from again in the worker (remote-code
+    classes are not pickled); returns the row without its ``crop``."""
+
+    def __init__(self, empty_token_id: int, checkpoint_dir: Optional[str] = None, processor=None):
+        if processor is None and checkpoint_dir is None:
+            raise ValueError("openvla: RowEncoder needs a processor or a checkpoint directory")
+        self.empty_token_id = int(empty_token_id)
+        self.checkpoint_dir = checkpoint_dir
+        self.processor = processor
+
+    def __getstate__(self):
+        st = dict(self.__dict__)
+        if self.checkpoint_dir is not None:
+            st["processor"] = None
+        return st
+
+    def __call__(self, image: np.ndarray, instruction: str, state=None) -> dict:
+        if self.processor is None:
+            from transformers import AutoProcessor
+
+            self.processor = AutoProcessor.from_pretrained(self.checkpoint_dir, trust_remote_code=True,
+                                                           local_files_only=True)
+        enc = encode_row(self.processor, self.empty_token_id, image, instruction)
+        enc.pop("crop")
+        return enc
+
+
 # ---------------------------------------------------------------------------------------
 # actions
 # ---------------------------------------------------------------------------------------
@@ -296,6 +355,22 @@ def resolve_unnorm_key(norm_stats: Optional[dict], key: str) -> str:
                        f"(allowed values: {', '.join(keys) if keys else 'none: the checkpoint has no norm_stats'})")
 
 
+@contextlib.contextmanager
+def _without_eos(model):
+    """transformers 4.40.1's greedy search falls back to the model's
+    ``generation_config.eos_token_id`` when none is passed: clear it for the call, so all 7
+    action tokens are always produced."""
+    gc = getattr(model, "generation_config", None)
+    eos = getattr(gc, "eos_token_id", None)
+    try:
+        if gc is not None:
+            gc.eos_token_id = None
+        yield
+    finally:
+        if gc is not None:
+            gc.eos_token_id = eos
+
+
 def checkpoint_digest(path: Path) -> str:
     """sha256 over the non-hidden files of a checkpoint directory (relative path, size and
     content of each, in sorted order)."""
@@ -320,7 +395,8 @@ class OpenVLA(Policy):
     """OpenVLA behind the :class:`~earlywarn.policies.base.Policy` interface.
 
     Build it with :meth:`load` (or ``make_policy(cfg)`` with ``policy.backend: openvla``).
-    ``last_model_image`` holds the 224 crop the model saw at the last :meth:`act`.
+    ``last_model_image`` holds the 224 crop the model saw at the last :meth:`act`,
+    ``last_tokens`` the (B, 7) greedy tokens of the last :meth:`act_envs`.
     """
 
     policy_id = "openvla"
@@ -357,8 +433,10 @@ class OpenVLA(Policy):
         self.camera_size = camera_size
         self._sha256: Optional[str] = None
         self._fast = None
+        self._fast_batch = None      # FastActionDecoder of act_envs (batch_size rows)
         self._warned_size = False
         self.last_model_image: Optional[np.ndarray] = None
+        self.last_tokens: Optional[np.ndarray] = None      # (B, 7) greedy tokens of the last act_envs
 
     # -- construction ------------------------------------------------------------------
     @classmethod
@@ -432,28 +510,23 @@ class OpenVLA(Policy):
 
     def model_image(self, image: np.ndarray) -> np.ndarray:
         """The (224, 224, 3) uint8 image the model sees: centre crop 0.9 resized to 224."""
-        image = _check_rgb(image, "image")
-        if image.shape[:2] != (IMAGE_SIZE, IMAGE_SIZE):
-            raise ValueError(f"openvla: image must be ({IMAGE_SIZE}, {IMAGE_SIZE}, 3), got {image.shape}")
-        return center_crop_resize(image, CROP_SCALE, IMAGE_SIZE)
+        return model_crop(image)
 
     def inputs(self, image: np.ndarray, instruction: str) -> dict:
         """Processor inputs on the model's device: ``input_ids`` ending in the "▁" token (as
-        ``predict_action`` appends it), ``attention_mask``, ``pixel_values`` in the model dtype."""
-        import torch
-        from PIL import Image
+        ``predict_action`` appends it), ``attention_mask``, ``pixel_values`` in the model dtype
+        (:func:`encode_row`, then moved)."""
+        enc = encode_row(self.processor, self.empty_token_id, image, instruction)
+        self.last_model_image = enc.pop("crop")
+        return self._on_device(enc)
 
-        crop = self.model_image(image)
-        self.last_model_image = crop
-        enc = self.processor(prompt_for(instruction), Image.fromarray(crop).convert("RGB"))
-        enc = enc.to(self.device, dtype=self.dtype)
-        ids, mask = enc["input_ids"], enc.get("attention_mask")
-        if not bool((ids[:, -1] == self.empty_token_id).all()):
-            extra = torch.full((ids.shape[0], 1), self.empty_token_id, dtype=ids.dtype, device=ids.device)
-            ids = torch.cat([ids, extra], dim=1)
-            if mask is not None:
-                mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
-        return {"input_ids": ids, "attention_mask": mask, "pixel_values": enc["pixel_values"]}
+    def _on_device(self, enc: dict) -> dict:
+        import torch
+
+        mask = enc.get("attention_mask")
+        return {"input_ids": torch.from_numpy(enc["input_ids"]).to(self.device),
+                "attention_mask": None if mask is None else torch.from_numpy(mask).to(self.device),
+                "pixel_values": torch.from_numpy(enc["pixel_values"]).to(self.device, dtype=self.dtype)}
 
     def act_tokens(self, image: np.ndarray, instruction: str) -> np.ndarray:
         """(224, 224, 3) uint8 canonical image → (7,) int64 greedy action token ids."""
@@ -467,19 +540,10 @@ class OpenVLA(Policy):
                 toks = self._fast_generate(x)
             else:
                 n_in = x["input_ids"].shape[1]
-                gc = getattr(self.vla, "generation_config", None)
-                eos = getattr(gc, "eos_token_id", None)
-                try:
-                    # transformers 4.40.1's greedy search falls back to the model's
-                    # generation_config.eos_token_id when none is passed: clear it for the call
-                    if gc is not None:
-                        gc.eos_token_id = None
+                with _without_eos(self.vla):
                     out = self.vla.generate(input_ids=x["input_ids"], attention_mask=x["attention_mask"],
                                             pixel_values=x["pixel_values"], max_new_tokens=N_ACTION,
                                             do_sample=False, eos_token_id=None)
-                finally:
-                    if gc is not None:
-                        gc.eos_token_id = eos
                 if out.shape[1] != n_in + N_ACTION:
                     raise RuntimeError(f"openvla: generate returned {out.shape[1] - n_in} new tokens, expected {N_ACTION}")
                 toks = out[:, n_in:]
@@ -494,6 +558,118 @@ class OpenVLA(Policy):
             self._fast = FastActionDecoder(self.vla.language_model, n_action_tokens=N_ACTION,
                                            max_prefix_len=L + 64)
         return self._fast.generate(embeds)
+
+    # -- several environments at once --------------------------------------------------------
+    def act_tokens_envs(self, images, instructions, capture=None):
+        """B rows (own canonical image and instruction each) → ``((B, 7) int64 tokens, acts)``.
+
+        Each row's crop and processor call are its own (as :meth:`inputs`); the vision backbone
+        and projector run ONCE on the B images; each row's prefix is then built as
+        :func:`~earlywarn.policies.openvla.fastdecode.prismatic_prefix_embeds` builds it, and the
+        rows are decoded together under :func:`reproducible_attention`:
+
+        * ``decode: eager``: one ``language_model.generate`` over the rows, left-padded with an
+          attention mask when their prompt lengths differ (position ids from the mask, as
+          transformers' generation computes them);
+        * ``decode: fast``: rows grouped by prefix length, each group one batched
+          :class:`~earlywarn.policies.openvla.fastdecode.FastActionDecoder` call (no padding;
+          a shard's environments share one task, hence one group).
+
+        ``acts`` (with ``capture``): (B, n_layers, d) float16, row ``i`` from batch row ``i``
+        of the final pass (one token per row), else None."""
+        return self.act_tokens_encoded([self.inputs(im, ins) for im, ins in zip(images, instructions)], capture)
+
+    def act_tokens_encoded(self, rows, capture=None):
+        """:meth:`act_tokens_envs` from rows already encoded: each row :func:`encode_row`'s
+        dict (numpy; what a vector rollout's env workers send) or :meth:`inputs`' (on the
+        device)."""
+        import torch
+
+        from earlywarn.policies.batching import left_pad
+        from earlywarn.policies.openvla.fastdecode import prismatic_prefix_embeds, reproducible_attention
+
+        xs = [x if isinstance(x["input_ids"], torch.Tensor) else self._on_device(x) for x in rows]
+        with torch.no_grad(), reproducible_attention():
+            patches = self.vla.projector(self.vla.vision_backbone(torch.cat([x["pixel_values"] for x in xs])))
+            rows = [prismatic_prefix_embeds(self.vla, x["input_ids"], None, patches=patches[i:i + 1])
+                    for i, x in enumerate(xs)]
+            if self.decode == "fast":
+                return self._fast_generate_rows(rows, capture)
+            x, mask = left_pad(rows)
+            if mask is None:
+                mask = torch.ones(x.shape[:2], dtype=torch.long, device=x.device)
+            lm = self.vla.language_model
+            if capture is not None:
+                capture.reset()
+            with _without_eos(lm):
+                out = lm.generate(inputs_embeds=x, attention_mask=mask, max_new_tokens=N_ACTION,
+                                  do_sample=False, eos_token_id=None,
+                                  pad_token_id=int(getattr(self.vla.config, "pad_token_id", None) or 0))
+            if out.shape[1] < N_ACTION:
+                raise RuntimeError(f"openvla: generate returned {out.shape[1]} new tokens, expected {N_ACTION}")
+            toks = out[:, -N_ACTION:].to("cpu").numpy().astype(np.int64)
+            return toks, (capture.collect_rows() if capture is not None else None)
+
+    def _fast_generate_rows(self, rows, capture):
+        """Rows grouped by prefix length, one batched fast decode per group (see
+        :meth:`act_tokens_envs`). The decoder keeps the largest batch seen (smaller groups
+        fill the rest with copies of their row 0), rebuilt when a call needs more rows or a
+        longer prefix."""
+        import torch
+
+        from earlywarn.policies.batching import length_groups
+        from earlywarn.policies.openvla.fastdecode import FastActionDecoder
+
+        groups = length_groups([r.shape[1] for r in rows])
+        need_b = max(len(idx) for _, idx in groups)
+        need_L = max(L for L, _ in groups)
+        dec = self._fast_batch
+        if dec is None or dec.batch_size < need_b or dec.max_prefix_len < need_L:
+            b = max(need_b, dec.batch_size if dec is not None else 1)
+            L = max(need_L, dec.max_prefix_len if dec is not None else 0)
+            self._fast_batch = dec = None          # free the old cache and graphs first
+            dec = self._fast_batch = FastActionDecoder(self.vla.language_model, n_action_tokens=N_ACTION,
+                                                       max_prefix_len=L + 64, batch_size=b)
+        toks = np.zeros((len(rows), N_ACTION), dtype=np.int64)
+        acts = None
+        for L, idx in groups:
+            if capture is not None:
+                capture.reset()
+            toks[idx] = dec.generate(torch.cat([rows[i] for i in idx])).to("cpu").numpy()
+            if capture is not None:
+                got = capture.collect_rows(range(len(idx)))
+                if acts is None:
+                    acts = np.zeros((len(rows),) + got.shape[1:], dtype=np.float16)
+                acts[idx] = got
+        return toks, acts
+
+    def act_envs(self, images, instructions, states=None, capture=None):
+        """B environments in one batched decode (:meth:`act_tokens_envs`); each row's action
+        equals :meth:`act` of that row alone (same greedy tokens). ``states`` are not read.
+        Contract: :meth:`Policy.act_envs <earlywarn.policies.base.Policy.act_envs>`."""
+        from earlywarn.policies.base import check_env_rows
+
+        images, instructions, _ = check_env_rows(images, instructions, states)
+        return self.act_encoded([self.inputs(im, ins) for im, ins in zip(images, instructions)], capture)
+
+    def act_encoded(self, rows, capture=None):
+        """``act_envs`` of rows encoded by :func:`encode_row` (the frontend's ``encode``, run in
+        the env workers): ``(actions (B, 7), acts or None)``; sets ``last_tokens``."""
+        toks, acts = self.act_tokens_encoded(rows, capture)
+        self.last_tokens = toks
+        return np.stack([self.tokens_to_action(t) for t in toks]), acts
+
+    def frontend(self):
+        """Picklable observation half for env worker processes: ``prepare`` =
+        :func:`upstream_image` (rotation, JPEG, lanczos to 224), ``encode`` = :func:`encode_row`
+        (centre crop + processor + the "▁" token) with this checkpoint's processor (loaded
+        again from ``checkpoint_dir`` in the worker, else pickled); image only, no state."""
+        from earlywarn.policies.base import Frontend
+
+        enc = RowEncoder(self.empty_token_id, checkpoint_dir=self.checkpoint_dir,
+                         processor=None if self.checkpoint_dir else self.processor)
+        return Frontend(self.policy_id, IMAGE_SIZE, functools.partial(upstream_image, size=IMAGE_SIZE),
+                        encode_fn=enc)
 
     def tokens_to_action(self, ids) -> np.ndarray:
         """(7,) token ids → env action (7,) float64 (un-normalised, gripper post-processed)."""
