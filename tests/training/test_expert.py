@@ -123,22 +123,29 @@ def test_knob_fingers_close_across_the_fin():
         env.close()
 
 
-# tasks 0-3: a benchmark init state each, and a fresh placement (LIBERO's own sampler, as the
-# demos are recorded) for the two kitchen tasks; task 4 below (the noisy-label test)
+# every task with a plan (the candidates of the default study, docs/policy.md): two benchmark init
+# states and one fresh placement (LIBERO's own sampler, env.seed(s); env.reset(), as the demos
+# are recorded; seeds >= 1000, never a collection seed) in one env, as benchmarks/expert_success.py
+# runs them. A task whose expert regresses on any of the three fails here (benchmarks/results/
+# expert.md: >= 96% on init states 0-49 and fresh seeds 1000-1019 of every task).
+SOLVE_CASES = {0: ((11, 37), 1013), 1: ((12, 41), 1011), 2: ((7, 33), 1002), 3: ((1, 29), 1000),
+               4: ((19, 44), 1017)}
+
+
 @pytest.mark.libero
-@pytest.mark.parametrize("task, init, seed", [(0, 3, None), (1, 5, None), (2, 7, None), (2, None, 1002),
-                                              (3, 1, None), (3, None, 1000)])
-def test_expert_solves_tasks_0_to_3(task, init, seed):
+@pytest.mark.parametrize("task", sorted(TASK_PLANS))
+def test_expert_solves_init_states_and_a_fresh_placement(task):
+    inits_used, seed = SOLVE_CASES[task]
     env, inits, _ = make_physics_env(task)
+    results = []
     try:
-        if init is None:
-            r = run_expert_episode(env, None, task, max_steps=520, seed=seed)
-        else:
-            r = run_expert_episode(env, inits[init], task, max_steps=520)
+        for init in inits_used:
+            results.append(("init", init, run_expert_episode(env, inits[init], task, max_steps=520)))
+        results.append(("fresh", seed, run_expert_episode(env, None, task, max_steps=520, seed=seed)))
     finally:
         env.close()
-    assert r["success"], r
-    assert all(r["goals"].values()), r
+    for kind, i, r in results:
+        assert r["success"] and all(r["goals"].values()), (task, kind, i, r)
 
 
 @pytest.fixture(scope="module")
