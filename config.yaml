@@ -17,9 +17,10 @@ policy:
 
 env:
   suite: libero_10
-  # Default: task 4 only. The scripted expert that trains the embedded mini-VLA solves task 4
-  # on 50/50 init states (0-49), task 0 on 19/50, tasks 1-3 on 0/50 (< 80%: left out; table +
-  # reasons in docs/policy.md). With policy.backend: openvla any of 0-9 can be listed.
+  # Default: task 4 only, the one task the committed mini-VLA checkpoint was trained on. The
+  # scripted expert now solves tasks 0-4 (>= 98% of init states 0-49 and 20/20 fresh placements
+  # each, benchmarks/results/expert.md); listing 0-3 waits for a checkpoint retrained on their
+  # demos (docs/policy.md). With policy.backend: openvla any of 0-9 can be listed.
   tasks: [4]
   camera_size: 128            # rendered agentview side (openvla: 256)
   max_steps: 520

@@ -127,7 +127,7 @@ def test_knob_fingers_close_across_the_fin():
 # states and one fresh placement (LIBERO's own sampler, env.seed(s); env.reset(), as the demos
 # are recorded; seeds >= 1000, never a collection seed) in one env, as benchmarks/expert_success.py
 # runs them. A task whose expert regresses on any of the three fails here (benchmarks/results/
-# expert.md: >= 96% on init states 0-49 and fresh seeds 1000-1019 of every task).
+# expert.md: 49/50 or 50/50 init states and 20/20 fresh seeds 1000-1019 of every task).
 SOLVE_CASES = {0: ((11, 37), 1013), 1: ((12, 41), 1011), 2: ((7, 33), 1002), 3: ((1, 29), 1000),
                4: ((19, 44), 1017)}
 
