@@ -161,6 +161,26 @@ def _outcomes(y, codes: np.ndarray, n_eps: int) -> np.ndarray:
     return failed
 
 
+def _outcome_rows(mon, X, y, groups):
+    """The shared start of an outcome-trained monitor's ``fit``: records the fitting counts in
+    ``mon.meta``, standardises ``X`` (setting ``mon.mean_``, ``mon.scale_``) and returns
+    ``(Z, failed, eps, idx, mask, nf, ns)``, or a string saying why the monitor is undefined (no
+    rows, or not both failed and successful episodes)."""
+    mon.meta.d = int(X.shape[1])
+    n = int(X.shape[0])
+    if n == 0:
+        return "no fitting rows"
+    codes, uniq, eps = _episodes(groups, n)
+    failed = _outcomes(y, codes, len(uniq))
+    nf, ns = int(failed.sum()), int((~failed).sum())
+    mon.meta.n_pos, mon.meta.n_neg, mon.meta.n_fit_rows = nf, ns, n
+    if nf == 0 or ns == 0:
+        return f"needs failed and successful episodes (got {nf} failed, {ns} successful)"
+    Z, mon.mean_, mon.scale_ = _standardise(X)
+    idx, mask = _padded(eps)
+    return Z, failed, eps, idx, mask, nf, ns
+
+
 @register_monitor
 class SafeMLP(Monitor):
     """A small MLP on one layer's features with a cumulative-score objective (SAFE-style).
@@ -222,18 +242,10 @@ class SafeMLP(Monitor):
     def fit(self, X, y, groups=None) -> "SafeMLP":
         """``X`` (n, d) rows (array or trace rows), ``y`` (n,) 1 iff the row's episode failed,
         ``groups`` (n,) episode ids; the rows of each episode in time order."""
-        self.meta.d = int(X.shape[1])
-        n = int(X.shape[0])
-        if n == 0:
-            return self._undefined("no fitting rows")
-        codes, uniq, eps = _episodes(groups, n)
-        failed = _outcomes(y, codes, len(uniq))
-        nf, ns = int(failed.sum()), int((~failed).sum())
-        self.meta.n_pos, self.meta.n_neg, self.meta.n_fit_rows = nf, ns, n
-        if nf == 0 or ns == 0:
-            return self._undefined(f"needs failed and successful episodes (got {nf} failed, {ns} successful)")
-        Z, self.mean_, self.scale_ = _standardise(X)
-        idx, mask = _padded(eps)
+        rows = _outcome_rows(self, X, y, groups)
+        if isinstance(rows, str):
+            return self._undefined(rows)
+        Z, failed, eps, idx, mask, nf, ns = rows
         sign = np.where(failed, 1.0, -1.0)
         w = np.where(failed, 0.5 / nf, 0.5 / ns)
         with _one_thread() as torch:
@@ -329,18 +341,10 @@ class TauFree(Monitor):
     def fit(self, X, y, groups=None) -> "TauFree":
         """``X`` (n, d) rows, ``y`` (n,) 1 iff the row's episode failed, ``groups`` (n,) episode
         ids; the rows of each episode in time order."""
-        self.meta.d = int(X.shape[1])
-        n = int(X.shape[0])
-        if n == 0:
-            return self._undefined("no fitting rows")
-        codes, uniq, eps = _episodes(groups, n)
-        failed = _outcomes(y, codes, len(uniq))
-        nf, ns = int(failed.sum()), int((~failed).sum())
-        self.meta.n_pos, self.meta.n_neg, self.meta.n_fit_rows = nf, ns, n
-        if nf == 0 or ns == 0:
-            return self._undefined(f"needs failed and successful episodes (got {nf} failed, {ns} successful)")
-        Z, self.mean_, self.scale_ = _standardise(X)
-        idx, mask = _padded(eps)
+        rows = _outcome_rows(self, X, y, groups)
+        if isinstance(rows, str):
+            return self._undefined(rows)
+        Z, failed, eps, idx, mask, nf, ns = rows
         rng = np.random.default_rng(self.seed)
         a, b = [], []
         for e in np.flatnonzero(failed):
