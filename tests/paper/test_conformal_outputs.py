@@ -170,6 +170,15 @@ def test_layer_figure_draws_heldout_points_with_intervals(study, tmp_path):
     assert (tmp_path / "a.png").read_bytes() != (tmp_path / "b.png").read_bytes()
     layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "c.png")], boot=boot)
     assert (tmp_path / "c.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+    # a percentile interval that does not contain its point estimate (small samples) is drawn,
+    # not an error (a Slurm test's tiny study once had AUPRC above its interval's top)
+    odd = boot.copy()
+    for metric in ("auroc", "auprc"):
+        odd[f"{metric}_hi"] = np.minimum(odd[f"{metric}_hi"], odd[metric] - 0.01)
+        odd[f"{metric}_lo"] = np.minimum(odd[f"{metric}_lo"], odd[f"{metric}_hi"] - 0.01)
+    assert ((odd["auprc"] > odd["auprc_hi"]) & odd["auprc"].notna()).any()
+    layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "d.png")], boot=odd)
+    assert (tmp_path / "d.png").stat().st_size > 1000
 
 
 def test_layer_figure_output_reads_the_heldout_bootstrap_only_when_configured():

@@ -92,9 +92,10 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
                 v, lo, hi = (vals(k, c, b) for c in (metric, f"{metric}_lo", f"{metric}_hi"))
                 ok = np.isfinite(v)
                 both = ok & np.isfinite(lo) & np.isfinite(hi)
-                if both.any():
-                    ax.errorbar(x[both] + dx, v[both], yerr=[v[both] - lo[both], hi[both] - v[both]], fmt="none",
-                                ecolor=cls.color, elinewidth=1.0, capsize=2, zorder=2)
+                if both.any():       # the interval as drawn from its ends: a percentile bootstrap
+                    xs = x[both] + dx    # interval need not contain the point estimate
+                    ax.vlines(xs, lo[both], hi[both], colors=cls.color, lw=1.0, zorder=2)
+                    ax.plot(np.r_[xs, xs], np.r_[lo[both], hi[both]], "_", ms=5, mew=1.0, color=cls.color, zorder=2)
                 ax.plot(x[ok] + dx, v[ok], cls.marker, ms=5.5, color=cls.color, mfc="white", mew=1.3, zorder=3)
                 bounds += [lo, hi, v]
         allv = np.concatenate(bounds)
