@@ -170,6 +170,16 @@ def test_layer_figure_draws_heldout_points_with_intervals(study, tmp_path):
     assert (tmp_path / "a.png").read_bytes() != (tmp_path / "b.png").read_bytes()
     layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "c.png")], boot=boot)
     assert (tmp_path / "c.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+    # another figure drawn first in the same process leaves no style behind (the paper rule runs
+    # its writers in one process, in an order that differs between local and Slurm runs)
+    import matplotlib.pyplot as plt
+
+    tr = pd.read_parquet(_conformal_stage(study, tmp_path).traces)
+    before = dict(plt.rcParams)
+    score_traces_figure(tr, "logistic", 1, 0.2, 5, [str(tmp_path / "s.png")], "occlusion")
+    assert dict(plt.rcParams) == before
+    layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "e.png")], boot=boot)
+    assert (tmp_path / "e.png").read_bytes() == (tmp_path / "b.png").read_bytes()
     # a percentile interval that does not contain its point estimate (small samples) is drawn,
     # not an error (a Slurm test's tiny study once had AUPRC above its interval's top)
     odd = boot.copy()

@@ -31,11 +31,32 @@ from earlywarn.paper.latex import main_fold
 DISAGREEMENT_COLOR = "#3d3d3d"
 
 
+def _styled(**rc):
+    """Draw the decorated figure inside ``plt.rc_context(rc)``: its style never leaks into the
+    next figure of the same process (the paper rule runs several writers in one Snakemake
+    process, in an order that differs between a local and a cluster run)."""
+    import functools
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        def inner(*args, **kwargs):
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+
+            with plt.rc_context({"axes.spines.top": False, "axes.spines.right": False, **rc}):
+                return fn(*args, **kwargs)
+        return inner
+    return wrap
+
+
 def _save(fig, outputs: Sequence[str]) -> None:
     for out in outputs:
         fig.savefig(out, dpi=200, metadata={"CreationDate": None} if str(out).endswith(".pdf") else {"Software": None})
 
 
+@_styled(**{"font.size": 9})
 def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: int, outputs: Sequence[str],
                  variant: str = "failed", boot: pd.DataFrame | None = None, protocol: str = "matched_reset",
                  boot_protocol: str = "heldout") -> list[str]:
@@ -62,7 +83,6 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
     step = float(np.min(np.diff(x))) if len(x) > 1 else 1.0
     dx = 0.17 * step if b is not None else 0.0
     width = max(6.4, min(12.0, 3.2 + 0.28 * len(layers)))
-    plt.rcParams.update({"font.size": 9, "axes.spines.top": False, "axes.spines.right": False})
     fig, axes = plt.subplots(1, 2, figsize=(width, 3.3), constrained_layout=True)
 
     def vals(kind, metric, src=None):
@@ -159,6 +179,7 @@ THRESHOLD_COLOR = "#555555"
 TAU_COLOR = "#b2182b"
 
 
+@_styled(**{"font.size": 8})
 def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: float, K: int,
                         outputs: Sequence[str], shift_label: str = "", percentile: float = 95) -> list[tuple[str, str]]:
     """Small multiples of per-step scores (``traces``: the conformal stage's example table,
@@ -183,7 +204,6 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
     ncol = max(1, len(groups[False]), len(groups[True]))
     rows = [ok for ok in (False, True) if groups[ok]] or [False]     # no empty row of blank panels
     missing = [("failed", "successful")[ok] for ok in (False, True) if not groups[ok]]
-    plt.rcParams.update({"font.size": 8, "axes.spines.top": False, "axes.spines.right": False})
     fig, axes = plt.subplots(len(rows), ncol, figsize=(max(6.4, 2.6 * ncol), 1.0 + 2.2 * len(rows)), sharey=True,
                              squeeze=False, constrained_layout=True)
     cls = MONITORS.get(monitor)
