@@ -137,7 +137,8 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
             hi = np.nanmax(np.r_[allv, p if np.isfinite(p) else 0, 0.1]) if np.isfinite(allv).any() else 1
             ax.set_ylim(0.0, min(1.0, hi * 1.15 + 0.02))
         ax.set_title(title, fontsize=10)
-        ax.set_xlabel("Decoder layer")
+        ax.set_xlabel("Decoder layer", fontsize=9)      # every text size explicit: nothing read from
+        ax.tick_params(axis="y", labelsize=9)           # process-wide matplotlib state
         ax.set_xticks(x)
         ax.set_xticklabels([str(l) for l in layers], fontsize=8 if len(layers) <= 16 else 6)
         ax.grid(axis="y", color="#e6e6e6", lw=0.8, zorder=0)
@@ -251,9 +252,10 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
             eid = str(g["episode_id"].iloc[0])
             short = "/".join(eid.split("/")[-3:])
             ax.set_title(f"{'Failed' if not success else 'Successful'}: {short}", fontsize=8)
-            ax.set_xlabel("Step t")
+            ax.set_xlabel("Step t", fontsize=8)
+            ax.tick_params(labelsize=8)
             if c == 0:
-                ax.set_ylabel("Score")
+                ax.set_ylabel("Score", fontsize=8)
             ax.grid(axis="y", color="#eeeeee", lw=0.6, zorder=0)
             ax.set_axisbelow(True)
     labels = list(handles)
