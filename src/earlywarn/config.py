@@ -188,13 +188,16 @@ def check_semantics(cfg: dict) -> None:
                             f"config: protocols.{proto} partitions overlap: {ra}={a!r} and "
                             f"{rb}={b!r} share {what} (a {proto} protocol needs disjoint seeds and resets)")
     seeds: dict = {}
-    for name, col in cols.items():       # a shard path names only the seed: one seed per collection
+    # a shard path names only the seed: one seed per collection, online-response ones included
+    named = [(f"collections.{n}", c) for n, c in cols.items()] + [
+        (f"responses.collections.{n}", c) for n, c in cfg["responses"]["collections"].items()]
+    for key, col in named:
         s = int(col["seed"])
         if s in seeds:
             raise ConfigError(
-                f"config: collections.{name}.seed = {s} is also the seed of collections.{seeds[s]} "
+                f"config: {key}.seed = {s} is also the seed of {seeds[s]} "
                 f"(each collection needs its own seed: a shard path names only the seed)")
-        seeds[s] = name
+        seeds[s] = key
     check_scene_leak(cfg)
     check_responses(cfg)
     for shift in cfg["evaluate"]["transfer_shifts"]:
@@ -213,20 +216,15 @@ def check_semantics(cfg: dict) -> None:
 
 
 def check_responses(cfg: dict) -> None:
-    """The online-response collections: a known protocol, their own seeds, init states 0..50."""
+    """The online-response collections: a known protocol, init states 0..50 (their seeds are
+    checked with every collection's in :func:`check_semantics`)."""
     r = cfg["responses"]
     if not r["collections"]:
         return
     if r["protocol"] not in cfg["protocols"]:
         raise ConfigError(f"config: responses.protocol = {r['protocol']!r} is not a protocol "
                           f"(allowed values: {', '.join(cfg['protocols'])})")
-    seeds = {int(c["seed"]): f"collections.{n}" for n, c in cfg["collections"].items()}
     for name, col in r["collections"].items():
-        s = int(col["seed"])
-        if s in seeds:
-            raise ConfigError(f"config: responses.collections.{name}.seed = {s} is also the seed of {seeds[s]} "
-                              f"(each collection needs its own seed: a shard path names only the seed)")
-        seeds[s] = f"responses.collections.{name}"
         lo, hi = col["resets"]
         if not 0 <= lo < hi <= 50:
             raise ConfigError(f"config: responses.collections.{name}.resets = {col['resets']} is not allowed "
