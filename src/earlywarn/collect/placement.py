@@ -64,14 +64,15 @@ def nearest_benchmark(state, init_states, nq: int) -> tuple[int, float]:
     return i, float(d[i])
 
 
-def check_fresh(state, init_states, nq: int, where: str = "placement") -> dict:
+def check_fresh(state, init_states, nq: int, where: str = "placement", spacing: float | None = None) -> dict:
     """Check that ``state`` neighbours no benchmark init state.
 
     Returns ``{"nearest": index, "distance": d, "spacing": s}``; raises :class:`PlacementError`
     (one line, naming ``where``) when ``d <= s``: the scene is then as close to a benchmark
     scene as two benchmark scenes are to each other, so it may not stand in for a scene the
-    evaluation never uses."""
-    spacing = benchmark_spacing(init_states, nq)
+    evaluation never uses. ``spacing``: :func:`benchmark_spacing` of ``init_states`` when the
+    caller already has it (it checks many draws against one task)."""
+    spacing = benchmark_spacing(init_states, nq) if spacing is None else float(spacing)
     i, d = nearest_benchmark(state, init_states, nq)
     if not d > spacing:
         raise PlacementError(

@@ -57,15 +57,19 @@ def noise_rng(seed: int, task: int, reset: int) -> np.random.Generator:
 
 def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: float, image_size: int,
                    max_steps: Optional[int] = None, expert: Optional[ScriptedExpert] = None,
-                   check: bool = False, where: str = "demos") -> dict:
-    """One noisy expert episode on a rendering :class:`LiberoEnv`; returns its arrays.
+                   check: bool = False, where: str = "demos", spacing: float | None = None) -> dict:
+    """One noisy expert episode on a rendering :class:`LiberoEnv`; returns its arrays and
+    ``scene`` (the nearest benchmark init state and its distance).
 
     ``reset`` is an init state, or a placement seed on an env with ``placement="fresh"``;
     ``check``: raise :class:`~earlywarn.collect.placement.PlacementError` before any step if the
-    scene neighbours a benchmark init state of the task."""
+    scene neighbours a benchmark init state of the task (``spacing``: the task's, if known)."""
     obs = env.reset(reset, seed)
     if check:
-        check_fresh(env.placement_state, env.init_states, env.nq, where=where)
+        scene = check_fresh(env.placement_state, env.init_states, env.nq, where=where, spacing=spacing)
+    else:
+        i, d = nearest_benchmark(env.placement_state, env.init_states, env.nq)
+        scene = {"nearest": i, "distance": d}
     ex = expert or ScriptedExpert(env.inner, task)
     ex.reset(env.inner)
     rng = noise_rng(seed, task, reset)
@@ -86,7 +90,7 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
             break
     return {"images": np.stack(imgs), "actions": np.asarray(labels, np.float32),
             "executed": np.asarray(execd, np.float32), "proprio": np.asarray(prop, np.float32),
-            "success": success, "steps": len(labels)}
+            "success": success, "steps": len(labels), "scene": scene}
 
 
 def demo_resets(dcfg: dict) -> list[int]:
@@ -124,17 +128,16 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
             try:
                 ep = record_episode(env, task, r, int(dcfg["seed"]), float(dcfg["noise"]), size,
                                     max_steps=dcfg.get("max_steps") or None, expert=ex,
-                                    check=(placement == "fresh"), where=where)
+                                    check=(placement == "fresh"), where=where, spacing=spacing)
             except PlacementError as err:
                 skipped.append(r)
                 print(f"{err}: left out", file=sys.stderr)
             if ep is not None:
-                i, d = nearest_benchmark(env.placement_state, env.init_states, env.nq)
                 eps.append(ep)
                 kept.append(r)
                 states.append(env.placement_state.copy())
-                nearest.append(i)
-                dist.append(d)
+                nearest.append(ep["scene"]["nearest"])
+                dist.append(ep["scene"]["distance"])
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(success=sum(e["success"] for e in eps), skipped=len(skipped),

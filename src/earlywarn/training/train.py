@@ -198,7 +198,7 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
     from earlywarn.collect.env import IMAGE_KEY, LiberoEnv
     from earlywarn.training.expert import ScriptedExpert
     from earlywarn.policies.minivla.policy import prepare_image, proprio_from_obs
-    from earlywarn.collect.placement import PlacementError, check_fresh
+    from earlywarn.collect.placement import PlacementError, benchmark_spacing, check_fresh
 
     dcfg = cfg["train"]["dagger"]
     size = trainer.model.cfg.image_size
@@ -211,12 +211,13 @@ def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int
         bar = tqdm(total=len(tasks) * (int(b) - int(a)), desc=f"dagger {round_i} rollouts", unit="ep")
     for task in tasks:
         with LiberoEnv(cfg, task, placement="fresh") as env:
+            spacing = benchmark_spacing(env.init_states, env.nq)
             ex = None
             for r in range(int(a), int(b)):
                 obs = env.reset(r, int(dcfg["seed"]) + round_i)
                 try:
                     check_fresh(env.placement_state, env.init_states, env.nq,
-                                where=f"dagger: task {task} placement seed {r}")
+                                where=f"dagger: task {task} placement seed {r}", spacing=spacing)
                 except PlacementError:
                     skipped += 1
                     if bar is not None:
