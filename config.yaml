@@ -17,11 +17,10 @@ policy:
 
 env:
   suite: libero_10
-  # Default: task 4 only, the one task the committed mini-VLA checkpoint was trained on. The
-  # scripted expert now solves tasks 0-4 (>= 98% of init states 0-49 and 20/20 fresh placements
-  # each, benchmarks/results/expert.md); listing 0-3 waits for a checkpoint retrained on their
-  # demos (docs/policy.md). With policy.backend: openvla any of 0-9 can be listed.
-  tasks: [4]
+  # Default: LIBERO-10 tasks 0-4, as the reference study. The scripted expert solves each
+  # (benchmarks/results/expert.md) and the committed mini-VLA is trained on demonstrations of all
+  # five from fresh placements (docs/policy.md). With policy.backend: openvla any of 0-9 can be listed.
+  tasks: [0, 1, 2, 3, 4]
   camera_size: 128            # rendered agentview side (openvla: 256)
   max_steps: 520
   num_steps_wait: 10

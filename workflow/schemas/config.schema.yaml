@@ -858,7 +858,7 @@ properties:
         description: optimiser steps of behaviour cloning
         type: integer
         minimum: 1
-        default: 3000
+        default: 6000
       batch:
         description: batch size
         type: integer
