@@ -1,12 +1,18 @@
 """Closed-loop success of the mini-VLA through the project's rollout stage (run_shard).
 
     python benchmarks/policy_success.py --tasks 4 --resets 0 20 --seed 7 \
-        --shifts clean occlusion [--checkpoint resources/minivla/policy.pt] [--max-steps 520]
+        --shifts clean occlusion [--checkpoint resources/minivla/policy.pt] [--max-steps 520] \
+        [--placement fresh] [--json episodes.json]
 
 For every (shift, task) it runs ``earlywarn.collect.job.run_shard`` (real LIBERO, rendered, the
 configured shift at ``shift.strength``, failure detectors, every-layer capture) into a scratch
 directory (``--work``, default a temp dir; results/ is not touched), with action disagreement
 off (it does not change the executed action, only costs time), and prints one success table.
+
+``--placement fresh`` runs the shards as a ``placement: fresh`` collection does: ``--resets`` are
+then LIBERO placement seeds (``env.seed(s); env.reset()``, no benchmark init state). ``--json``
+writes one record per episode (shift, task, reset, success, steps, failure kind and onset) and
+the run's conditions, so runs over disjoint resets can be merged into one table.
 """
 from __future__ import annotations
 
@@ -27,6 +33,9 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--max-steps", type=int, default=None)
     ap.add_argument("--work", default=None)
+    ap.add_argument("--placement", choices=["benchmark", "fresh"], default="benchmark",
+                    help="fresh: resets are LIBERO placement seeds (as a placement: fresh collection)")
+    ap.add_argument("--json", default=None, help="write per-episode records here")
     a = ap.parse_args(argv)
     import pandas as pd
 
@@ -40,10 +49,12 @@ def main(argv=None) -> int:
     if a.max_steps:
         over["env"] = {"max_steps": a.max_steps}
     cfg = load_config(overrides=over)
+    if a.placement == "fresh":
+        cfg["env"]["placement"] = "fresh"      # what job.shard_spec sets for a fresh collection
     tasks = a.tasks if a.tasks is not None else cfg["env"]["tasks"]
     policy = make_policy(cfg)
     work = Path(a.work or tempfile.mkdtemp(prefix="policy_success_"))
-    rows = []
+    rows, episodes = [], []
     for shift in a.shifts:
         for task in tasks:
             t0 = time.time()
@@ -55,13 +66,36 @@ def main(argv=None) -> int:
                          "rate": float(ep["success"].mean()), "wall_s": round(time.time() - t0, 1),
                          "failure_kinds": ep["failure_kind"].value_counts().to_dict()})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    print(f"\ncheckpoint {policy.describe()['checkpoint']} sha256 {policy.describe()['sha256'][:12]} "
+            for e in ep.itertuples():
+                episodes.append({"shift": shift, "task": task, "reset": int(e.reset_id), "success": bool(e.success),
+                                 "n_steps": int(e.n_steps), "failure_kind": e.failure_kind,
+                                 "failure_t": None if pd.isna(e.failure_t) else int(e.failure_t)})
+            if a.json:
+                _write_json(a, cfg, policy, rows, episodes)
+    print(f"\nplacement {a.placement} checkpoint {policy.describe()['checkpoint']} sha256 {policy.describe()['sha256'][:12]} "
           f"seed {a.seed} resets [{a.resets[0]}, {a.resets[1]}) strength {cfg['shift']['strength']}")
     print("| shift | task | success | rate | failure kinds |\n|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['shift']} | {r['task']} | {r['successes']}/{r['episodes']} | {100 * r['rate']:.0f}% | "
               f"{r['failure_kinds']} |")
     return 0
+
+
+def _write_json(a, cfg, policy, rows, episodes) -> None:
+    """Per-episode records and the run's conditions (rewritten after every shard)."""
+    import subprocess
+
+    from earlywarn import __version__
+    d = policy.describe()
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        commit = None
+    doc = {"command": " ".join(sys.argv), "commit": commit, "earlywarn": __version__,
+           "checkpoint": d.get("checkpoint"), "sha256": d.get("sha256"), "seed": a.seed,
+           "resets": a.resets, "placement": a.placement, "strength": cfg["shift"]["strength"],
+           "max_steps": cfg["env"]["max_steps"], "shards": rows, "episodes": episodes}
+    Path(a.json).write_text(json.dumps(doc, indent=1) + "\n")
 
 
 if __name__ == "__main__":
