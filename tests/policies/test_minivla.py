@@ -130,6 +130,13 @@ def test_committed_default_checkpoint():
     ck = REPO_ROOT / cfg["policy"]["minivla"]["checkpoint"]
     prov = json.loads(ck.with_name("policy.prov.json").read_text())
     assert hashlib.sha256(ck.read_bytes()).hexdigest() == prov["output_sha256"]
+    # trained by the rule on every default task, from fresh placements (issue 13): no demo scene
+    # is a benchmark init state, and the demo seeds are no collection's
+    assert prov["config"]["env"]["tasks"] == cfg["env"]["tasks"]
+    assert prov["config"]["demos"]["placement"] == "fresh"
+    assert prov["config"]["demos"]["placements"] == cfg["demos"]["placements"]
+    demo_files = sorted(prov["inputs"])
+    assert {int(f.split("task")[-1].split("_")[0]) for f in demo_files} == set(cfg["env"]["tasks"])
     pol = make_policy(cfg)
     assert pol.sha256 == prov["output_sha256"] and pol.image_size == cfg["train"]["model"]["image_size"]
     assert pol.model.cfg.proprio == cfg["train"]["model"]["proprio"]
