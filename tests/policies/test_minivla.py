@@ -260,3 +260,32 @@ def test_proprio_norm_fit():
     np.testing.assert_allclose(z[:, var].mean(0), 0, atol=1e-5)
     np.testing.assert_allclose(z[:, var].std(0), 1, atol=1e-4)
     assert n.std[9] == 1e-4 and np.isfinite(z).all()   # a constant dim: std floored, no division by zero
+
+
+def test_forward_train_rows_equals_each_row_alone():
+    """Mixed-instruction training batches: each left-padded, masked row gets the logits its own
+    unpadded forward gives (and the padding really is there: the prompts differ in length)."""
+    long_instr = "put the white mug on the left plate and put the yellow and white mug on the right plate"
+    tok = ProjectTokenizer([INSTR, long_instr])
+    cfg = MiniVLAConfig(image_size=64, enc_channels=(16, 16, 32, 32), hidden=64, intermediate=128,
+                        layers=3, heads=4, proprio=True)
+    p = MiniVLA.build_untrained(seed=5, cfg=cfg, tokenizer=tok)
+    instrs = [INSTR, long_instr, INSTR, long_instr]
+    prompts = [p.prompt_tensor(s) for s in instrs]
+    assert len({q.shape[1] for q in prompts}) == 2
+    imgs = torch.from_numpy(np.stack([_img(s) for s in range(4)]))
+    V = tok.vocab_size
+    acts = torch.randint(V - 256, V, (4, 7), generator=torch.Generator().manual_seed(0))
+    prop = torch.linspace(-1, 1, 4 * PROPRIO_DIM).view(4, PROPRIO_DIM)
+    with torch.no_grad():
+        rows = p.model.forward_train_rows(imgs, prompts, acts, prop)
+        for i in range(4):
+            alone = p.model.forward_train(imgs[i:i + 1], prompts[i], acts[i:i + 1], prop[i:i + 1])
+            torch.testing.assert_close(rows[i:i + 1], alone, atol=2e-5, rtol=0)
+        # without the mask the padded rows would differ: the test can see a wrong mask
+        from earlywarn.policies.batching import left_pad
+        x, mask = left_pad(p.model.prefix_rows(imgs, prompts, prop))
+        emb = p.model.language_model.get_input_embeddings()
+        unmasked = p.model.language_model(inputs_embeds=torch.cat([x, emb(acts[:, :-1])], 1)).logits[:, x.shape[1] - 1:]
+    short = 0 if prompts[0].shape[1] < prompts[1].shape[1] else 1
+    assert not torch.allclose(unmasked[short], rows[short], atol=1e-3)

@@ -184,3 +184,24 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     assert pol.uses_state and pol.image_size == 32
     prov = json.loads((d / "policy.prov.json").read_text())
     assert prov["output_sha256"] == pol.sha256 and len(prov["inputs"]) == 2
+
+
+def test_mixed_batches_cover_every_frame_and_mix_instructions():
+    from earlywarn.training.train import _batches
+    groups = {"a": np.arange(0, 40), "b": np.arange(40, 100)}
+    rng = np.random.default_rng(0)
+    mixed = _batches(groups, 8, rng, mixed=True)
+    assert sorted(np.concatenate(mixed).tolist()) == list(range(100))
+    assert any(len({int(i) < 40 for i in b}) == 2 for b in mixed)
+    single = _batches(groups, 8, np.random.default_rng(0), mixed=False)
+    assert sorted(np.concatenate(single).tolist()) == list(range(100))
+    assert all(len({int(i) < 40 for i in b}) == 1 for b in single)
+
+
+def test_per_instruction_batches_still_train(demo_files, tmp_path):
+    """train.batches: per_instruction (the earlier checkpoints' rule) gives other bytes than mixed."""
+    cfg = _tiny_cfg()
+    cfg["train"]["batches"] = "per_instruction"
+    a = train_policy(cfg, demo_files, tmp_path / "a.pt", None, progress=False)
+    b = train_policy(_tiny_cfg(), demo_files, tmp_path / "b.pt", None, progress=False)
+    assert a["sha256"] != b["sha256"] and np.isfinite(a["loss_last_50"])

@@ -858,12 +858,19 @@ properties:
         description: optimiser steps of behaviour cloning
         type: integer
         minimum: 1
-        default: 6000
+        default: 15000
       batch:
         description: batch size
         type: integer
         minimum: 1
         default: 32
+      batches:
+        description: >-
+          mixed: every batch drawn from all frames (several instructions, prompts left-padded
+          and masked); per_instruction: one instruction per batch (checkpoints before 2026-12-16 evening)
+        type: string
+        enum: [mixed, per_instruction]
+        default: mixed
       lr:
         description: peak AdamW learning rate (cosine schedule)
         type: number

@@ -8,8 +8,12 @@ Training (``train.*`` in config.yaml):
   dims) → 256 bins → the 7 action token ids; loss = mean next-token cross-entropy of the 7
   teacher-forced action tokens (:meth:`MiniVLAModel.forward_train`), over the 256 action ids
   (the decoder's greedy decode also takes its arg-max over those ids only);
-- batches hold frames of one instruction (prompt lengths differ between tasks); the batch list
-  of every epoch is drawn from ``numpy.random.default_rng(SeedSequence([seed, epoch]))``;
+- batches (``train.batches``): ``mixed`` (default) draws every batch from all frames, so one
+  batch holds several instructions (their prompts left-padded and masked,
+  :meth:`MiniVLAModel.forward_train_rows`) and every step contrasts the tasks, which matters
+  where two tasks share a scene (LIBERO-10 tasks 0 and 1); ``per_instruction`` holds one
+  instruction per batch (the checkpoints before 2026-12-16 evening). The batch list of every
+  epoch is drawn from ``numpy.random.default_rng(SeedSequence([seed, epoch]))``;
 - proprio (``train.model.proprio``, default true): the demo files' (N, 11) robot states,
   standardised by a :class:`ProprioNorm` fitted on them (stored in the checkpoint), feed the
   model's proprio token; DAgger frames record the state the same way;
@@ -56,8 +60,13 @@ def model_config(tcfg: dict) -> MiniVLAConfig:
     return MiniVLAConfig(**m)
 
 
-def _batches(groups: dict, batch: int, rng: np.random.Generator) -> list:
-    """One epoch: every frame once, batches of a single instruction, in random order."""
+def _batches(groups: dict, batch: int, rng: np.random.Generator, mixed: bool = False) -> list:
+    """One epoch: every frame once, in random order; ``mixed``: batches drawn from all frames,
+    else batches of a single instruction."""
+    if mixed:
+        idx = np.concatenate([groups[k] for k in sorted(groups)])
+        idx = idx[rng.permutation(len(idx))]
+        return [idx[i:i + batch] for i in range(0, len(idx), batch)]
     out = []
     for key in sorted(groups):
         idx = groups[key][rng.permutation(len(groups[key]))]
@@ -162,16 +171,21 @@ class Trainer:
         done = 0
         while done < n_steps:
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch]))
-            for idx in _batches(groups, int(self.tcfg["batch"]), rng):
+            for idx in _batches(groups, int(self.tcfg["batch"]), rng, mixed=self.tcfg["batches"] == "mixed"):
                 if done >= n_steps:
                     break
                 for g in self.opt.param_groups:
                     g["lr"] = self.lr_at(self.step, total)
                 img = torch.from_numpy(_augment(self.images[idx], shift, rng))
-                prompt = self._prompt_ids(self.instructions[idx[0]])[None].expand(len(idx), -1)
                 bins = torch.from_numpy(self.labels[idx])
                 prop = torch.from_numpy(self.proprio[idx]) if self.use_proprio else None
-                logits = self.model.forward_train(img, prompt, bins + off, prop)[..., off:]
+                instr = {self.instructions[i] for i in idx}
+                if len(instr) == 1:
+                    prompt = self._prompt_ids(self.instructions[idx[0]])[None].expand(len(idx), -1)
+                    logits = self.model.forward_train(img, prompt, bins + off, prop)[..., off:]
+                else:
+                    prompts = [self._prompt_ids(self.instructions[i])[None] for i in idx]
+                    logits = self.model.forward_train_rows(img, prompts, bins + off, prop)[..., off:]
                 loss = torch.nn.functional.cross_entropy(logits.reshape(-1, N_BINS), bins.reshape(-1))
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()

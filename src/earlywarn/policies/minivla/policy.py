@@ -182,6 +182,26 @@ class MiniVLAModel(nn.Module):
         out = self.language_model(inputs_embeds=x, use_cache=False)
         return out.logits[:, prefix.shape[1] - 1:]
 
+    def forward_train_rows(self, images, prompts, action_ids, proprio=None) -> torch.Tensor:
+        """Teacher-forced logits (B, 7, V) for rows with their own prompts (mixed instructions).
+
+        ``prompts``: B tensors (1, L_i) of ids starting with ``<s>``. The rows' prefixes are
+        left-padded to one length (:func:`earlywarn.policies.batching.left_pad`); padding is
+        masked and each row's position ids count its real positions only, so row ``i`` gets the
+        logits :meth:`forward_train` gives it alone (up to float summation order)."""
+        from earlywarn.policies.batching import left_pad, positions
+
+        emb = self.language_model.get_input_embeddings()
+        prefix, mask = left_pad(self.prefix_rows(images, prompts, proprio))
+        x = torch.cat([prefix, emb(action_ids[:, :-1])], dim=1)
+        if mask is None:
+            out = self.language_model(inputs_embeds=x, use_cache=False)
+        else:
+            mask = torch.cat([mask, mask.new_ones((mask.shape[0], action_ids.shape[1] - 1))], dim=1)
+            out = self.language_model(inputs_embeds=x, attention_mask=mask, position_ids=positions(mask),
+                                      use_cache=False)
+        return out.logits[:, prefix.shape[1] - 1:]
+
     # -- decoding --------------------------------------------------------------------
     @torch.no_grad()
     def generate_actions(self, images, prompt_ids, return_logits: bool = False, proprio=None):
