@@ -34,13 +34,16 @@ env:
 # Rollout collections: each makes one shard per (shift, task) at its seed over init states
 # [resets[0], resets[1]). Action disagreement is computed only on the shards its tables read
 # (disagreement: auto = fit.shift of the collections a protocol evaluates; or a list of shifts).
+# Sized for <= 2 h of `make study` on 2 cores (docs/rollout.md, "Sizing"): 6 init states per task
+# and condition (30 per condition over the five tasks); config/reference.yaml has the reference
+# study's 20 per task.
 collections:
-  main:  {seed: 7, resets: [0, 20],  shifts: [clean, occlusion, jitter, color]}
-  test:  {seed: 8, resets: [20, 40], shifts: [clean, occlusion, jitter, color]}
-  calib: {seed: 9, resets: [40, 50], shifts: [clean]}
+  main:  {seed: 7, resets: [0, 6],   shifts: [clean, occlusion, jitter, color]}
+  test:  {seed: 8, resets: [20, 26], shifts: [clean, occlusion]}
+  calib: {seed: 9, resets: [40, 46], shifts: [clean]}
   # fresh placements (LIBERO's own sampler, env.seed(r) for r in resets; no demonstration and no
   # benchmark init state): the policy's clean success on scenes it never saw, beside main's
-  fresh: {seed: 10, resets: [2000, 2010], placement: fresh, shifts: [clean]}
+  fresh: {seed: 10, resets: [2000, 2002], placement: fresh, shifts: [clean]}
 
 shift:
   strength: 0.35
@@ -119,9 +122,9 @@ responses:
   monitors: [logistic]
   layers: [deepest]
   collections:
-    noop:      {seed: 17, resets: [20, 30], shifts: [occlusion, clean]}
-    hold_last: {seed: 18, resets: [20, 30], shifts: [occlusion]}
-    abort:     {seed: 19, resets: [20, 30], shifts: [occlusion]}
+    noop:      {seed: 17, resets: [20, 22], shifts: [occlusion, clean]}
+    hold_last: {seed: 18, resets: [20, 22], shifts: [occlusion]}
+    abort:     {seed: 19, resets: [20, 22], shifts: [occlusion]}
 
 conformal:                    # functional conformal band beside the percentile controller (held-out)
   alphas: [0.05, 0.1, 0.2]

@@ -5,9 +5,8 @@
 #   make study PROFILE=slurm SNAKEMAKE_ARGS="--configfile config/reference.yaml"   # a cluster
 # About 1400 episodes (main/test 4 shifts x 100, calib 50, fresh 100, online responses 4 x 100):
 # at ~0.2 s per step and ~350 steps per episode, ~27 CPU-hours of rollouts (README: step cost).
-# It needs a policy that acts on all five tasks: the embedded mini-VLA retrained on fresh
-# placements of tasks 0-4 (rule train_policy), or policy.backend: openvla with its checkpoint
-# (env.camera_size: 256). The committed checkpoint was trained on task 4 only.
+# The committed mini-VLA acts on all five tasks (trained on fresh placements of tasks 0-4, rule
+# train_policy); policy.backend: openvla with its checkpoint needs env.camera_size: 256.
 env:
   tasks: [0, 1, 2, 3, 4]
 collections:
