@@ -41,7 +41,9 @@ def main(argv=None) -> int:
 
     from earlywarn.config import load_config
     from earlywarn.policies import make_policy
+    from earlywarn import provenance
     from earlywarn.collect.job import run_shard
+    from shard_success import episode_records
 
     over = {"disagreement": {"enabled": False}}
     if a.checkpoint:
@@ -53,6 +55,7 @@ def main(argv=None) -> int:
         cfg["env"]["placement"] = "fresh"      # what job.shard_spec sets for a fresh collection
     tasks = a.tasks if a.tasks is not None else cfg["env"]["tasks"]
     policy = make_policy(cfg)
+    git = provenance.git_state()           # the code that runs, read once before the first episode
     work = Path(a.work or tempfile.mkdtemp(prefix="policy_success_"))
     rows, episodes = [], []
     for shift in a.shifts:
@@ -66,12 +69,9 @@ def main(argv=None) -> int:
                          "rate": float(ep["success"].mean()), "wall_s": round(time.time() - t0, 1),
                          "failure_kinds": ep["failure_kind"].value_counts().to_dict()})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-            for e in ep.itertuples():
-                episodes.append({"shift": shift, "task": task, "reset": int(e.reset_id), "success": bool(e.success),
-                                 "n_steps": int(e.n_steps), "failure_kind": e.failure_kind,
-                                 "failure_t": None if pd.isna(e.failure_t) else int(e.failure_t)})
+            episodes += episode_records(ep, shift=shift, task=task)
             if a.json:
-                _write_json(a, cfg, policy, rows, episodes)
+                _write_json(a, cfg, policy, git, rows, episodes)
     print(f"\nplacement {a.placement} checkpoint {policy.describe()['checkpoint']} sha256 {policy.describe()['sha256'][:12]} "
           f"seed {a.seed} resets [{a.resets[0]}, {a.resets[1]}) strength {cfg['shift']['strength']}")
     print("| shift | task | success | rate | failure kinds |\n|---|---|---|---|---|")
@@ -81,17 +81,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def _write_json(a, cfg, policy, rows, episodes) -> None:
+def _write_json(a, cfg, policy, git, rows, episodes) -> None:
     """Per-episode records and the run's conditions (rewritten after every shard)."""
-    import subprocess
-
     from earlywarn import __version__
     d = policy.describe()
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit = None
-    doc = {"command": " ".join(sys.argv), "commit": commit, "earlywarn": __version__,
+    doc = {"command": " ".join(sys.argv), "commit": git["commit"], "dirty": git["dirty"], "earlywarn": __version__,
            "checkpoint": d.get("checkpoint"), "sha256": d.get("sha256"), "seed": a.seed,
            "resets": a.resets, "placement": a.placement, "strength": cfg["shift"]["strength"],
            "max_steps": cfg["env"]["max_steps"], "shards": rows, "episodes": episodes}

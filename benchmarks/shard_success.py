@@ -41,6 +41,15 @@ def read_shards(root: Path) -> list[dict]:
     return out
 
 
+def episode_records(ep, **keys) -> list[dict]:
+    """Per-episode outcomes of an ``episodes.parquet`` frame, each record led by ``keys``."""
+    import pandas as pd
+
+    return [{**keys, "reset": int(e.reset_id), "success": bool(e.success), "n_steps": int(e.n_steps),
+             "failure_kind": e.failure_kind, "failure_t": None if pd.isna(e.failure_t) else int(e.failure_t)}
+            for e in ep.itertuples()]
+
+
 def _span(resets: list[int]) -> str:
     lo, hi = min(resets), max(resets)
     return f"{lo}-{hi}" if sorted(resets) == list(range(lo, hi + 1)) else ",".join(map(str, resets))
@@ -85,8 +94,6 @@ def main(argv=None) -> int:
     ap.add_argument("root", help="a policy's rollout directory, e.g. results/rollouts/minivla")
     ap.add_argument("--json", default=None, help="write per-episode outcomes here")
     a = ap.parse_args(argv)
-    import pandas as pd
-
     shards = read_shards(Path(a.root))
     shas = sorted({s["sha256"] for s in shards})
     commits = sorted({str(s["commit"]) for s in shards})
@@ -95,13 +102,8 @@ def main(argv=None) -> int:
           f"rollout wall Σ {sum(s['wall_s'] for s in shards) / 60:.1f} min\n")
     print(table(shards))
     if a.json:
-        rows = []
-        for s in shards:
-            for e in s["episodes"].itertuples():
-                rows.append({"scenes": s["scenes"], "seed": s["seed"], "shift": s["shift"], "task": s["task"],
-                             "reset": int(e.reset_id), "success": bool(e.success), "n_steps": int(e.n_steps),
-                             "failure_kind": e.failure_kind,
-                             "failure_t": None if pd.isna(e.failure_t) else int(e.failure_t)})
+        rows = [r for s in shards for r in episode_records(s["episodes"], scenes=s["scenes"], seed=s["seed"],
+                                                              shift=s["shift"], task=s["task"])]
         doc = {"shards": [{k: v for k, v in s.items() if k != "episodes"} for s in shards], "episodes": rows}
         Path(a.json).write_text(json.dumps(doc, indent=1) + "\n")
         print(f"\nper-episode outcomes: {a.json}", file=sys.stderr)

@@ -176,10 +176,21 @@ class MiniVLAModel(nn.Module):
         (B, 7), ``proprio`` (B, 11) normalised (proprio models only). Position t of the output
         predicts action token t.
         """
-        emb = self.language_model.get_input_embeddings()
-        prefix = self.prefix_embeddings(images, prompt_ids, proprio)
-        x = torch.cat([prefix, emb(action_ids[:, :-1])], dim=1)
-        out = self.language_model(inputs_embeds=x, use_cache=False)
+        return self._teacher_forced(self.prefix_embeddings(images, prompt_ids, proprio), action_ids)
+
+    def _teacher_forced(self, prefix: torch.Tensor, action_ids: torch.Tensor,
+                        mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Logits (B, 7, V) of the action tokens after ``prefix`` (B, L, H); ``mask`` (B, L) 0/1
+        for left-padded prefixes (None: no padding)."""
+        x = torch.cat([prefix, self.language_model.get_input_embeddings()(action_ids[:, :-1])], dim=1)
+        if mask is None:
+            out = self.language_model(inputs_embeds=x, use_cache=False)
+        else:
+            from earlywarn.policies.batching import positions
+
+            mask = torch.cat([mask, mask.new_ones((mask.shape[0], action_ids.shape[1] - 1))], dim=1)
+            out = self.language_model(inputs_embeds=x, attention_mask=mask, position_ids=positions(mask),
+                                      use_cache=False)
         return out.logits[:, prefix.shape[1] - 1:]
 
     def forward_train_rows(self, images, prompts, action_ids, proprio=None) -> torch.Tensor:
@@ -189,18 +200,10 @@ class MiniVLAModel(nn.Module):
         left-padded to one length (:func:`earlywarn.policies.batching.left_pad`); padding is
         masked and each row's position ids count its real positions only, so row ``i`` gets the
         logits :meth:`forward_train` gives it alone (up to float summation order)."""
-        from earlywarn.policies.batching import left_pad, positions
+        from earlywarn.policies.batching import left_pad
 
-        emb = self.language_model.get_input_embeddings()
         prefix, mask = left_pad(self.prefix_rows(images, prompts, proprio))
-        x = torch.cat([prefix, emb(action_ids[:, :-1])], dim=1)
-        if mask is None:
-            out = self.language_model(inputs_embeds=x, use_cache=False)
-        else:
-            mask = torch.cat([mask, mask.new_ones((mask.shape[0], action_ids.shape[1] - 1))], dim=1)
-            out = self.language_model(inputs_embeds=x, attention_mask=mask, position_ids=positions(mask),
-                                      use_cache=False)
-        return out.logits[:, prefix.shape[1] - 1:]
+        return self._teacher_forced(prefix, action_ids, mask)
 
     # -- decoding --------------------------------------------------------------------
     @torch.no_grad()
