@@ -23,6 +23,8 @@ wildcard_constraints:
     task=r"\d+",
     seed=r"\d+",
     part=r"\d+",
+    round=r"\d+",
+    next=r"[1-9]\d*",
     response="noop|hold_last|abort",
     kind="[a-z_]+",
     layer=r"deepest|\d+",

@@ -344,12 +344,37 @@ def demos(cfg: Mapping, task: int, part: int, out, log_file) -> None:
         log.info("demos: %s", json.dumps(record_task(dict(cfg), int(task), out, part=int(part))))
 
 
-def train_policy(cfg: Mapping, demo_paths, ckpt, prov, log_file) -> None:
+def train_bc(cfg: Mapping, demo_paths, ckpt, prov, log_file) -> None:
     """Demonstrations → behaviour-cloned mini-VLA checkpoint (+ its provenance record)."""
     with logging_to(log_file):
         from earlywarn.training.train import train_policy as train
 
-        log.info("train: %s", json.dumps(train(dict(cfg), list(demo_paths), ckpt, prov), default=str))
+        log.info("train_bc: %s", json.dumps(train(dict(cfg), list(demo_paths), ckpt, prov), default=str))
+
+
+def dagger_rollouts(cfg: Mapping, ckpt, task: int, round_i: int, out, log_file) -> None:
+    """DAgger round ``round_i``, task ``task``: the checkpoint drives, the expert labels → ``out``."""
+    with logging_to(log_file):
+        from earlywarn.training.train import dagger_rollouts as roll
+
+        log.info("dagger_rollouts: %s", json.dumps(roll(dict(cfg), ckpt, int(task), int(round_i), out)))
+
+
+def train_dagger(cfg: Mapping, prev_ckpt, demo_paths, dagger_paths, round_i: int, ckpt, prov, log_file) -> None:
+    """The previous checkpoint + demos + DAgger frames so far → the checkpoint after the round."""
+    with logging_to(log_file):
+        from earlywarn.training.train import train_dagger as train
+
+        log.info("train_dagger: %s", json.dumps(train(dict(cfg), prev_ckpt, list(demo_paths), list(dagger_paths),
+                                                       int(round_i), ckpt, prov), default=str))
+
+
+def train_policy(stage_ckpt, stage_prov, ckpt, prov, log_file) -> None:
+    """Publish the last training stage's checkpoint as ``policy.pt`` (+ provenance)."""
+    with logging_to(log_file):
+        from earlywarn.training.train import publish_policy
+
+        log.info("train_policy: %s from %s", publish_policy(stage_ckpt, stage_prov, ckpt, prov), stage_ckpt)
 
 
 def paper(input, output, params, log_files):

@@ -60,6 +60,13 @@ AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
 AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
+POLICY_STAGES = f"{POLICY_DIR}/stages"
+DAGGER = f"{POLICY_STAGES}/dagger{{round}}_task{{task}}.npz"
+
+
+def policy_stage(rounds):
+    """The training checkpoint after ``rounds`` DAgger rounds (0: behaviour cloning)."""
+    return f"{POLICY_STAGES}/bc.pt" if int(rounds) == 0 else f"{POLICY_STAGES}/round{int(rounds)}.pt"
 PAPER = "paper_outputs"
 LOGS = "logs"
 OFFLINE_LOGS = f"{LOGS}/offline/{POLICY}/K{{k}}"

@@ -1,4 +1,6 @@
-# policy stage: scripted-expert demonstrations -> behaviour-cloned mini-VLA checkpoint.
+# policy stage: scripted-expert demonstrations -> behaviour-cloned mini-VLA checkpoint
+# (stages/bc.pt) -> train.dagger.rounds DAgger rounds (rollouts per task in parallel, then one
+# training job per round: stages/round{r}.pt) -> policy.pt (the last stage, published).
 # The default study reads the COMMITTED checkpoint resources/minivla/policy.pt (not an output of
 # any rule, so a fresh clone never retrains); `snakemake results/policy/minivla/policy.pt`
 # retrains, and policy.minivla.checkpoint can then point at the result (docs/policy.md).
@@ -22,20 +24,74 @@ rule demos:
         stages.demos(EW, wildcards.task, wildcards.part, output[0], log[0])
 
 
-rule train_policy:
+rule train_bc:
     input:
         demos=expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"])),
         code=code("earlywarn.training.train", skip=BOOKKEEPING),
     output:
-        ckpt=f"{POLICY_DIR}/policy.pt",
-        prov=f"{POLICY_DIR}/policy.prov.json",
+        ckpt=f"{POLICY_STAGES}/bc.pt",
+        prov=f"{POLICY_STAGES}/bc.prov.json",
     params:
         cfg=subset(EW, ["train", "demos", "env.tasks"]),
     log:
-        f"{LOGS}/policy/train_policy.log",
+        f"{LOGS}/policy/train_bc.log",
     threads: EW["train"]["threads"]
     resources:
         mem_mb=6000,
         runtime=240,
     run:
-        stages.train_policy(EW, input.demos, output.ckpt, output.prov, log[0])
+        stages.train_bc(EW, input.demos, output.ckpt, output.prov, log[0])
+
+
+rule dagger_rollouts:
+    input:
+        ckpt=lambda w: policy_stage(int(w.round)),
+        code=code("earlywarn.training.train", skip=BOOKKEEPING),
+    output:
+        DAGGER,
+    params:
+        cfg=subset(EW, ["train.dagger", "env.suite", "env.camera_size", "env.max_steps", "env.num_steps_wait",
+                        "env.render", "env.observables"]),
+    log:
+        f"{LOGS}/policy/dagger{{round}}_task{{task}}.log",
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=120,
+    run:
+        stages.dagger_rollouts(EW, input.ckpt, wildcards.task, wildcards.round, output[0], log[0])
+
+
+rule train_dagger:
+    input:
+        prev=lambda w: policy_stage(int(w.next) - 1),
+        demos=expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"])),
+        dagger=lambda w: expand(DAGGER, round=range(int(w.next)), task=EW["env"]["tasks"]),
+        code=code("earlywarn.training.train", skip=BOOKKEEPING),
+    output:
+        ckpt=f"{POLICY_STAGES}/round{{next}}.pt",
+        prov=f"{POLICY_STAGES}/round{{next}}.prov.json",
+    params:
+        cfg=subset(EW, ["train", "demos", "env.tasks"]),
+    log:
+        f"{LOGS}/policy/train_dagger{{next}}.log",
+    threads: EW["train"]["threads"]
+    resources:
+        mem_mb=8000,
+        runtime=240,
+    run:
+        stages.train_dagger(EW, input.prev, input.demos, input.dagger, int(wildcards.next) - 1,
+                            output.ckpt, output.prov, log[0])
+
+
+rule train_policy:
+    input:
+        ckpt=policy_stage(EW["train"]["dagger"]["rounds"]),
+        prov=policy_stage(EW["train"]["dagger"]["rounds"]).replace(".pt", ".prov.json"),
+    output:
+        ckpt=f"{POLICY_DIR}/policy.pt",
+        prov=f"{POLICY_DIR}/policy.prov.json",
+    log:
+        f"{LOGS}/policy/train_policy.log",
+    run:
+        stages.train_policy(input.ckpt, input.prov, output.ckpt, output.prov, log[0])

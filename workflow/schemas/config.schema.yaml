@@ -954,7 +954,9 @@ properties:
         default: {}
         properties:
           rounds:
-            description: DAgger rounds (2026-12-16 BC alone 7/10, after one round 0/10)
+            description: >-
+              DAgger rounds after BC, each one rule dagger_rollouts per task (in parallel) and one
+              train_dagger job (2026-12-16, task 4 only: BC alone 7/10, after one round 0/10)
             type: integer
             minimum: 0
             default: 0
@@ -978,10 +980,17 @@ properties:
             minimum: 1
             default: 300
           steps:
-            description: optimiser steps after each round
+            description: optimiser steps after each round (mixed batches of demo and DAgger frames)
             type: integer
             minimum: 1
             default: 1000
+          lr:
+            description: >-
+              constant AdamW learning rate of a round's training (a fresh optimiser continuing the
+              previous checkpoint; BC's cosine schedule ends at 0.05 x train.lr)
+            type: number
+            exclusiveMinimum: 0
+            default: 0.0001
   paper:
     description: what the paper tables and figures show
     type: object

@@ -1,6 +1,7 @@
 """Behaviour cloning (+ optional DAgger) of the mini-VLA on scripted-expert demonstrations.
 
-Rule ``train_policy`` → ``results/policy/minivla/policy.pt`` + ``policy.prov.json``.
+Rules ``train_bc`` → ``dagger_rollouts`` / ``train_dagger`` (per round) → ``train_policy``
+(``results/policy/minivla/policy.pt`` + ``policy.prov.json``).
 
 Training (``train.*`` in config.yaml):
 
@@ -23,15 +24,21 @@ Training (``train.*`` in config.yaml):
 - determinism: ``torch.manual_seed(seed)``, ``torch.use_deterministic_algorithms(True)``,
   ``torch.set_num_threads(train.threads)``; the same config, data and machine give the same
   checkpoint bytes (tested);
-- DAgger (``train.dagger.rounds`` > 0): after BC, the policy drives the env on
-  fresh placements ``train.dagger.placements`` of every task (LIBERO's sampler, as the demos;
-  scenes neighbouring a benchmark init state are left out), the expert labels each visited state, those frames
-  join the data set, and training continues for ``train.dagger.steps`` steps per round.
+- DAgger (``train.dagger.rounds`` = R > 0), one rule per piece so the rollouts run in parallel
+  and an interrupted round keeps what finished: rule ``dagger_rollouts`` (round r, task t,
+  :func:`dagger_rollouts`) lets the checkpoint after r rounds drive the env on the fresh
+  placements ``train.dagger.placements`` (LIBERO's sampler, as the demos; scenes neighbouring a
+  benchmark init state are left out) while the expert labels each visited state; rule
+  ``train_dagger`` (:func:`train_dagger`) continues that checkpoint on the demo frames plus every
+  DAgger file so far for ``train.dagger.steps`` steps at ``train.dagger.lr``. Checkpoints:
+  ``stages/bc.pt`` (BC, :func:`train_policy`), ``stages/round{r}.pt``; rule ``train_policy``
+  publishes the last as ``policy.pt`` (:func:`publish_policy`).
 """
 from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import asdict
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -89,7 +96,10 @@ def _augment(images: np.ndarray, shift: int, rng: np.random.Generator) -> np.nda
 class Trainer:
     """Holds the policy, the optimiser and the data set of one training run."""
 
-    def __init__(self, cfg: dict, demo_paths: Sequence[str], progress: bool = True):
+    def __init__(self, cfg: dict, demo_paths: Sequence[str], progress: bool = True,
+                 init_from: Optional[str | Path] = None, stream: tuple = ()):
+        """``init_from``: a checkpoint whose weights the model starts from (a DAgger round);
+        ``stream``: extra keys of the batch-order seed ``SeedSequence([seed, *stream, epoch])``."""
         tcfg = cfg["train"]
         self.cfg, self.tcfg, self.progress = cfg, tcfg, progress
         self.seed = int(tcfg["seed"])
@@ -114,6 +124,15 @@ class Trainer:
         self.images = data["images"]
         self.instructions = list(data["instructions"])
         self.labels = self._bins(data["actions"])
+        if init_from is not None:
+            prev = MiniVLA.load(init_from)
+            if asdict(prev.model.cfg) != asdict(self.policy.model.cfg):
+                raise ValueError(f"train: {init_from} has another architecture than train.model")
+            same = np.allclose(prev.norm.q01, self.policy.norm.q01) and np.allclose(prev.norm.q99, self.policy.norm.q99)
+            if not same:
+                raise ValueError(f"train: {init_from} was trained on other demonstrations (its action norm differs)")
+            self.policy.model.load_state_dict(prev.model.state_dict())
+        self.stream = tuple(int(k) for k in stream)
         self.model = self.policy.model
         decay = [p for n, p in self.model.named_parameters() if p.ndim >= 2]
         other = [p for n, p in self.model.named_parameters() if p.ndim < 2]
@@ -153,8 +172,10 @@ class Trainer:
         t = (step - warm) / max(1, total - warm)
         return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
-    def train_steps(self, n_steps: int, total: Optional[int] = None, desc: str = "train") -> None:
-        """Run ``n_steps`` optimiser steps (epochs restart as needed)."""
+    def train_steps(self, n_steps: int, total: Optional[int] = None, desc: str = "train",
+                    lr: Optional[float] = None) -> None:
+        """Run ``n_steps`` optimiser steps (epochs restart as needed); ``lr``: a constant rate
+        instead of the warm-up + cosine schedule over ``total`` steps."""
         total = total or n_steps
         groups: dict = {}
         for i, s in enumerate(self.instructions):
@@ -170,12 +191,12 @@ class Trainer:
         self.model.train()
         done = 0
         while done < n_steps:
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.epoch]))
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed, *self.stream, self.epoch]))
             for idx in _batches(groups, int(self.tcfg["batch"]), rng, mixed=self.tcfg["batches"] == "mixed"):
                 if done >= n_steps:
                     break
                 for g in self.opt.param_groups:
-                    g["lr"] = self.lr_at(self.step, total)
+                    g["lr"] = self.lr_at(self.step, total) if lr is None else lr
                 img = torch.from_numpy(_augment(self.images[idx], shift, rng))
                 bins = torch.from_numpy(self.labels[idx])
                 prop = torch.from_numpy(self.proprio[idx]) if self.use_proprio else None
@@ -207,92 +228,166 @@ class Trainer:
         self.model.eval()
 
 
-def dagger_round(trainer: Trainer, cfg: dict, tasks: Sequence[int], round_i: int) -> dict:
-    """The policy acts; the expert labels every visited state. Returns the round's summary."""
+def dagger_rollouts(cfg: dict, ckpt: str | Path, task: int, round_i: int, out: str | Path,
+                    progress: bool = True) -> dict:
+    """One DAgger round's rollouts of one task: the checkpoint ``ckpt`` drives the env on the
+    fresh placements ``train.dagger.placements`` (LIBERO's sampler, as the demos; a scene
+    neighbouring a benchmark init state is left out), the expert labels every visited state.
+
+    Writes ``out`` (npz): ``images`` (n, S, S, 3) uint8 as the policy saw them, ``actions``
+    (n, 7) the expert's labels, ``proprio`` (n, 11) the raw robot states, ``episode`` (n,) the
+    placement seed of each frame, ``instruction``, ``task``, ``round``, ``reset`` / ``success``
+    per rolled-out scene, ``skipped`` (the placement seeds left out). Returns the summary."""
     from earlywarn.collect.env import IMAGE_KEY, LiberoEnv
     from earlywarn.training.expert import ScriptedExpert
     from earlywarn.policies.minivla.policy import prepare_image, proprio_from_obs
     from earlywarn.collect.placement import PlacementError, benchmark_spacing, check_fresh
 
     dcfg = cfg["train"]["dagger"]
-    size = trainer.model.cfg.image_size
-    a, b = dcfg["placements"]
-    imgs, acts, instr, props = [], [], [], []
-    succ = n = skipped = 0
+    torch.set_num_threads(1)
+    policy = MiniVLA.load(ckpt)
+    size = policy.model.cfg.image_size
+    a, b = (int(v) for v in dcfg["placements"])
+    imgs, acts, props, eps = [], [], [], []
+    resets, succ, skipped = [], [], []
     bar = None
-    if trainer.progress:
+    if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(tasks) * (int(b) - int(a)), desc=f"dagger {round_i} rollouts", unit="ep")
-    for task in tasks:
-        with LiberoEnv(cfg, task, placement="fresh") as env:
-            spacing = benchmark_spacing(env.init_states, env.nq)
-            ex = None
-            for r in range(int(a), int(b)):
-                obs = env.reset(r, int(dcfg["seed"]) + round_i)
-                try:
-                    check_fresh(env.placement_state, env.init_states, env.nq,
-                                where=f"dagger: task {task} placement seed {r}", spacing=spacing)
-                except PlacementError:
-                    skipped += 1
-                    if bar is not None:
-                        bar.update(1)
-                    continue
-                ex = ScriptedExpert(env.inner, task) if ex is None else ex
-                ex.reset(env.inner)
-                for _ in range(int(dcfg["max_steps"])):
-                    im = prepare_image(obs[IMAGE_KEY], size)
-                    props.append(proprio_from_obs(obs))     # recorded whatever the model reads
-                    state = trainer.policy.state_from_obs(obs)   # what the rollout stage passes
-                    imgs.append(im)
-                    acts.append(ex.act(obs))
-                    instr.append(env.task.instruction)
-                    obs, _, _, _ = env.step(trainer.policy.act(im, env.task.instruction, state))
-                    if env.check_success():
-                        succ += 1
-                        break
-                n += 1
+        bar = tqdm(total=b - a, desc=f"dagger {round_i} task {task}", unit="ep")
+    with LiberoEnv(cfg, task, placement="fresh") as env:
+        spacing = benchmark_spacing(env.init_states, env.nq)
+        ex = None
+        for r in range(a, b):
+            obs = env.reset(r, int(dcfg["seed"]) + round_i)
+            try:
+                check_fresh(env.placement_state, env.init_states, env.nq,
+                            where=f"dagger: task {task} placement seed {r}", spacing=spacing)
+            except PlacementError:
+                skipped.append(r)
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(task=task, successes=succ)
+                continue
+            ex = ScriptedExpert(env.inner, task) if ex is None else ex
+            ex.reset(env.inner)
+            ok = False
+            for _ in range(int(dcfg["max_steps"])):
+                im = prepare_image(obs[IMAGE_KEY], size)
+                props.append(proprio_from_obs(obs))       # recorded whatever the model reads
+                state = policy.state_from_obs(obs)        # what the rollout stage passes
+                imgs.append(im)
+                acts.append(ex.act(obs))
+                eps.append(r)
+                obs, _, _, _ = env.step(policy.act(im, env.task.instruction, state))
+                if env.check_success():
+                    ok = True
+                    break
+            resets.append(r)
+            succ.append(ok)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(successes=int(sum(succ)))
+        instruction = env.task.instruction
     if bar is not None:
         bar.close()
-    trainer.add_frames(np.stack(imgs), np.asarray(acts), instr, np.asarray(props, np.float64))
-    return {"round": round_i, "episodes": n, "skipped": skipped, "successes": succ, "frames": len(acts)}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.stem + ".tmp.npz")
+    np.savez(tmp, images=np.stack(imgs) if imgs else np.zeros((0, size, size, 3), np.uint8),
+             actions=np.asarray(acts, np.float32).reshape(-1, N_ACTION),
+             proprio=np.asarray(props, np.float32).reshape(len(props), -1),
+             episode=np.asarray(eps, np.int64), instruction=np.asarray(instruction),
+             task=np.asarray(int(task)), round=np.asarray(int(round_i)),
+             reset=np.asarray(resets, np.int64), success=np.asarray(succ, bool),
+             skipped=np.asarray(skipped, np.int64), checkpoint_sha256=np.asarray(policy.sha256))
+    tmp.replace(out)
+    return {"round": int(round_i), "task": int(task), "episodes": len(resets), "skipped": len(skipped),
+            "successes": int(sum(succ)), "frames": len(acts)}
 
 
-def train_policy(cfg: dict, demo_paths: Sequence[str], out: str | Path, prov_out: str | Path | None = None,
-                 progress: bool = True) -> dict:
-    """Train from the demo files and write the checkpoint (+ provenance). Returns a summary."""
+def load_dagger(paths: Sequence[str | Path]) -> dict:
+    """Concatenate DAgger rollout files → images, actions, proprio, instructions per frame."""
+    imgs, acts, props, instr = [], [], [], []
+    for p in paths:
+        with np.load(p) as z:
+            n = len(z["actions"])
+            imgs.append(z["images"])
+            acts.append(z["actions"])
+            props.append(z["proprio"].astype(np.float64))
+            instr += [str(z["instruction"])] * n
+    return {"images": np.concatenate(imgs), "actions": np.concatenate(acts).astype(np.float64),
+            "proprio": np.concatenate(props), "instructions": instr}
+
+
+def _write(trainer: "Trainer", cfg: dict, inputs: Sequence[str], out, prov_out, rule: str, t0: float,
+           more: Optional[dict] = None) -> dict:
+    """Save the trainer's checkpoint (+ its provenance record); returns the summary."""
     from earlywarn import provenance
     from earlywarn.config import subset
 
-    t0 = time.time()
-    tcfg = cfg["train"]
-    demo_paths = [str(p) for p in demo_paths]
-    trainer = Trainer(cfg, demo_paths, progress=progress)
-    n_bc = int(tcfg["steps"])
-    trainer.train_steps(n_bc, desc="train bc")
-    rounds = []
-    tasks = list(cfg["env"]["tasks"])
-    for r in range(int(tcfg["dagger"]["rounds"])):
-        rounds.append(dagger_round(trainer, cfg, tasks, r))
-        trainer.train_steps(int(tcfg["dagger"]["steps"]), desc=f"train dagger {r}")
     extra = {"train_config": subset(cfg, ["train", "demos", "env.tasks", "env.camera_size", "env.render"]),
-             "demo_sha256": {Path(p).name: _sha256(p) for p in demo_paths},
+             "demo_sha256": {Path(p).name: _sha256(p) for p in inputs},
              "steps": trainer.step, "final_loss": trainer.history[-1] if trainer.history else None}
     sha = trainer.policy.save(out, extra=extra)
     summary = {"sha256": sha, "steps": trainer.step, "frames": int(len(trainer.labels)),
                "loss_first": trainer.history[0], "loss_last_50": float(np.mean(trainer.history[-50:])),
-               "dagger": rounds, "wall_s": round(time.time() - t0, 1),
+               **(more or {}), "wall_s": round(time.time() - t0, 1),
                "n_params": int(sum(p.numel() for p in trainer.model.parameters()))}
     if prov_out is not None:
-        rec = provenance.collect(config_subset=extra["train_config"], inputs=demo_paths,
-                                 rule="train_policy",
-                                 extra={"output": str(out), "output_sha256": sha, "seed": int(tcfg["seed"]),
-                                        "torch_threads": int(tcfg["threads"]), "summary": summary,
+        rec = provenance.collect(config_subset=extra["train_config"], inputs=list(inputs), rule=rule,
+                                 extra={"output": str(out), "output_sha256": sha, "seed": int(cfg["train"]["seed"]),
+                                        "torch_threads": int(cfg["train"]["threads"]), "summary": summary,
                                         "loss_every_50": trainer.history[::50]})
         provenance.write_json(prov_out, rec)
     return summary
+
+
+def train_policy(cfg: dict, demo_paths: Sequence[str], out: str | Path, prov_out: str | Path | None = None,
+                 progress: bool = True) -> dict:
+    """Behaviour cloning: train from the demo files and write the checkpoint (+ provenance).
+    Returns a summary. (DAgger rounds continue from it: :func:`train_dagger`.)"""
+    t0 = time.time()
+    demo_paths = [str(p) for p in demo_paths]
+    trainer = Trainer(cfg, demo_paths, progress=progress)
+    trainer.train_steps(int(cfg["train"]["steps"]), desc="train bc")
+    return _write(trainer, cfg, demo_paths, out, prov_out, "train_bc", t0)
+
+
+def train_dagger(cfg: dict, prev_ckpt: str | Path, demo_paths: Sequence[str], dagger_paths: Sequence[str],
+                 round_i: int, out: str | Path, prov_out: str | Path | None = None, progress: bool = True) -> dict:
+    """DAgger round ``round_i``'s training: the checkpoint ``prev_ckpt`` (the one that drove the
+    round's rollouts) continues on the demo frames plus every DAgger file so far, for
+    ``train.dagger.steps`` steps at the constant rate ``train.dagger.lr`` (a fresh AdamW).
+    The action and proprio normalisers stay those of the demos (checked against ``prev_ckpt``)."""
+    t0 = time.time()
+    demo_paths, dagger_paths = [str(p) for p in demo_paths], [str(p) for p in dagger_paths]
+    trainer = Trainer(cfg, demo_paths, progress=progress, init_from=prev_ckpt, stream=(100 + int(round_i),))
+    d = load_dagger(dagger_paths)
+    trainer.add_frames(d["images"], d["actions"], d["instructions"], d["proprio"])
+    dcfg = cfg["train"]["dagger"]
+    trainer.train_steps(int(dcfg["steps"]), desc=f"train dagger {round_i}", lr=float(dcfg["lr"]))
+    return _write(trainer, cfg, demo_paths + dagger_paths + [str(prev_ckpt)], out, prov_out, "train_dagger", t0,
+                  {"round": int(round_i), "dagger_frames": int(len(d["actions"]))})
+
+
+def publish_policy(ckpt: str | Path, prov: str | Path, out: str | Path, prov_out: str | Path) -> str:
+    """Copy the last stage's checkpoint to ``out`` and its provenance record to ``prov_out``
+    (naming the stage file it came from). Returns the sha256."""
+    import json
+
+    from earlywarn import provenance
+
+    raw = Path(ckpt).read_bytes()
+    sha = hashlib.sha256(raw).hexdigest()
+    rec = json.loads(Path(prov).read_text())
+    if rec.get("output_sha256") != sha:
+        raise ValueError(f"train_policy: {ckpt} does not match its provenance {prov} (sha256)")
+    rec.update(output=str(out), stage_checkpoint=str(ckpt))
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_bytes(raw)
+    tmp.replace(out)
+    provenance.write_json(prov_out, rec)
+    return sha
 
 
 def main(argv=None) -> int:
