@@ -49,10 +49,10 @@ def test_same_seed_same_checkpoint_bytes(demo_files, tmp_path):
     cfg = _tiny_cfg()
     a = train_policy(cfg, demo_files, tmp_path / "a.pt", tmp_path / "a.prov.json", progress=False)
     # the rule's entry point: same bytes, summary in the rule's log
-    stages.train_policy(cfg, demo_files, tmp_path / "b.pt", tmp_path / "b.prov.json", tmp_path / "log" / "train.log")
+    stages.train_bc(cfg, demo_files, tmp_path / "b.pt", tmp_path / "b.prov.json", tmp_path / "log" / "train.log")
     assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
     logged = (tmp_path / "log" / "train.log").read_text()
-    b = json.loads(logged.split("train: ", 1)[1].splitlines()[0])
+    b = json.loads(logged.split("train_bc: ", 1)[1].splitlines()[0])
     assert b["sha256"] == hashlib.sha256((tmp_path / "b.pt").read_bytes()).hexdigest()
     assert a["sha256"] == b["sha256"] and a["steps"] == 4
     cfg2 = _tiny_cfg()
@@ -105,13 +105,53 @@ def test_only_success_dropping_everything_is_one_line_error(tmp_path):
 
 @pytest.mark.libero
 def test_dagger_round_adds_expert_labelled_policy_states(demo_files, tmp_path):
-    """One DAgger round in a real LIBERO scene: the policy drives, every visited state joins
-    the data set with the expert's label, then training continues."""
-    cfg = _tiny_cfg(steps=2, dagger={"rounds": 1, "placements": [1500, 1501], "max_steps": 3, "steps": 2, "seed": 21})
+    """One DAgger round in a real LIBERO scene: the BC checkpoint drives, every visited state is
+    written with the expert's label, then train_dagger continues that checkpoint on demos + those
+    frames (and refuses a checkpoint trained on other demonstrations)."""
+    import torch
+
+    from earlywarn.training.train import Trainer, dagger_rollouts, train_dagger
+
+    cfg = _tiny_cfg(steps=2, dagger={"rounds": 1, "placements": [1500, 1501], "max_steps": 3, "steps": 2,
+                                     "seed": 21, "lr": 1e-3})
     cfg["env"]["tasks"] = [4]
-    s = train_policy(cfg, demo_files, tmp_path / "d.pt", None, progress=False)
-    assert s["dagger"] == [{"round": 0, "episodes": 1, "skipped": 0, "successes": 0, "frames": 3}]
-    assert s["frames"] == 2 * 12 + 3 and s["steps"] == 4
+    train_policy(cfg, demo_files, tmp_path / "bc.pt", None, progress=False)
+    s = dagger_rollouts(cfg, tmp_path / "bc.pt", 4, 0, tmp_path / "dagger0_task4.npz", progress=False)
+    assert s == {"round": 0, "task": 4, "episodes": 1, "skipped": 0, "successes": 0, "frames": 3}
+    z = np.load(tmp_path / "dagger0_task4.npz")
+    assert z["images"].shape == (3, 32, 32, 3) and z["images"].std() > 0      # rendered scenes
+    assert z["actions"].shape == (3, 7) and z["proprio"].shape == (3, 11)
+    assert z["reset"].tolist() == [1500] and z["episode"].tolist() == [1500] * 3
+    assert str(z["checkpoint_sha256"]) == MiniVLA.load(tmp_path / "bc.pt").sha256
+    assert str(z["instruction"]) == INSTR[1]                 # LIBERO-10 task 4's
+    # the round's trainer starts from the BC weights, not from a fresh init
+    t = Trainer(cfg, demo_files, progress=False, init_from=tmp_path / "bc.pt")
+    bc = MiniVLA.load(tmp_path / "bc.pt").model.state_dict()
+    assert all(torch.equal(v, bc[k]) for k, v in t.model.state_dict().items())
+    d = train_dagger(cfg, tmp_path / "bc.pt", demo_files, [tmp_path / "dagger0_task4.npz"], 0,
+                     tmp_path / "round1.pt", tmp_path / "round1.prov.json", progress=False)
+    assert d["frames"] == 2 * 12 + 3 and d["dagger_frames"] == 3 and d["steps"] == 2 and d["round"] == 0
+    assert d["sha256"] != MiniVLA.load(tmp_path / "bc.pt").sha256
+    prov = json.loads((tmp_path / "round1.prov.json").read_text())
+    assert str(tmp_path / "bc.pt") in prov["inputs"] and prov["rule"] == "train_dagger"
+    with pytest.raises(ValueError, match="other demonstrations"):
+        train_dagger(cfg, tmp_path / "bc.pt", demo_files[:1], [tmp_path / "dagger0_task4.npz"], 0,
+                     tmp_path / "bad.pt", None, progress=False)
+    assert not (tmp_path / "bad.pt").exists()
+
+
+def test_publish_refuses_a_checkpoint_that_is_not_its_provenance(demo_files, tmp_path):
+    from earlywarn.training.train import publish_policy
+
+    cfg = _tiny_cfg(steps=2)
+    s = train_policy(cfg, demo_files, tmp_path / "bc.pt", tmp_path / "bc.prov.json", progress=False)
+    assert publish_policy(tmp_path / "bc.pt", tmp_path / "bc.prov.json", tmp_path / "p.pt", tmp_path / "p.json") == s["sha256"]
+    assert (tmp_path / "p.pt").read_bytes() == (tmp_path / "bc.pt").read_bytes()
+    assert json.loads((tmp_path / "p.json").read_text())["stage_checkpoint"] == str(tmp_path / "bc.pt")
+    (tmp_path / "bc.pt").write_bytes(b"x" + (tmp_path / "bc.pt").read_bytes())
+    with pytest.raises(ValueError, match="does not match its provenance"):
+        publish_policy(tmp_path / "bc.pt", tmp_path / "bc.prov.json", tmp_path / "q.pt", tmp_path / "q.json")
+    assert not (tmp_path / "q.pt").exists()
 
 
 def test_image_only_model_and_demos_without_proprio(tmp_path):
@@ -136,7 +176,8 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     """``snakemake results/policy/minivla/policy.pt`` on a tiny config in real LIBERO: the demos
     of task 4 are recorded from fresh placements as demos.shards = 2 files (placement seeds
     1000, 1002 | 1001), each with proprio and the scene it started from, which is no benchmark
-    init state nor a neighbour of one, and train_policy trains a proprio checkpoint from both."""
+    init state nor a neighbour of one; train_bc trains a proprio checkpoint from both, one DAgger
+    round (rules dagger_rollouts, train_dagger) continues it, and train_policy publishes that."""
     import os
     import subprocess
     import sys
@@ -147,7 +188,8 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     root = Path(__file__).resolve().parents[2]
     cfg = {"env": {"tasks": [4], "num_steps_wait": 2},
            "demos": {"placements": [1000, 1003], "stride": 1, "shards": 2, "max_steps": 6},
-           "train": {"steps": 3, "batch": 4, "warmup": 1, "threads": 1, "dagger": {"rounds": 0}, "only_success": False,
+           "train": {"steps": 3, "batch": 4, "warmup": 1, "threads": 1, "only_success": False,
+                     "dagger": {"rounds": 1, "placements": [1500, 1501], "max_steps": 2, "steps": 2},
                      "model": {"image_size": 32, "enc_channels": [8, 16], "hidden": 32, "intermediate": 48,
                                "layers": 2, "heads": 2}}}
     (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(cfg))
@@ -183,7 +225,12 @@ def test_policy_stage_dag_demos_in_parts_then_train(tmp_path):
     pol = MiniVLA.load(d / "policy.pt")
     assert pol.uses_state and pol.image_size == 32
     prov = json.loads((d / "policy.prov.json").read_text())
-    assert prov["output_sha256"] == pol.sha256 and len(prov["inputs"]) == 2
+    assert (d / "policy.pt").read_bytes() == (d / "stages" / "round1.pt").read_bytes()
+    assert prov["output_sha256"] == pol.sha256 and prov["stage_checkpoint"].endswith("stages/round1.pt")
+    assert {Path(p).name for p in prov["inputs"]} == {"task4_part0.npz", "task4_part1.npz", "dagger0_task4.npz", "bc.pt"}
+    dg = np.load(d / "stages" / "dagger0_task4.npz")
+    assert dg["reset"].tolist() == [1500] and len(dg["actions"]) == 2
+    assert str(dg["checkpoint_sha256"]) == MiniVLA.load(d / "stages" / "bc.pt").sha256
 
 
 def test_mixed_batches_cover_every_frame_and_mix_instructions():

@@ -844,7 +844,7 @@ properties:
         minimum: 1
         default: 360
   train:
-    description: behaviour cloning of the mini-VLA (rule train_policy)
+    description: behaviour cloning (rule train_bc) and DAgger rounds (rules dagger_rollouts, train_dagger) of the mini-VLA
     type: object
     additionalProperties: false
     default: {}
@@ -991,6 +991,13 @@ properties:
             type: number
             exclusiveMinimum: 0
             default: 0.0001
+          gripper_labels:
+            description: >-
+              expert: a DAgger frame trains all 7 tokens on the expert's labels; none: its gripper
+              token carries no loss (the expert's open/close on a state the policy reached
+              contradicts the finger state the policy itself caused; docs/policy.md)
+            enum: [expert, none]
+            default: expert
   paper:
     description: what the paper tables and figures show
     type: object

@@ -124,6 +124,7 @@ class Trainer:
         self.images = data["images"]
         self.instructions = list(data["instructions"])
         self.labels = self._bins(data["actions"])
+        self.token_weight = np.ones(self.labels.shape, np.float32)   # (N, 7): which tokens train
         if init_from is not None:
             prev = MiniVLA.load(init_from)
             if asdict(prev.model.cfg) != asdict(self.policy.model.cfg):
@@ -149,9 +150,14 @@ class Trainer:
         return action_to_bins(self.policy.norm.normalize(actions))
 
     def add_frames(self, images: np.ndarray, actions: np.ndarray, instructions: list,
-                   proprio: Optional[np.ndarray] = None) -> None:
+                   proprio: Optional[np.ndarray] = None, train_gripper: bool = True) -> None:
         """Append frames: (n, S, S, 3) uint8 images, (n, 7) expert actions, n instructions and,
-        for a proprio model, the (n, 11) raw robot states."""
+        for a proprio model, the (n, 11) raw robot states. ``train_gripper=False``: the frames'
+        gripper token carries no loss (only their 6 arm tokens train)."""
+        w = np.ones((len(actions), N_ACTION), np.float32)
+        if not train_gripper:
+            w[:, 6] = 0.0
+        self.token_weight = np.concatenate([self.token_weight, w])
         if self.use_proprio:
             self.proprio = np.concatenate([self.proprio, self.policy.proprio_norm.normalize(proprio)])
         else:
@@ -207,7 +213,14 @@ class Trainer:
                 else:
                     prompts = [self._prompt_ids(self.instructions[i])[None] for i in idx]
                     logits = self.model.forward_train_rows(img, prompts, bins + off, prop)[..., off:]
-                loss = torch.nn.functional.cross_entropy(logits.reshape(-1, N_BINS), bins.reshape(-1))
+                w = self.token_weight[idx]
+                if w.min() == 1.0:
+                    loss = torch.nn.functional.cross_entropy(logits.reshape(-1, N_BINS), bins.reshape(-1))
+                else:
+                    ce = torch.nn.functional.cross_entropy(logits.reshape(-1, N_BINS), bins.reshape(-1),
+                                                           reduction="none")
+                    wt = torch.from_numpy(w.reshape(-1))
+                    loss = (ce * wt).sum() / wt.sum()
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
@@ -362,8 +375,9 @@ def train_dagger(cfg: dict, prev_ckpt: str | Path, demo_paths: Sequence[str], da
     demo_paths, dagger_paths = [str(p) for p in demo_paths], [str(p) for p in dagger_paths]
     trainer = Trainer(cfg, demo_paths, progress=progress, init_from=prev_ckpt, stream=(100 + int(round_i),))
     d = load_dagger(dagger_paths)
-    trainer.add_frames(d["images"], d["actions"], d["instructions"], d["proprio"])
     dcfg = cfg["train"]["dagger"]
+    trainer.add_frames(d["images"], d["actions"], d["instructions"], d["proprio"],
+                       train_gripper=dcfg["gripper_labels"] == "expert")
     trainer.train_steps(int(dcfg["steps"]), desc=f"train dagger {round_i}", lr=float(dcfg["lr"]))
     return _write(trainer, cfg, demo_paths + dagger_paths + [str(prev_ckpt)], out, prov_out, "train_dagger", t0,
                   {"round": int(round_i), "dagger_frames": int(len(d["actions"]))})
