@@ -252,3 +252,42 @@ def test_per_instruction_batches_still_train(demo_files, tmp_path):
     a = train_policy(cfg, demo_files, tmp_path / "a.pt", None, progress=False)
     b = train_policy(_tiny_cfg(), demo_files, tmp_path / "b.pt", None, progress=False)
     assert a["sha256"] != b["sha256"] and np.isfinite(a["loss_last_50"])
+
+
+def _dagger_file(path, demo, flip_gripper=False):
+    """A DAgger-shaped file made from a demo file's frames (no simulator needed)."""
+    z = np.load(demo)
+    acts = z["actions"].copy()
+    if flip_gripper:
+        acts[:, 6] *= -1
+    n = len(acts)
+    np.savez(path, images=z["images"], actions=acts, proprio=z["proprio"], episode=np.full(n, 1500),
+             instruction=z["instruction"], task=z["task"], round=np.asarray(0), reset=np.array([1500]),
+             success=np.array([False]), skipped=np.zeros(0, np.int64), checkpoint_sha256=np.asarray(""))
+    return str(path)
+
+
+def test_dagger_gripper_labels_none_ignores_the_experts_gripper(demo_files, tmp_path):
+    """train.dagger.gripper_labels: none — the DAgger frames' gripper labels carry no loss, so
+    flipping them all gives the same weights; with 'expert' they change them. (The bytes differ
+    anyway: the checkpoint records the sha256 of every input file.)"""
+    import torch
+
+    from earlywarn.training.train import train_dagger
+
+    cfg = _tiny_cfg(steps=2, dagger={"rounds": 1, "steps": 3, "lr": 1e-3, "gripper_labels": "none"})
+    train_policy(cfg, demo_files, tmp_path / "bc.pt", None, progress=False)
+    a = _dagger_file(tmp_path / "a.npz", demo_files[1])
+    b = _dagger_file(tmp_path / "b.npz", demo_files[1], flip_gripper=True)
+    out = {}
+    for mode in ("none", "expert"):
+        cfg["train"]["dagger"]["gripper_labels"] = mode
+        for name, f in (("a", a), ("b", b)):
+            train_dagger(cfg, tmp_path / "bc.pt", demo_files, [f], 0, tmp_path / f"{mode}{name}.pt", None,
+                         progress=False)
+            out[mode, name] = MiniVLA.load(tmp_path / f"{mode}{name}.pt").model.state_dict()
+
+    def same(x, y):
+        return all(torch.equal(x[k], y[k]) for k in x)
+    assert same(out["none", "a"], out["none", "b"])
+    assert not same(out["expert", "a"], out["expert", "b"]) and not same(out["none", "a"], out["expert", "a"])
