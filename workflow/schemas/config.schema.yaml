@@ -956,7 +956,7 @@ properties:
           rounds:
             description: >-
               DAgger rounds after BC, each one rule dagger_rollouts per task (in parallel) and one
-              train_dagger job (2026-12-16, task 4 only: BC alone 7/10, after one round 0/10)
+              train_dagger job (off: one round made the five-task policy worse, 14/44 -> 6/44 on fresh placements, 2026-12-17, docs/policy.md)
             type: integer
             minimum: 0
             default: 0

@@ -1,0 +1,91 @@
+"""Control (and variants) of a DAgger round: continue a checkpoint on the demo frames only, or
+on the demos plus given DAgger files cut to their first ``--first`` frames per episode, exactly
+as rule ``train_dagger`` continues it (fresh AdamW, constant ``train.dagger.lr``, mixed batches,
+``train.dagger.steps`` steps, batch-order stream 100 + round), then roll it out like rule
+``dagger_rollouts`` of the next round (same placements, same seed) for every task.
+
+    MUJOCO_GL=egl python benchmarks/dagger_control.py --from results/policy/minivla/stages/bc.pt \
+        --demos results/policy/minivla/demos/*.npz --out control/ --config-set train.dagger.steps=2000
+
+Writes ``control.pt`` (+ ``.prov.json``) and ``control_task{t}.npz`` under ``--out`` and prints one
+JSON line per step. Tasks run in ``--jobs`` processes (one core each).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+
+def _roll(args):
+    cfg, ck, task, round_i, out = args
+    from earlywarn.training.train import dagger_rollouts
+
+    return dagger_rollouts(cfg, ck, task, round_i, out, progress=False)
+
+
+def main(argv=None) -> int:
+    import yaml
+
+    from earlywarn.config import load_config
+    from earlywarn.training.train import Trainer, _write
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--from", dest="init", required=True, help="checkpoint to continue (a round's input)")
+    ap.add_argument("--demos", nargs="+", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--dagger", nargs="*", default=[], help="DAgger files to add (default: none, the control)")
+    ap.add_argument("--first", type=int, default=None, help="keep at most this many frames of each DAgger episode")
+    ap.add_argument("--round", type=int, default=0, help="the DAgger round being controlled (default 0)")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--config-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a dotted config override, e.g. train.dagger.steps=2000")
+    ap.add_argument("--jobs", type=int, default=2)
+    a = ap.parse_args(argv)
+    over: dict = {}
+    for kv in a.config_set:
+        k, v = kv.split("=", 1)
+        d = over
+        *head, last = k.split(".")
+        for h in head:
+            d = d.setdefault(h, {})
+        d[last] = yaml.safe_load(v)
+    cfg = load_config(a.config, overrides=over)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dcfg = cfg["train"]["dagger"]
+    t0 = time.time()
+    tr = Trainer(cfg, a.demos, progress=True, init_from=a.init, stream=(100 + a.round,))
+    added = 0
+    if a.dagger:
+        import numpy as np
+
+        from earlywarn.training.train import load_dagger
+
+        d = load_dagger(a.dagger)
+        ep = np.concatenate([np.load(f)["episode"] + 10**6 * i for i, f in enumerate(a.dagger)])
+        keep = np.ones(len(ep), bool)
+        if a.first is not None:
+            _, start = np.unique(ep, return_index=True)
+            first_of = dict(zip(np.unique(ep).tolist(), start.tolist()))
+            pos = np.arange(len(ep)) - np.array([first_of[e] for e in ep.tolist()])
+            keep = pos < a.first
+        tr.add_frames(d["images"][keep], d["actions"][keep], [s for s, k in zip(d["instructions"], keep) if k],
+                      d["proprio"][keep], train_gripper=dcfg["gripper_labels"] == "expert")
+        added = int(keep.sum())
+        print(json.dumps({"dagger_frames": added, "of": int(len(keep))}), flush=True)
+    tr.train_steps(int(dcfg["steps"]), desc="control", lr=float(dcfg["lr"]))
+    ck = out / "control.pt"
+    print(json.dumps(_write(tr, cfg, list(a.demos) + list(a.dagger) + [a.init], ck, out / "control.prov.json",
+                            "dagger_control", t0, {"dagger_frames": added, "first": a.first})), flush=True)
+    jobs = [(cfg, str(ck), int(t), a.round + 1, str(out / f"control_task{t}.npz")) for t in cfg["env"]["tasks"]]
+    with ProcessPoolExecutor(a.jobs) as ex:
+        for s in ex.map(_roll, jobs):
+            print(json.dumps(s), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
