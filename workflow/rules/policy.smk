@@ -93,5 +93,9 @@ rule train_policy:
         prov=f"{POLICY_DIR}/policy.prov.json",
     log:
         f"{LOGS}/policy/train_policy.log",
+    threads: 1
+    resources:
+        mem_mb=500,
+        runtime=5,
     run:
         stages.train_policy(input.ckpt, input.prov, output.ckpt, output.prov, log[0])
