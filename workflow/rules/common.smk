@@ -67,6 +67,8 @@ DAGGER = f"{POLICY_STAGES}/dagger{{round}}_task{{task}}.npz"
 def policy_stage(rounds):
     """The training checkpoint after ``rounds`` DAgger rounds (0: behaviour cloning)."""
     return f"{POLICY_STAGES}/bc.pt" if int(rounds) == 0 else f"{POLICY_STAGES}/round{int(rounds)}.pt"
+
+
 PAPER = "paper_outputs"
 LOGS = "logs"
 OFFLINE_LOGS = f"{LOGS}/offline/{POLICY}/K{{k}}"
