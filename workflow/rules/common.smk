@@ -60,6 +60,7 @@ AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
 AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
+DEMO_FILES = expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"]))   # what BC and DAgger read
 POLICY_STAGES = f"{POLICY_DIR}/stages"
 DAGGER = f"{POLICY_STAGES}/dagger{{round}}_task{{task}}.npz"
 

@@ -26,7 +26,7 @@ rule demos:
 
 rule train_bc:
     input:
-        demos=expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"])),
+        demos=DEMO_FILES,
         code=code("earlywarn.training.train", skip=BOOKKEEPING),
     output:
         ckpt=f"{POLICY_STAGES}/bc.pt",
@@ -65,7 +65,7 @@ rule dagger_rollouts:
 rule train_dagger:
     input:
         prev=lambda w: policy_stage(int(w.next) - 1),
-        demos=expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"])),
+        demos=DEMO_FILES,
         dagger=lambda w: expand(DAGGER, round=range(int(w.next)), task=EW["env"]["tasks"]),
         code=code("earlywarn.training.train", skip=BOOKKEEPING),
     output:
