@@ -947,6 +947,18 @@ properties:
             description: one robot-state token (eef pose + finger joints) after the image patches; false = image only, as OpenVLA
             type: boolean
             default: true
+          keypoints:
+            description: >-
+              K > 0: one keypoint token after the image patches, the expected (x, y) of K spatial-softmax
+              maps of an encoder stage's output (docs/policy.md); 0 = none
+            type: integer
+            minimum: 0
+            default: 0
+          keypoint_stage:
+            description: 0-based encoder stage whose output map the keypoints are read from (2 = the 16 x 16 map at 128 px)
+            type: integer
+            minimum: 0
+            default: 2
       dagger:
         description: DAgger rounds after behaviour cloning (off by default; docs/policy.md)
         type: object

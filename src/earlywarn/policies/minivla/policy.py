@@ -3,8 +3,9 @@
 Architecture (all from scratch)::
 
     image (S, S, 3) uint8 ─► CNN encoder ─► (P, C) patch features ─► MLP projector ─► (P, H)
+    encoder stage map ─► spatial soft-argmax ─► (2K,) ─► MLP ─► (1, H) keypoint token  [only if config.keypoints]
     robot state (11,) ─► normalise ─► MLP ─► (1, H) proprio token    [only if config.proprio]
-    <s> + patch embeddings [+ proprio token] + prompt-token embeddings
+    <s> + patch embeddings [+ keypoint token] [+ proprio token] + prompt-token embeddings
     ─► LlamaForCausalLM (``language_model``)
     ─► 7 action tokens, greedy, with the KV cache (7 decoding passes) ─► 256-bin centres
     ─► un-normalised 6 arm dims, gripper binarised to ±1
@@ -76,6 +77,8 @@ class MiniVLAConfig:
     vocab_size: int = 0            # filled from the tokenizer
     max_positions: int = 256
     proprio: bool = False          # one proprio token after the patches (PROPRIO_KEYS)
+    keypoints: int = 0             # K > 0: one spatial-softmax keypoint token after the patches
+    keypoint_stage: int = 2        # the encoder stage whose output map the keypoints are read from
 
     @property
     def n_patches(self) -> int:
@@ -101,6 +104,35 @@ class ImageEncoder(nn.Module):
         f = self.net((x - self.mean) / self.std)            # (B, C, s, s)
         return f.flatten(2).transpose(1, 2)                 # (B, s*s, C)
 
+    def forward_with_map(self, x: torch.Tensor, stage: int):
+        """:meth:`forward` and the output map (B, C_stage, S / 2^(stage+1), ...) of stage
+        ``stage`` (0-based), from one pass."""
+        h, keep = (x - self.mean) / self.std, None
+        for i, m in enumerate(self.net):
+            h = m(h)
+            if i == 6 * stage + 5:
+                keep = h
+        return h.flatten(2).transpose(1, 2), keep
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, C, h, w) feature map → (B, 2K) keypoints: a 1×1 conv to K maps, a softmax over each
+    map's h·w positions (a learned temperature), and the expected (x, y) in [-1, 1] under it
+    (Levine et al. 2016's spatial soft-argmax). The coordinates move with what the map
+    responds to at sub-cell precision, which 4 × 4 patch tokens do not locate."""
+
+    def __init__(self, channels: int, k: int):
+        super().__init__()
+        self.conv = nn.Conv2d(channels, k, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, f: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = f.shape
+        a = torch.softmax(self.conv(f).flatten(2) / self.log_temperature.exp(), dim=-1)   # (B, K, h*w)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=f.device, dtype=a.dtype),
+                                torch.linspace(-1, 1, w, device=f.device, dtype=a.dtype), indexing="ij")
+        return torch.cat([a @ xs.reshape(-1, 1), a @ ys.reshape(-1, 1)], dim=-1).flatten(1)   # (B, 2K): x0 y0 x1 y1 ...
+
 
 class MiniVLAModel(nn.Module):
     """Vision backbone + projector + ``language_model`` (LlamaForCausalLM)."""
@@ -123,13 +155,24 @@ class MiniVLAModel(nn.Module):
                            max_position_embeddings=cfg.max_positions, tie_word_embeddings=False,
                            pad_token_id=0, bos_token_id=2, eos_token_id=3, attn_implementation="eager")
         self.language_model = LlamaForCausalLM(lcfg)
+        if cfg.keypoints:
+            if not 0 <= cfg.keypoint_stage < len(cfg.enc_channels):
+                raise ValueError(f"minivla: keypoint_stage {cfg.keypoint_stage} is not a stage of enc_channels "
+                                 f"{list(cfg.enc_channels)}")
+            self.keypoint_head = SpatialSoftmax(cfg.enc_channels[cfg.keypoint_stage], cfg.keypoints)
+            self.keypoint_projector = nn.Sequential(nn.Linear(2 * cfg.keypoints, cfg.hidden), nn.GELU(),
+                                                    nn.Linear(cfg.hidden, cfg.hidden))
 
     # -- embeddings ------------------------------------------------------------------
     def patch_embeddings(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, S, S, 3) uint8 → (B, P, H) projected patch embeddings."""
+        """(B, S, S, 3) uint8 → (B, P, H) projected patch embeddings, followed by the keypoint
+        token (B, P + 1, H) when ``cfg.keypoints``."""
         x = images.permute(0, 3, 1, 2).float() / 255.0
-        f = self.vision_backbone(x) + self.patch_pos
-        return self.projector(f)
+        if not self.cfg.keypoints:
+            return self.projector(self.vision_backbone(x) + self.patch_pos)
+        f, m = self.vision_backbone.forward_with_map(x, self.cfg.keypoint_stage)
+        kp = self.keypoint_projector(self.keypoint_head(m))[:, None]
+        return torch.cat([self.projector(f + self.patch_pos), kp], dim=1)
 
     def prefix_embeddings(self, images: torch.Tensor, prompt_ids: torch.Tensor,
                           proprio: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -545,5 +588,5 @@ class MiniVLA(Policy):
         return {"policy": self.policy_id, "checkpoint": self.checkpoint, "sha256": self.sha256,
                 "n_layers": self.n_layers, "d": self.mlp_dim, "hidden": c.hidden,
                 "image_size": c.image_size, "n_patches": c.n_patches, "vocab_size": c.vocab_size,
-                "proprio": bool(c.proprio),
+                "proprio": bool(c.proprio), "keypoints": int(c.keypoints),
                 "n_params": int(sum(p.numel() for p in self.model.parameters()))}
