@@ -289,3 +289,49 @@ def test_forward_train_rows_equals_each_row_alone():
         unmasked = p.model.language_model(inputs_embeds=torch.cat([x, emb(acts[:, :-1])], 1)).logits[:, x.shape[1] - 1:]
     short = 0 if prompts[0].shape[1] < prompts[1].shape[1] else 1
     assert not torch.allclose(unmasked[short], rows[short], atol=1e-3)
+
+
+# -- the keypoint token ---------------------------------------------------------------------
+def test_spatial_softmax_finds_the_peak_of_each_map():
+    from earlywarn.policies.minivla.policy import SpatialSoftmax
+
+    ss = SpatialSoftmax(2, 2)
+    with torch.no_grad():
+        ss.conv.weight.zero_()
+        ss.conv.bias.zero_()
+        ss.conv.weight[0, 0] = 1.0        # keypoint 0 reads channel 0, keypoint 1 channel 1
+        ss.conv.weight[1, 1] = 1.0
+        ss.log_temperature.fill_(-4.0)    # a sharp softmax: the expectation sits on the peak
+    f = torch.zeros((1, 2, 16, 8))
+    f[0, 0, 3, 6] = 5.0                   # row 3 of 16, column 6 of 8
+    f[0, 1, 15, 0] = 5.0                  # bottom-left corner
+    xy = ss(f)[0].detach().numpy()
+    np.testing.assert_allclose(xy, [-1 + 6 * 2 / 7, -1 + 3 * 2 / 15, -1.0, 1.0], atol=1e-3)
+
+
+def test_keypoint_token_is_one_more_prefix_position_and_reaches_the_decoder(pol, tmp_path):
+    cfg = MiniVLAConfig(**{**SMALL.__dict__, "keypoints": 4, "keypoint_stage": 1})
+    kp = MiniVLA.build_untrained(seed=5, cfg=cfg, tokenizer=ProjectTokenizer([INSTR]))
+    img = torch.from_numpy(_img(0))[None]
+    prompt = kp.prompt_tensor(INSTR)
+    assert kp.model.prefix_embeddings(img, prompt).shape[1] == pol.model.prefix_embeddings(img, prompt).shape[1] + 1
+    # the keypoints are read from stage 1's map (16 x 16 at 64 px), from the same pass
+    x = img.permute(0, 3, 1, 2).float() / 255.0
+    f, m = kp.model.vision_backbone.forward_with_map(x, 1)
+    assert m.shape == (1, 16, 16, 16) and torch.equal(f, kp.model.vision_backbone(x))
+    # the token reaches the decoder: other keypoint weights, same image → other logits
+    la = kp.model.generate_actions(img, prompt, return_logits=True)[1]
+    with torch.no_grad():
+        kp.model.keypoint_head.log_temperature.fill_(-3.0)
+        lb = kp.model.generate_actions(img, prompt, return_logits=True)[1]
+        kp.model.keypoint_head.log_temperature.fill_(0.0)
+    assert (la - lb).abs().max() > 1e-3
+    # decode (KV cache) = reference loop; save/load keeps the token
+    ids = kp.model.generate_actions(img, prompt)
+    assert torch.equal(ids, kp.model.generate_actions_nocache(img, prompt))
+    kp.save(tmp_path / "kp.pt")
+    q = MiniVLA.load(tmp_path / "kp.pt")
+    assert q.describe()["keypoints"] == 4 and np.array_equal(q.act(_img(1), INSTR), kp.act(_img(1), INSTR))
+    with pytest.raises(ValueError, match="keypoint_stage 4"):
+        MiniVLA.build_untrained(seed=5, cfg=MiniVLAConfig(**{**SMALL.__dict__, "keypoints": 4, "keypoint_stage": 4}),
+                                tokenizer=ProjectTokenizer([INSTR]))
