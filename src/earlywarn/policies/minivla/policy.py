@@ -127,7 +127,7 @@ class SpatialSoftmax(nn.Module):
         self.log_temperature = nn.Parameter(torch.zeros(()))
 
     def forward(self, f: torch.Tensor) -> torch.Tensor:
-        b, _, h, w = f.shape
+        h, w = f.shape[-2:]
         a = torch.softmax(self.conv(f).flatten(2) / self.log_temperature.exp(), dim=-1)   # (B, K, h*w)
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=f.device, dtype=a.dtype),
                                 torch.linspace(-1, 1, w, device=f.device, dtype=a.dtype), indexing="ij")
