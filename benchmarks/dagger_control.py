@@ -1,5 +1,6 @@
 """Control (and variants) of a DAgger round: continue a checkpoint on the demo frames only, or
-on the demos plus given DAgger files cut to their first ``--first`` frames per episode, exactly
+on the demos plus given DAgger files cut to their first ``--first`` frames per episode (or to
+the ``--after-release`` frames after each episode's first release of a held object), exactly
 as rule ``train_dagger`` continues it (fresh AdamW, constant ``train.dagger.lr``, mixed batches,
 ``train.dagger.steps`` steps, batch-order stream 100 + round), then roll it out like rule
 ``dagger_rollouts`` of the next round (same placements, same seed) for every task.
@@ -38,6 +39,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--dagger", nargs="*", default=[], help="DAgger files to add (default: none, the control)")
     ap.add_argument("--first", type=int, default=None, help="keep at most this many frames of each DAgger episode")
+    ap.add_argument("--after-release", type=int, default=None, metavar="N",
+                    help="keep only the N frames of each DAgger episode from its first release after a hold "
+                         "(benchmarks/rollout_phases.py; episodes without one add nothing)")
+    ap.add_argument("--hold-mm", type=float, default=30.0, help="with --after-release: the hold threshold")
+    ap.add_argument("--repeat", type=int, default=1, help="add the kept DAgger frames this many times")
+    ap.add_argument("--roll-tasks", type=int, nargs="*", default=None, help="tasks to roll out (default env.tasks)")
     ap.add_argument("--round", type=int, default=0, help="the DAgger round being controlled (default 0)")
     ap.add_argument("--config", default=None)
     ap.add_argument("--config-set", action="append", default=[], metavar="KEY=VALUE",
@@ -72,15 +79,26 @@ def main(argv=None) -> int:
             first_of = dict(zip(np.unique(ep).tolist(), start.tolist()))
             pos = np.arange(len(ep)) - np.array([first_of[e] for e in ep.tolist()])
             keep = pos < a.first
-        tr.add_frames(d["images"][keep], d["actions"][keep], [s for s, k in zip(d["instructions"], keep) if k],
-                      d["proprio"][keep], train_gripper=dcfg["gripper_labels"] == "expert")
-        added = int(keep.sum())
+        if a.after_release is not None:
+            from rollout_phases import first_release, grasps
+
+            for e in np.unique(ep):
+                idx = np.nonzero(ep == e)[0]
+                hold = next((f for f, k, *_ in grasps(d["proprio"][idx], a.hold_mm) if k == "hold"), None)
+                rel = None if hold is None else first_release(d["proprio"][idx], hold + 15)
+                keep[idx] = False if rel is None else (np.arange(len(idx)) >= rel) & (np.arange(len(idx)) < rel + a.after_release)
+        for _ in range(a.repeat):
+            tr.add_frames(d["images"][keep], d["actions"][keep], [s for s, k in zip(d["instructions"], keep) if k],
+                          d["proprio"][keep], train_gripper=dcfg["gripper_labels"] == "expert")
+        added = int(keep.sum()) * a.repeat
         print(json.dumps({"dagger_frames": added, "of": int(len(keep))}), flush=True)
     tr.train_steps(int(dcfg["steps"]), desc="control", lr=float(dcfg["lr"]))
     ck = out / "control.pt"
     print(json.dumps(_write(tr, cfg, list(a.demos) + list(a.dagger) + [a.init], ck, out / "control.prov.json",
-                            "dagger_control", t0, {"dagger_frames": added, "first": a.first})), flush=True)
-    jobs = [(cfg, str(ck), int(t), a.round + 1, str(out / f"control_task{t}.npz")) for t in cfg["env"]["tasks"]]
+                            "dagger_control", t0, {"dagger_frames": added, "first": a.first,
+                                                   "after_release": a.after_release, "repeat": a.repeat})), flush=True)
+    tasks = cfg["env"]["tasks"] if a.roll_tasks is None else a.roll_tasks
+    jobs = [(cfg, str(ck), int(t), a.round + 1, str(out / f"control_task{t}.npz")) for t in tasks]
     with ProcessPoolExecutor(a.jobs) as ex:
         for s in ex.map(_roll, jobs):
             print(json.dumps(s), flush=True)
