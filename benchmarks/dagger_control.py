@@ -38,8 +38,9 @@ def main(argv=None) -> int:
     ap.add_argument("--demos", nargs="+", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--dagger", nargs="*", default=[], help="DAgger files to add (default: none, the control)")
-    ap.add_argument("--first", type=int, default=None, help="keep at most this many frames of each DAgger episode")
-    ap.add_argument("--after-release", type=int, default=None, metavar="N",
+    cut = ap.add_mutually_exclusive_group()
+    cut.add_argument("--first", type=int, default=None, help="keep at most this many frames of each DAgger episode")
+    cut.add_argument("--after-release", type=int, default=None, metavar="N",
                     help="keep only the N frames of each DAgger episode from its first release after a hold "
                          "(benchmarks/rollout_phases.py; episodes without one add nothing)")
     ap.add_argument("--hold-mm", type=float, default=30.0, help="with --after-release: the hold threshold")
@@ -80,17 +81,17 @@ def main(argv=None) -> int:
             pos = np.arange(len(ep)) - np.array([first_of[e] for e in ep.tolist()])
             keep = pos < a.first
         if a.after_release is not None:
-            from rollout_phases import first_release, grasps
+            from rollout_phases import release_after_first_hold
 
             for e in np.unique(ep):
                 idx = np.nonzero(ep == e)[0]
-                hold = next((f for f, k, *_ in grasps(d["proprio"][idx], a.hold_mm) if k == "hold"), None)
-                rel = None if hold is None else first_release(d["proprio"][idx], hold + 15)
-                keep[idx] = False if rel is None else (np.arange(len(idx)) >= rel) & (np.arange(len(idx)) < rel + a.after_release)
-        for _ in range(a.repeat):
-            tr.add_frames(d["images"][keep], d["actions"][keep], [s for s, k in zip(d["instructions"], keep) if k],
-                          d["proprio"][keep], train_gripper=dcfg["gripper_labels"] == "expert")
-        added = int(keep.sum()) * a.repeat
+                rel = release_after_first_hold(d["proprio"][idx], a.hold_mm)
+                pos = np.arange(len(idx))
+                keep[idx] = False if rel is None else (pos >= rel) & (pos < rel + a.after_release)
+        sel = np.tile(np.nonzero(keep)[0], a.repeat)        # one add_frames: it copies the whole frame store
+        tr.add_frames(d["images"][sel], d["actions"][sel], [d["instructions"][i] for i in sel],
+                      d["proprio"][sel], train_gripper=dcfg["gripper_labels"] == "expert")
+        added = len(sel)
         print(json.dumps({"dagger_frames": added, "of": int(len(keep))}), flush=True)
     tr.train_steps(int(dcfg["steps"]), desc="control", lr=float(dcfg["lr"]))
     ck = out / "control.pt"

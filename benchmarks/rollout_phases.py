@@ -21,9 +21,14 @@ import json
 import numpy as np
 
 
+def opening(proprio: np.ndarray) -> np.ndarray:
+    """(n, 11) robot states → (n,) finger opening in m (the two finger joints' difference)."""
+    return proprio[:, 9] - proprio[:, 10]
+
+
 def grasps(proprio: np.ndarray, hold_mm: float) -> list:
     """(n, 11) robot states of one episode → [(frame, "hold"|"miss", x, y, z), ...]."""
-    w = proprio[:, 9] - proprio[:, 10]                    # finger opening, m
+    w = opening(proprio)
     closing = np.nonzero(np.diff(w) < -0.002)[0]
     starts = [int(c) for i, c in enumerate(closing) if i == 0 or c - closing[i - 1] > 5]
     out = []
@@ -36,9 +41,16 @@ def grasps(proprio: np.ndarray, hold_mm: float) -> list:
 
 def first_release(proprio: np.ndarray, after: int) -> int | None:
     """First frame after ``after`` where the opening grows by > 2 mm in a step."""
-    w = proprio[:, 9] - proprio[:, 10]
-    up = np.nonzero(np.diff(w[after:]) > 0.002)[0]
+    up = np.nonzero(np.diff(opening(proprio)[after:]) > 0.002)[0]
     return int(after + up[0]) if len(up) else None
+
+
+def release_after_first_hold(proprio: np.ndarray, hold_mm: float, g: list | None = None) -> int | None:
+    """The first release after the episode's first hold (15 frames after its grasp), or None
+    without a hold. ``g``: the episode's :func:`grasps`, if already computed."""
+    g = grasps(proprio, hold_mm) if g is None else g
+    hold = next((f for f, k, *_ in g if k == "hold"), None)
+    return None if hold is None else first_release(proprio, hold + 15)
 
 
 def episodes(path: str):
@@ -62,15 +74,13 @@ def main(argv=None) -> int:
             if shown >= a.demo_episodes:
                 break
             g = grasps(p, a.hold_mm)
-            hold = next((f for f, k, *_ in g if k == "hold"), None)
             print(json.dumps({"demo": e, "frames": len(p), "grasps": g,
-                              "release": None if hold is None else first_release(p, hold + 15)}))
+                              "release": release_after_first_hold(p, a.hold_mm, g)}))
             shown += 1
     for e, ok, p in episodes(a.rollouts):
         g = grasps(p, a.hold_mm)
-        hold = next((f for f, k, *_ in g if k == "hold"), None)
         print(json.dumps({"placement": e, "success": ok, "frames": len(p), "grasps": g,
-                          "release": None if hold is None else first_release(p, hold + 15)}))
+                          "release": release_after_first_hold(p, a.hold_mm, g)}))
     return 0
 
 

@@ -91,10 +91,11 @@ class ImageEncoder(nn.Module):
 
     def __init__(self, channels=(32, 64, 96, 128)):
         super().__init__()
-        blocks, c_in = [], 3
+        blocks, c_in, self.stage_ends = [], 3, []
         for c in channels:
             blocks += [nn.Conv2d(c_in, c, 3, stride=2, padding=1), nn.GroupNorm(8, c), nn.GELU(),
                        nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(8, c), nn.GELU()]
+            self.stage_ends.append(len(blocks) - 1)         # index in ``net`` of each stage's last module
             c_in = c
         self.net = nn.Sequential(*blocks)
         self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
@@ -107,10 +108,10 @@ class ImageEncoder(nn.Module):
     def forward_with_map(self, x: torch.Tensor, stage: int):
         """:meth:`forward` and the output map (B, C_stage, S / 2^(stage+1), ...) of stage
         ``stage`` (0-based), from one pass."""
-        h, keep = (x - self.mean) / self.std, None
+        h, keep, end = (x - self.mean) / self.std, None, self.stage_ends[stage]
         for i, m in enumerate(self.net):
             h = m(h)
-            if i == 6 * stage + 5:
+            if i == end:
                 keep = h
         return h.flatten(2).transpose(1, 2), keep
 
