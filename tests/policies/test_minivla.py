@@ -140,7 +140,9 @@ def test_committed_default_checkpoint():
     pol = make_policy(cfg)
     assert pol.sha256 == prov["output_sha256"] and pol.image_size == cfg["train"]["model"]["image_size"]
     assert pol.model.cfg.proprio == cfg["train"]["model"]["proprio"]
-    assert pol.model.cfg.keypoints == cfg["train"]["model"]["keypoints"]   # a default flipped without retraining fails here
+    assert pol.model.cfg.keypoints == cfg["train"]["model"]["keypoints"]
+    # every training key as the default config has it now: a default flipped without retraining fails here
+    assert prov["config"]["train"] == cfg["train"]
     S = pol.image_size
     imgs = torch.from_numpy(np.stack([_img(s, S) for s in range(4)]))
     imgs[2] = 0

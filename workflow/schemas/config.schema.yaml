@@ -892,10 +892,13 @@ properties:
         minimum: 1
         default: 2
       shift_px:
-        description: random-translation augmentation of the training images, in pixels
+        description: >-
+          random-translation augmentation of the training images, in pixels (0 = off, the default
+          since 2026-12-17: at 128 px one pixel is about 0.5 cm at the objects, so 3 px taught the
+          policy to ignore where the object is; docs/policy.md)
         type: integer
         minimum: 0
-        default: 3
+        default: 0
       only_success:
         description: train on successful demonstrations only
         type: boolean
