@@ -142,7 +142,9 @@ def test_committed_default_checkpoint():
     assert pol.model.cfg.proprio == cfg["train"]["model"]["proprio"]
     assert pol.model.cfg.keypoints == cfg["train"]["model"]["keypoints"]
     # every training key as the default config has it now: a default flipped without retraining fails here
-    assert prov["config"]["train"] == cfg["train"]
+    changed = sorted(k for k in set(cfg["train"]) | set(prov["config"]["train"])
+                     if cfg["train"].get(k) != prov["config"]["train"].get(k))
+    assert not changed, f"train defaults differ from the committed checkpoint's: {changed} (retrain and commit it)"
     S = pol.image_size
     imgs = torch.from_numpy(np.stack([_img(s, S) for s in range(4)]))
     imgs[2] = 0

@@ -894,8 +894,8 @@ properties:
       shift_px:
         description: >-
           random-translation augmentation of the training images, in pixels (0 = off, the default
-          since 2026-12-17: at 128 px one pixel is about 0.5 cm at the objects, so 3 px taught the
-          policy to ignore where the object is; docs/policy.md)
+          since 2026-12-17: at 128 px one pixel is about 0.5 cm at the objects; with 3 px the
+          policy leaned on the robot state and never finished task 1, docs/policy.md)
         type: integer
         minimum: 0
         default: 0
