@@ -5,9 +5,9 @@ another demo episode.
         results/policy/minivla/demos/task1_part1.npz --episodes 12 --steps 10 30 70
 
 For each step t, the first ``--episodes`` episodes of the demo file give one row each (their
-frame t); the greedy action (one batched 7-pass decode, unnormalised) is computed three times:
-as recorded, with the image of the next episode (rolled by one) and with the proprio of the
-next episode. Prints, per t, the mean |Δ| over the three arm position dims for the image swap
+frame t); the greedy action (``MiniVLA.act_envs``: one batched 7-pass decode, unnormalised) is
+computed three times: as recorded, with the image of the next episode (rolled by one) and with
+the proprio of the next episode. Prints, per t, the mean |Δ| over the three arm position dims for the image swap
 and for the proprio swap, the demo actions' own |Δ| between those episodes, and the policy's
 |action − demo label|. A policy that ignores the scene moves little under the image swap.
 Needs a checkpoint with the proprio token and demo files with a ``proprio`` array.
@@ -17,18 +17,6 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-
-
-def swapped_actions(policy, images, proprio, instruction):
-    """(B, S, S, 3) uint8 images, (B, 11) states → (B, 7) greedy actions, one row per pair."""
-    import torch
-
-    with torch.no_grad():
-        ids = policy.model.generate_actions(
-            torch.from_numpy(np.ascontiguousarray(images)),
-            policy.prompt_tensor(instruction).expand(len(images), -1),
-            proprio=torch.from_numpy(policy.proprio_norm.normalize(proprio.astype(np.float64)))).numpy()
-    return np.stack([policy.norm.unnormalize(policy.tokenizer.token_ids_to_action(r)) for r in ids])
 
 
 def main(argv=None) -> int:
@@ -46,6 +34,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     pol = MiniVLA.load(a.checkpoint)
     pol.model.eval()
+    pol.threads = a.threads
     if not pol.uses_state:
         raise SystemExit(f"{a.checkpoint}: an image-only checkpoint has no proprio to swap")
     z = np.load(a.demo)
@@ -64,9 +53,10 @@ def main(argv=None) -> int:
             continue
         idx = np.array([start[e] + t for e in keep])
         other = np.roll(idx, 1)
-        own = swapped_actions(pol, img[idx], prop[idx], instr)
-        by_img = swapped_actions(pol, img[other], prop[idx], instr)
-        by_prop = swapped_actions(pol, img[idx], prop[other], instr)
+        act_rows = lambda images, states: pol.act_envs(images, [instr] * len(images), list(states))[0]
+        own = act_rows(img[idx], prop[idx])
+        by_img = act_rows(img[other], prop[idx])
+        by_prop = act_rows(img[idx], prop[other])
         d = lambda x, y: float(np.abs(x - y)[:, :3].mean())
         print(f"| {t} | {d(own, by_img):.3f} | {d(own, by_prop):.3f} | {d(act[idx], act[other]):.3f} | "
               f"{d(own, act[idx]):.3f} |")
