@@ -70,16 +70,13 @@ def main(argv=None) -> int:
     if a.dagger:
         import numpy as np
 
-        from earlywarn.training.train import load_dagger
+        from earlywarn.training.train import first_frames, load_dagger
 
         d = load_dagger(a.dagger)
         ep = np.concatenate([np.load(f)["episode"] + 10**6 * i for i, f in enumerate(a.dagger)])
         keep = np.ones(len(ep), bool)
         if a.first is not None:
-            _, start = np.unique(ep, return_index=True)
-            first_of = dict(zip(np.unique(ep).tolist(), start.tolist()))
-            pos = np.arange(len(ep)) - np.array([first_of[e] for e in ep.tolist()])
-            keep = pos < a.first
+            keep = first_frames(ep, a.first)
         if a.after_release is not None:
             from rollout_phases import release_after_first_hold
 

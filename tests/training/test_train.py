@@ -291,3 +291,38 @@ def test_dagger_gripper_labels_none_ignores_the_experts_gripper(demo_files, tmp_
         return all(torch.equal(x[k], y[k]) for k in x)
     assert same(out["none", "a"], out["none", "b"])
     assert not same(out["expert", "a"], out["expert", "b"]) and not same(out["none", "a"], out["expert", "a"])
+
+
+def test_first_frames_keeps_the_head_of_every_episode():
+    from earlywarn.training.train import first_frames
+    ep = np.array([7, 7, 7, 7, 3, 3, 9, 9, 9])
+    assert first_frames(ep, 2).tolist() == [True, True, False, False, True, True, True, True, False]
+    assert first_frames(ep, None).all() and first_frames(ep, 10).all()
+
+
+def test_dagger_train_frames_trains_on_each_episodes_first_frames_only(demo_files, tmp_path):
+    """train.dagger.train_frames: N — the same weights as a DAgger file cut to its first N frames
+    by hand, and other weights than the whole file."""
+    import torch
+
+    from earlywarn.training.train import train_dagger
+
+    cfg = _tiny_cfg(steps=2, dagger={"rounds": 1, "steps": 3, "lr": 1e-3, "train_frames": 4})
+    train_policy(cfg, demo_files, tmp_path / "bc.pt", None, progress=False)
+    whole = _dagger_file(tmp_path / "whole.npz", demo_files[1])
+    z = dict(np.load(whole))
+    assert len(z["actions"]) > 4
+    for k in ("images", "actions", "proprio", "episode"):
+        z[k] = z[k][:4]
+    np.savez(tmp_path / "cut.npz", **z)
+    sd = {}
+    for name, f, n in (("cut_by_key", whole, 4), ("cut_by_hand", str(tmp_path / "cut.npz"), None),
+                       ("all", whole, None)):
+        cfg["train"]["dagger"]["train_frames"] = n
+        s = train_dagger(cfg, tmp_path / "bc.pt", demo_files, [f], 0, tmp_path / f"{name}.pt", None, progress=False)
+        assert s["dagger_frames"] == (len(np.load(whole)["actions"]) if name == "all" else 4)
+        sd[name] = MiniVLA.load(tmp_path / f"{name}.pt").model.state_dict()
+
+    def same(x, y):
+        return all(torch.equal(x[k], y[k]) for k in x)
+    assert same(sd["cut_by_key"], sd["cut_by_hand"]) and not same(sd["cut_by_key"], sd["all"])

@@ -1013,6 +1013,13 @@ properties:
               contradicts the finger state the policy itself caused; docs/policy.md)
             enum: [expert, none]
             default: expert
+          train_frames:
+            description: >-
+              train on at most this many first frames of each DAgger episode (null: all of them;
+              the long stuck tails of failed rollouts are where a round's labels hurt, docs/policy.md)
+            type: [integer, "null"]
+            minimum: 1
+            default: null
   paper:
     description: what the paper tables and figures show
     type: object

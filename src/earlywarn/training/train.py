@@ -317,15 +317,31 @@ def dagger_rollouts(cfg: dict, ckpt: str | Path, task: int, round_i: int, out: s
             "successes": int(sum(succ)), "frames": len(acts)}
 
 
-def load_dagger(paths: Sequence[str | Path]) -> dict:
-    """Concatenate DAgger rollout files → images, actions, proprio, instructions per frame."""
+def first_frames(episode: np.ndarray, n: Optional[int]) -> np.ndarray:
+    """Boolean mask of the frames among the first ``n`` of their episode (``episode`` holds each
+    frame's episode id, frames of an episode in order); ``n=None`` keeps every frame."""
+    episode = np.asarray(episode)
+    if n is None:
+        return np.ones(len(episode), bool)
+    ids, start = np.unique(episode, return_index=True)
+    first_of = np.empty(len(episode), np.int64)
+    for e, s in zip(ids.tolist(), start.tolist()):
+        first_of[episode == e] = s
+    return (np.arange(len(episode)) - first_of) < int(n)
+
+
+def load_dagger(paths: Sequence[str | Path], first: Optional[int] = None) -> dict:
+    """Concatenate DAgger rollout files → images, actions, proprio, instructions per frame,
+    keeping only the first ``first`` frames of each episode when given
+    (``train.dagger.train_frames``)."""
     imgs, acts, props, instr = [], [], [], []
     for p in paths:
         with np.load(p) as z:
-            n = len(z["actions"])
-            imgs.append(z["images"])
-            acts.append(z["actions"])
-            props.append(z["proprio"].astype(np.float64))
+            keep = first_frames(z["episode"], first)
+            n = int(keep.sum())
+            imgs.append(z["images"][keep])
+            acts.append(z["actions"][keep])
+            props.append(z["proprio"][keep].astype(np.float64))
             instr += [str(z["instruction"])] * n
     return {"images": np.concatenate(imgs), "actions": np.concatenate(acts).astype(np.float64),
             "proprio": np.concatenate(props), "instructions": instr}
@@ -368,14 +384,15 @@ def train_policy(cfg: dict, demo_paths: Sequence[str], out: str | Path, prov_out
 def train_dagger(cfg: dict, prev_ckpt: str | Path, demo_paths: Sequence[str], dagger_paths: Sequence[str],
                  round_i: int, out: str | Path, prov_out: str | Path | None = None, progress: bool = True) -> dict:
     """DAgger round ``round_i``'s training: the checkpoint ``prev_ckpt`` (the one that drove the
-    round's rollouts) continues on the demo frames plus every DAgger file so far, for
+    round's rollouts) continues on the demo frames plus every DAgger file so far (the first
+    ``train.dagger.train_frames`` frames of each episode, when set), for
     ``train.dagger.steps`` steps at the constant rate ``train.dagger.lr`` (a fresh AdamW).
     The action and proprio normalisers stay those of the demos (checked against ``prev_ckpt``)."""
     t0 = time.time()
     demo_paths, dagger_paths = [str(p) for p in demo_paths], [str(p) for p in dagger_paths]
     trainer = Trainer(cfg, demo_paths, progress=progress, init_from=prev_ckpt, stream=(100 + int(round_i),))
-    d = load_dagger(dagger_paths)
     dcfg = cfg["train"]["dagger"]
+    d = load_dagger(dagger_paths, dcfg.get("train_frames"))
     trainer.add_frames(d["images"], d["actions"], d["instructions"], d["proprio"],
                        train_gripper=dcfg["gripper_labels"] == "expert")
     trainer.train_steps(int(dcfg["steps"]), desc=f"train dagger {round_i}", lr=float(dcfg["lr"]))
