@@ -39,7 +39,8 @@ Skills
                            (from the drawer's geoms) and push along the joint axis until the
                            BDDL ``close`` predicate holds (task 3).
 
-Tasks (the BDDL goals of LIBERO-10 0-4) map to skill lists in :data:`TASK_PLANS`.
+Tasks (the BDDL goals of LIBERO-10 0-4 and 6) map to skill lists in :data:`TASK_PLANS`; a region
+of the table itself (task 6: right of the plate) is a destination with no movable owner.
 """
 from __future__ import annotations
 
@@ -221,10 +222,10 @@ class Scene:
 
     def mask(self, of: Sequence[str] = (), without: Sequence[str] = ()) -> np.ndarray:
         """Boolean mask of the points owned by ``of`` (all if empty), minus ``without``."""
-        ids = [self.names.index(n) for n in of]
+        ids = [self.names.index(n) for n in of if n is not None]     # None: a table region's owner
         m = np.isin(self.owner, ids) if of else np.ones(len(self.owner), bool)
         if without:
-            m &= ~np.isin(self.owner, [self.names.index(n) for n in without])
+            m &= ~np.isin(self.owner, [self.names.index(n) for n in without if n is not None])
         return m
 
     def points(self, sim, of: Sequence[str] = (), without: Sequence[str] = ()) -> np.ndarray:
@@ -259,7 +260,7 @@ def _kind(name: str) -> str:
         return "bowl"
     if "moka" in name:
         return "moka"
-    if any(k in name for k in ("cream_cheese", "butter")):
+    if any(k in name for k in ("cream_cheese", "butter", "chocolate_pudding")):
         return "box"
     return "can"
 
@@ -739,7 +740,9 @@ class PickPlace(Skill):
         obs = ex.scene.points(ex.sim, without=[self.obj])
         own = ex.scene.points(ex.sim, of=[owner])
         others = ex.scene.points(ex.sim, without=[self.obj, owner])
-        rim = float(own[:, 2].max())
+        # a region of the table itself (no movable owner, e.g. task 6's right of the plate):
+        # nothing to clear, the support is the region's floor
+        rim = float(own[:, 2].max()) if len(own) else float(c[2])
         if half is not None:
             hx, hy = max(half[0] - 0.01, 0.0), max(half[1] - 0.01, 0.0)
             gx = np.linspace(-hx, hx, max(1, min(9, int(2 * hx / 0.012) + 1)))
@@ -841,7 +844,7 @@ class PickPlace(Skill):
             self.phase = "open"
             return Target(pos, yaw, -1.0)
         touch = (self.release == "lower" and dist <= tol and bot < zr + 0.02
-                 and ex.in_contact(ex.object_geoms(self.obj), ex.object_geoms(owner)))
+                 and owner is not None and ex.in_contact(ex.object_geoms(self.obj), ex.object_geoms(owner)))
         if dist <= tol and (bot <= zr + 0.003 or touch):
             self.phase = "open"
             return Target(pos, yaw, -1.0)
@@ -1071,6 +1074,10 @@ TASK_PLANS = {
                   carry_z=0.56),
         PickPlace("white_yellow_mug_1", ["on", "white_yellow_mug_1", "plate_2"], "plate_2", dest_kind="body",
                   carry_z=0.56)],
+    6: [PickPlace("porcelain_mug_1", ["on", "porcelain_mug_1", "plate_1"], "plate_1", dest_kind="body",
+                  carry_z=0.56),
+        PickPlace("chocolate_pudding_1", ["on", "chocolate_pudding_1", "living_room_table_plate_right_region"],
+                  "living_room_table_plate_right_region", carry_z=0.56)],
 }
 
 
