@@ -71,7 +71,7 @@ def test_geom_points_lie_on_the_geom_surface():
 def test_unknown_task_is_one_line_error():
     with pytest.raises(ValueError, match="no scripted plan for libero_10 task 7"):
         ScriptedExpert(None, 7)
-    assert sorted(TASK_PLANS) == [0, 1, 2, 3, 4]
+    assert sorted(TASK_PLANS) == [0, 1, 2, 3, 4, 6]
     with pytest.raises(ValueError, match="release must be 'drop' or 'lower', got 'fling'"):
         PickPlace("a", ["in", "a", "b"], "b", release="fling")
 
@@ -129,7 +129,7 @@ def test_knob_fingers_close_across_the_fin():
 # runs them. A task whose expert regresses on any of the three fails here (benchmarks/results/
 # expert.md: 49/50 or 50/50 init states and 20/20 fresh seeds 1000-1019 of every task).
 SOLVE_CASES = {0: ((11, 37), 1013), 1: ((12, 41), 1011), 2: ((7, 33), 1002), 3: ((1, 29), 1000),
-               4: ((19, 44), 1017)}
+               4: ((19, 44), 1017), 6: ((2, 33), 1001)}
 
 
 @pytest.mark.libero
