@@ -117,6 +117,24 @@ def test_make_policy_loads_checkpoint(pol, tmp_path):
         make_policy({"policy": {"backend": "minivla", "minivla": {"checkpoint": str(tmp_path / "no.pt")}}})
 
 
+def test_a_task_the_checkpoint_was_not_trained_on_is_refused(pol, tmp_path):
+    """The checkpoint's provenance record names the tasks it was trained on; a rollout of
+    another task fails when the policy is built, with one line naming env.tasks."""
+    import json
+
+    from earlywarn.config import ConfigError
+    from earlywarn.policies import make_policy
+    pol.save(tmp_path / "c.pt")
+    (tmp_path / "c.prov.json").write_text(json.dumps({"config": {"env": {"tasks": [0, 1, 2, 4, 6]}}}))
+    cfg = {"policy": {"backend": "minivla", "minivla": {"checkpoint": str(tmp_path / "c.pt")}},
+           "env": {"tasks": [4, 6]}}
+    assert isinstance(make_policy(cfg), MiniVLA)
+    cfg["env"]["tasks"] = [3, 4]
+    with pytest.raises(ConfigError, match=r"env.tasks lists \[3\], but policy.minivla.checkpoint .*c.pt "
+                                          r"was trained on tasks \[0, 1, 2, 4, 6\]"):
+        make_policy(cfg)
+
+
 def test_committed_default_checkpoint():
     """resources/minivla/policy.pt (the default study's policy): loads, matches its provenance,
     its 7-pass decode equals the reference loop, and it is not a constant policy."""
@@ -142,8 +160,14 @@ def test_committed_default_checkpoint():
     assert pol.model.cfg.proprio == cfg["train"]["model"]["proprio"]
     assert pol.model.cfg.keypoints == cfg["train"]["model"]["keypoints"]
     # every training key as the default config has it now: a default flipped without retraining fails here
-    changed = sorted(k for k in set(cfg["train"]) | set(prov["config"]["train"])
-                     if cfg["train"].get(k) != prov["config"]["train"].get(k))
+    # (a key added since, whose default null keeps the old behaviour, is not a change)
+    def differ(now, then, key=""):
+        if isinstance(now, dict) and isinstance(then, dict):
+            return [d for k in sorted(set(now) | set(then))
+                    if not (k not in then and now.get(k) is None)
+                    for d in differ(now.get(k), then.get(k), f"{key}{k}.")]
+        return [key.rstrip(".")] if now != then else []
+    changed = differ(cfg["train"], prov["config"]["train"])
     assert not changed, f"train defaults differ from the committed checkpoint's: {changed} (retrain and commit it)"
     S = pol.image_size
     imgs = torch.from_numpy(np.stack([_img(s, S) for s in range(4)]))
