@@ -1015,8 +1015,9 @@ properties:
             default: expert
           train_frames:
             description: >-
-              train on at most this many first frames of each DAgger episode (null: all of them;
-              the long stuck tails of failed rollouts are where a round's labels hurt, docs/policy.md)
+              train on at most this many first frames of each DAgger episode (null: all of them).
+              Cutting the stuck tails of failed rollouts did not rescue a round: with 200 the
+              round still took tasks 0 and 1 from 7/20 to 0/20 (2026-12-17, docs/policy.md)
             type: [integer, "null"]
             minimum: 1
             default: null
