@@ -54,6 +54,7 @@ def main(argv=None) -> int:
     if a.placement == "fresh":
         cfg["env"]["placement"] = "fresh"      # what job.shard_spec sets for a fresh collection
     tasks = a.tasks if a.tasks is not None else cfg["env"]["tasks"]
+    cfg["env"]["tasks"] = list(tasks)      # what the policy is checked against (its training tasks)
     policy = make_policy(cfg)
     git = provenance.git_state()           # the code that runs, read once before the first episode
     work = Path(a.work or tempfile.mkdtemp(prefix="policy_success_"))
