@@ -1,7 +1,7 @@
 """Rollout step cost: where one control step's time goes, and what the render settings save.
 
     taskset -c 1 nice -n 5 env MUJOCO_GL=egl PYOPENGL_PLATFORM=egl OMP_NUM_THREADS=1 LP_NUM_THREADS=0 \\
-        .venv/bin/python benchmarks/rollout.py [--tasks 0 1 2 3 4] [--steps 40] [--rounds 3]
+        .venv/bin/python benchmarks/rollout.py [--tasks T ...] [--steps 40] [--rounds 3]
 
 For each task, ``--rounds`` rounds, each running four configurations back to back in ONE
 ``LiberoEnv`` (one GL context; :meth:`~earlywarn.collect.env.LiberoEnv.configure` switches the
@@ -273,7 +273,7 @@ def render_profile(a):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--tasks", type=int, nargs="+", default=None, help="default: config env.tasks")
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--samples", type=int, default=3, help="disagreement samples")
@@ -283,6 +283,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", action="store_true",
                     help="also: bare step and pixel change of each render setting on its own")
     a = ap.parse_args(argv)
+    if a.tasks is None:
+        from earlywarn.config import load_config
+        a.tasks = list(load_config()["env"]["tasks"])
     torch.set_num_threads(1)
     if a.render_profile:
         render_profile(a)
