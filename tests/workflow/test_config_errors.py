@@ -114,7 +114,7 @@ def test_a_fresh_collection_and_a_benchmark_collection_may_share_numbers(work):
 
 
 def test_the_reference_config_has_the_reference_scale(work):
-    """config/reference.yaml: tasks 0-4, 20 trials per task and condition (100 per condition) in
+    """config/reference.yaml: the five default tasks, 20 trials per task and condition (100 per condition) in
     main and test, fresh placements beside them, online responses on test's scenes; it plans
     every shard (no job runs)."""
     from offline_fixtures import ROOT
@@ -123,7 +123,7 @@ def test_the_reference_config_has_the_reference_scale(work):
 
     cfg = load_config(study_config(ROOT / "config.yaml", [ROOT / "config" / "reference.yaml"]))
     tasks = cfg["env"]["tasks"]
-    assert tasks == [0, 1, 2, 3, 4]
+    assert tasks == load_config()["env"]["tasks"] == [0, 1, 2, 4, 6]
     per_condition = {n: len(tasks) * (c["resets"][1] - c["resets"][0]) for n, c in cfg["collections"].items()}
     assert per_condition["main"] == per_condition["test"] == 100 and per_condition["fresh"] == 100
     assert cfg["collections"]["fresh"]["placement"] == "fresh"

@@ -86,12 +86,14 @@ properties:
         enum: [libero_10]
         default: libero_10
       tasks:
-        description: task ids of the suite that every collection runs
+        description: >-
+          task ids of the suite that every collection runs (the mini-VLA checkpoint must have been
+          trained on each; the reference study's OpenVLA run used 0-4)
         type: array
         items: {type: integer, minimum: 0, maximum: 9}
         minItems: 1
         uniqueItems: true
-        default: [0, 1, 2, 3, 4]
+        default: [0, 1, 2, 4, 6]
       camera_size:
         description: rendered side of the agentview camera, in pixels (openvla needs 256)
         type: integer
