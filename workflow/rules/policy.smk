@@ -50,7 +50,8 @@ rule dagger_rollouts:
     output:
         DAGGER,
     params:
-        cfg=subset(EW, ["train.dagger.placements", "train.dagger.seed", "train.dagger.max_steps", "env.suite", "env.camera_size", "env.max_steps", "env.num_steps_wait",
+        cfg=subset(EW, ["train.dagger.placements", "train.dagger.seed", "train.dagger.max_steps",
+                        "env.suite", "env.camera_size", "env.max_steps", "env.num_steps_wait",
                         "env.render", "env.observables"]),
     log:
         f"{LOGS}/policy/dagger{{round}}_task{{task}}.log",
