@@ -323,11 +323,8 @@ def first_frames(episode: np.ndarray, n: Optional[int]) -> np.ndarray:
     episode = np.asarray(episode)
     if n is None:
         return np.ones(len(episode), bool)
-    ids, start = np.unique(episode, return_index=True)
-    first_of = np.empty(len(episode), np.int64)
-    for e, s in zip(ids.tolist(), start.tolist()):
-        first_of[episode == e] = s
-    return (np.arange(len(episode)) - first_of) < int(n)
+    _, start, which = np.unique(episode, return_index=True, return_inverse=True)
+    return (np.arange(len(episode)) - start[which.reshape(-1)]) < int(n)
 
 
 def load_dagger(paths: Sequence[str | Path], first: Optional[int] = None) -> dict:
