@@ -71,7 +71,7 @@ def test_geom_points_lie_on_the_geom_surface():
 def test_unknown_task_is_one_line_error():
     with pytest.raises(ValueError, match="no scripted plan for libero_10 task 7"):
         ScriptedExpert(None, 7)
-    assert sorted(TASK_PLANS) == [0, 1, 2, 3, 4, 6]
+    assert sorted(TASK_PLANS) == [0, 1, 2, 3, 4, 6, 7]
     with pytest.raises(ValueError, match="release must be 'drop' or 'lower', got 'fling'"):
         PickPlace("a", ["in", "a", "b"], "b", release="fling")
 
@@ -130,7 +130,8 @@ def test_knob_fingers_close_across_the_fin():
 # expert.md: 49/50 or 50/50 init states and 20/20 fresh seeds 1000-1019 of tasks 0-4; task 6
 # 46/50 and 18/20, its cases among the successes).
 SOLVE_CASES = {0: ((11, 37), 1013), 1: ((12, 41), 1011), 2: ((7, 33), 1002), 3: ((1, 29), 1000),
-               4: ((19, 44), 1017), 6: ((2, 33), 1001)}
+               4: ((19, 44), 1017), 6: ((2, 33), 1001),
+               7: ((3, 8), 1002)}
 
 
 @pytest.mark.libero

@@ -39,7 +39,7 @@ Skills
                            (from the drawer's geoms) and push along the joint axis until the
                            BDDL ``close`` predicate holds (task 3).
 
-Tasks (the BDDL goals of LIBERO-10 0-4 and 6) map to skill lists in :data:`TASK_PLANS`; a region
+Tasks (the BDDL goals of LIBERO-10 0-4, 6 and 7) map to skill lists in :data:`TASK_PLANS`; a region
 of the table itself (task 6: right of the plate) is a destination with no movable owner.
 """
 from __future__ import annotations
@@ -1078,6 +1078,7 @@ TASK_PLANS = {
                   carry_z=0.56),
         PickPlace("chocolate_pudding_1", ["on", "chocolate_pudding_1", "living_room_table_plate_right_region"],
                   "living_room_table_plate_right_region", carry_z=0.56)],
+    7: _basket_plan("alphabet_soup_1", "cream_cheese_1"),
 }
 
 
