@@ -69,8 +69,8 @@ def test_geom_points_lie_on_the_geom_surface():
 
 
 def test_unknown_task_is_one_line_error():
-    with pytest.raises(ValueError, match="no scripted plan for libero_10 task 7"):
-        ScriptedExpert(None, 7)
+    with pytest.raises(ValueError, match="no scripted plan for libero_10 task 8"):
+        ScriptedExpert(None, 8)
     assert sorted(TASK_PLANS) == [0, 1, 2, 3, 4, 6, 7]
     with pytest.raises(ValueError, match="release must be 'drop' or 'lower', got 'fling'"):
         PickPlace("a", ["in", "a", "b"], "b", release="fling")
