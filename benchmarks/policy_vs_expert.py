@@ -36,6 +36,7 @@ def main(argv=None) -> int:
     from earlywarn.collect.shifts import Shift
 
     over = {"policy": {"minivla": {"checkpoint": a.checkpoint}}} if a.checkpoint else {}
+    over["env"] = {"tasks": [a.task]}      # what the policy is checked against (its training tasks)
     cfg = load_config(overrides=over)
     policy = make_policy(cfg)
     shift = Shift(a.shift, cfg["shift"]["strength"], a.seed, a.task, cfg["shift"]["resample"])
