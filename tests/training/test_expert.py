@@ -128,7 +128,7 @@ def test_knob_fingers_close_across_the_fin():
 # are recorded; seeds >= 1000, never a collection seed) in one env, as benchmarks/expert_success.py
 # runs them. A task whose expert regresses on any of the three fails here (benchmarks/results/
 # expert.md: 49/50 or 50/50 init states and 20/20 fresh seeds 1000-1019 of tasks 0-4; task 6
-# 46/50 and 18/20, its cases among the successes).
+# 46/50 and 18/20, task 7 50/50 and 20/20, its cases among the successes).
 SOLVE_CASES = {0: ((11, 37), 1013), 1: ((12, 41), 1011), 2: ((7, 33), 1002), 3: ((1, 29), 1000),
                4: ((19, 44), 1017), 6: ((2, 33), 1001),
                7: ((3, 8), 1002)}
