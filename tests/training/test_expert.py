@@ -203,3 +203,37 @@ def test_demo_recording_is_seeded_and_labels_stay_clean():
     assert np.array_equal(a["executed"][:, 6], a["actions"][:, 6])
     assert not np.allclose(a["executed"][:, :6], a["actions"][:, :6])
     assert np.abs(a["executed"]).max() <= 1.0
+
+
+def test_dip_window_is_seeded_and_inside_its_ranges():
+    from earlywarn.training.demos import dip_window
+
+    assert dip_window(None, 11, 0, 1000) == (0, 0)
+    assert dip_window({"fraction": 0.0, "start": [8, 30], "length": [6, 14]}, 11, 0, 1000) == (0, 0)
+    dip = {"fraction": 1.0, "start": [8, 30], "length": [6, 14]}
+    wins = [dip_window(dip, 11, 0, r) for r in range(1000, 1200)]
+    assert all(8 <= a <= 30 and 6 <= b - a <= 14 for a, b in wins)
+    assert wins == [dip_window(dip, 11, 0, r) for r in range(1000, 1200)]          # seeded
+    assert len(set(wins)) > 20 and wins != [dip_window(dip, 12, 0, r) for r in range(1000, 1200)]
+    half = sum(dip_window(dict(dip, fraction=0.5), 11, 0, r) != (0, 0) for r in range(1000, 1400))
+    assert 160 < half < 240                                                         # ~ binomial(400, 0.5)
+    with pytest.raises(ValueError, match="demos.dip"):
+        dip_window(dict(dip, start=[5, 3]), 11, 0, 1000)
+
+
+@pytest.mark.libero
+def test_demo_dip_executes_a_plain_descent_and_keeps_the_expert_labels():
+    from earlywarn.training.demos import DIP_ACTION, record_episode
+    from earlywarn.collect.env import LiberoEnv
+
+    cfg = load_config(overrides={"env": {"camera_size": 64}})
+    dip = {"fraction": 1.0, "start": [2, 2], "length": [4, 4]}
+    with LiberoEnv(cfg, TASK) as env:
+        a = record_episode(env, TASK, 0, seed=3, noise=0.05, image_size=32, max_steps=10, dip=dip)
+        b = record_episode(env, TASK, 0, seed=3, noise=0.05, image_size=32, max_steps=10)
+    assert a["dip"].tolist() == [False] * 2 + [True] * 4 + [False] * 4 and not b["dip"].any()
+    assert np.array_equal(a["executed"][2:6, :6], np.tile(DIP_ACTION, (4, 1)).astype(np.float32))
+    assert np.array_equal(a["executed"][2:6, 6], a["actions"][2:6, 6])
+    # before the dip the two episodes are the same; after it the hand is lower than without it
+    assert np.array_equal(a["executed"][:2], b["executed"][:2])
+    assert a["proprio"][6, 2] < b["proprio"][6, 2] - 0.01                         # 4 steps: about 2 cm

@@ -845,6 +845,36 @@ properties:
         type: [integer, "null"]
         minimum: 1
         default: 360
+      dip:
+        description: >-
+          recovery dips: in a fraction of the episodes the executed arm action is a plain descent
+          (z -1, no x/y/rotation, the expert's gripper) for a few steps early on, the cloned
+          policy's failure on the can tasks, so the demos hold the expert's recovery from it
+          (labels stay the expert's; docs/policy.md)
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          fraction:
+            description: share of the episodes with one dip (0 = none, each episode draws from its own seed)
+            type: number
+            minimum: 0
+            maximum: 1
+            default: 0.5
+          start:
+            description: "[lo, hi] control step (inclusive) at which a dip starts"
+            type: array
+            items: {type: integer, minimum: 0}
+            minItems: 2
+            maxItems: 2
+            default: [8, 30]
+          length:
+            description: "[lo, hi] steps (inclusive) a dip lasts"
+            type: array
+            items: {type: integer, minimum: 1}
+            minItems: 2
+            maxItems: 2
+            default: [6, 14]
   train:
     description: behaviour cloning (rule train_bc) and DAgger rounds (rules dagger_rollouts, train_dagger) of the mini-VLA
     type: object

@@ -24,6 +24,7 @@ starts from an evaluation scene or its neighbour. ``benchmark`` demonstrates ini
              (std ``demos.noise``) on the 6 arm dims, clipped to [-1, 1]; the gripper is never
              perturbed. The noise drives the arm off the expert's path, so the data holds
              recovery states, while the labels stay the expert's corrections.
+``dip``      (N,) bool — the steps whose executed arm action was a recovery dip (below)
 ``episode``  (N,) int32 index into the per-episode arrays ``reset``, ``success``, ``steps``,
              ``states`` (E, 1 + nq + nv) float64 (the scene each episode started from: the fresh
              draw or the benchmark state), ``nearest`` (E,) int32 and ``distance`` (E,) float64
@@ -31,8 +32,18 @@ starts from an evaluation scene or its neighbour. ``benchmark`` demonstrates ini
 ``instruction`` (str), ``task`` (int), ``seed`` (int), ``placement`` (str), ``spacing`` (float:
 the benchmark states' nearest-neighbour spacing), ``skipped`` (placement seeds left out)
 
-Noise is drawn from ``numpy.random.default_rng(SeedSequence([seed, task, reset]))`` and the env is
-seeded with ``seed``, so a file is a pure function of (config, code). Episodes are kept whether
+Recovery dips (``demos.dip``): in a fraction ``dip.fraction`` of the episodes, for ``dip.length``
+control steps from a step drawn in ``dip.start``, the executed arm action is replaced by a plain
+descent (z = -1, no translation in x or y, no rotation; the gripper stays the expert's). That is
+the cloned policy's measured failure on the can tasks (it stops its approach a few cm short and
+descends, then presses on the table with the gripper open; docs/policy.md): the expert's labels
+from the state the dip leaves, rise and move on, are the recovery the demos otherwise never show.
+The dip's labels stay the expert's; dipped episodes that fail are dropped by ``train.only_success``
+like any other.
+
+Noise is drawn from ``numpy.random.default_rng(SeedSequence([seed, task, reset]))``, the dip from
+``SeedSequence([seed, task, reset, 1])`` (so an episode without a dip is the same as before dips
+existed), and the env is seeded with ``seed``, so a file is a pure function of (config, code). Episodes are kept whether
 or not they succeed (labels are the expert's either way); ``train.only_success`` can drop the
 failed ones.
 """
@@ -55,11 +66,34 @@ def noise_rng(seed: int, task: int, reset: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset)]))
 
 
+DIP_ACTION = np.array([0.0, 0.0, -1.0, 0.0, 0.0, 0.0])
+
+
+def dip_window(dip: Optional[dict], seed: int, task: int, reset: int) -> tuple[int, int]:
+    """``[start, stop)`` control steps of the episode's recovery dip (``(0, 0)``: none), drawn
+    from ``SeedSequence([seed, task, reset, 1])`` with probability ``dip["fraction"]``; ``start``
+    uniform in ``dip["start"]`` and the length in ``dip["length"]`` (both inclusive ranges)."""
+    if not dip or float(dip.get("fraction", 0)) <= 0:
+        return 0, 0
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset), 1]))
+    if rng.random() >= float(dip["fraction"]):
+        return 0, 0
+    (s0, s1), (l0, l1) = dip["start"], dip["length"]
+    if not (0 <= int(s0) <= int(s1) and 1 <= int(l0) <= int(l1)):
+        raise ValueError(f"demos.dip: start {list(dip['start'])} and length {list(dip['length'])} "
+                         f"must be [lo, hi] ranges with 0 <= start and 1 <= length")
+    t0 = int(rng.integers(int(s0), int(s1) + 1))
+    return t0, t0 + int(rng.integers(int(l0), int(l1) + 1))
+
+
 def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: float, image_size: int,
                    max_steps: Optional[int] = None, expert: Optional[ScriptedExpert] = None,
-                   check: bool = False, where: str = "demos", spacing: float | None = None) -> dict:
+                   check: bool = False, where: str = "demos", spacing: float | None = None,
+                   dip: Optional[dict] = None) -> dict:
     """One noisy expert episode on a rendering :class:`LiberoEnv`; returns its arrays and
     ``scene`` (the nearest benchmark init state and its distance).
+
+    ``dip``: the ``demos.dip`` config (recovery dips; None or fraction 0: none).
 
     ``reset`` is an init state, or a placement seed on an env with ``placement="fresh"``;
     ``check``: raise :class:`~earlywarn.collect.placement.PlacementError` before any step if the
@@ -73,24 +107,28 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
     ex = expert or ScriptedExpert(env.inner, task)
     ex.reset(env.inner)
     rng = noise_rng(seed, task, reset)
-    imgs, labels, execd, prop = [], [], [], []
+    d0, d1 = dip_window(dip, seed, task, reset)
+    imgs, labels, execd, prop, dipped = [], [], [], [], []
     success = False
-    for _ in range(int(max_steps or env.max_steps)):
+    for t in range(int(max_steps or env.max_steps)):
         imgs.append(prepare_image(obs[IMAGE_KEY], image_size))
         prop.append(proprio_from_obs(obs))
         a = ex.act(obs)
         e = a.copy()
         if noise > 0:
             e[:6] = np.clip(e[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
+        if d0 <= t < d1:
+            e[:6] = DIP_ACTION
         labels.append(a)
         execd.append(e)
+        dipped.append(d0 <= t < d1)
         obs, _, _, _ = env.step(e)
         if env.check_success():
             success = True
             break
     return {"images": np.stack(imgs), "actions": np.asarray(labels, np.float32),
             "executed": np.asarray(execd, np.float32), "proprio": np.asarray(prop, np.float32),
-            "success": success, "steps": len(labels), "scene": scene}
+            "dip": np.asarray(dipped, bool), "success": success, "steps": len(labels), "scene": scene}
 
 
 def demo_resets(dcfg: dict) -> list[int]:
@@ -128,7 +166,8 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
             try:
                 ep = record_episode(env, task, r, int(dcfg["seed"]), float(dcfg["noise"]), size,
                                     max_steps=dcfg.get("max_steps") or None, expert=ex,
-                                    check=(placement == "fresh"), where=where, spacing=spacing)
+                                    check=(placement == "fresh"), where=where, spacing=spacing,
+                                    dip=dcfg.get("dip"))
             except PlacementError as err:
                 skipped.append(r)
                 print(f"{err}: left out", file=sys.stderr)
@@ -156,6 +195,7 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
              actions=np.concatenate([e["actions"] for e in eps]),
              executed=np.concatenate([e["executed"] for e in eps]),
              proprio=np.concatenate([e["proprio"] for e in eps]),
+             dip=np.concatenate([e["dip"] for e in eps]),
              episode=np.concatenate([np.full(e["steps"], i, np.int32) for i, e in enumerate(eps)]),
              reset=np.asarray(kept, np.int32), states=np.stack(states),
              nearest=np.asarray(nearest, np.int32), distance=np.asarray(dist, np.float64),
@@ -169,6 +209,8 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
     return {"task": int(task), "part": int(part), "placement": placement, "episodes": len(eps),
             "skipped": len(skipped), "min_distance": round(min(dist), 4), "spacing": round(spacing, 4),
             "successes": int(sum(e["success"] for e in eps)),
+            "dipped": int(sum(e["dip"].any() for e in eps)),
+            "dipped_successes": int(sum(e["dip"].any() and e["success"] for e in eps)),
             "frames": int(sum(e["steps"] for e in eps)), "wall_s": round(time.time() - t0, 1)}
 
 
