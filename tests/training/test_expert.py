@@ -217,8 +217,9 @@ def test_dip_window_is_seeded_and_inside_its_ranges():
     assert len(set(wins)) > 20 and wins != [dip_window(dip, 12, 0, r) for r in range(1000, 1200)]
     half = sum(dip_window(dict(dip, fraction=0.5), 11, 0, r) != (0, 0) for r in range(1000, 1400))
     assert 160 < half < 240                                                         # ~ binomial(400, 0.5)
-    with pytest.raises(ValueError, match="demos.dip"):
-        dip_window(dict(dip, start=[5, 3]), 11, 0, 1000)
+    for bad in (dict(dip, start=[5, 3]), dict(dip, fraction=0.01, length=[4, 2])):   # refused, dipped or not
+        with pytest.raises(ValueError, match="demos.dip"):
+            dip_window(bad, 11, 0, 1000)
 
 
 @pytest.mark.libero

@@ -75,13 +75,13 @@ def dip_window(dip: Optional[dict], seed: int, task: int, reset: int) -> tuple[i
     uniform in ``dip["start"]`` and the length in ``dip["length"]`` (both inclusive ranges)."""
     if not dip or float(dip.get("fraction", 0)) <= 0:
         return 0, 0
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset), 1]))
-    if rng.random() >= float(dip["fraction"]):
-        return 0, 0
     (s0, s1), (l0, l1) = dip["start"], dip["length"]
     if not (0 <= int(s0) <= int(s1) and 1 <= int(l0) <= int(l1)):
         raise ValueError(f"demos.dip: start {list(dip['start'])} and length {list(dip['length'])} "
                          f"must be [lo, hi] ranges with 0 <= start and 1 <= length")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset), 1]))
+    if rng.random() >= float(dip["fraction"]):
+        return 0, 0
     t0 = int(rng.integers(int(s0), int(s1) + 1))
     return t0, t0 + int(rng.integers(int(l0), int(l1) + 1))
 
