@@ -200,6 +200,7 @@ def check_semantics(cfg: dict) -> None:
         seeds[s] = key
     check_scene_leak(cfg)
     check_responses(cfg)
+    check_dip(cfg["demos"]["dip"])
     for shift in cfg["evaluate"]["transfer_shifts"]:
         if not any(shift in c["shifts"] for c in cols.values()):
             raise ConfigError(
@@ -213,6 +214,16 @@ def check_semantics(cfg: dict) -> None:
     if not any(abs(float(conf["figure_alpha"]) - float(a)) < 1e-12 for a in conf["alphas"]):
         raise ConfigError(f"config: conformal.figure_alpha = {conf['figure_alpha']} is not among conformal.alphas "
                           f"(allowed values: {', '.join(str(a) for a in conf['alphas'])})")
+
+
+def check_dip(dip: Mapping, key: str = "demos.dip") -> None:
+    """``demos.dip.start`` and ``.length`` are inclusive ``[lo, hi]`` ranges (lo <= hi, start >= 0,
+    length >= 1): the recovery-dip draws of :func:`earlywarn.training.demos.dip_window`."""
+    for name, least in (("start", 0), ("length", 1)):
+        lo, hi = dip[name]
+        if not least <= int(lo) <= int(hi):
+            raise ConfigError(f"config: {key}.{name} = {list(dip[name])} is not allowed "
+                              f"(must be [lo, hi] with {least} <= lo <= hi)")
 
 
 def check_responses(cfg: dict) -> None:

@@ -33,6 +33,7 @@ CASES = {
         "demos.placements", "evaluated on scenes it was trained on"),
     "dagger_placement_seed_is_a_collection_seed": ({"train": {"dagger": {"rounds": 1, "placements": [5, 10]}}},
                                                    "train.dagger.placements", "disjoint from every collection seed"),
+    "dip_start_range_reversed": ({"demos": {"dip": {"start": [30, 8]}}}, "demos.dip.start", "lo <= hi"),
     "benchmark_resets_past_50": ({"collections": {"test": {"seed": 8, "resets": [20, 60], "shifts": ["clean", "occlusion"]}}},
                                  "collections.test.resets", "stop <= 50"),
 }

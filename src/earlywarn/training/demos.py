@@ -57,6 +57,7 @@ from typing import Optional
 import numpy as np
 
 from earlywarn.collect.env import LiberoEnv, IMAGE_KEY
+from earlywarn.config import check_dip
 from earlywarn.collect.placement import PlacementError, benchmark_spacing, check_fresh, nearest_benchmark
 from earlywarn.training.expert import ScriptedExpert
 from earlywarn.policies.minivla.policy import prepare_image, proprio_from_obs
@@ -75,10 +76,8 @@ def dip_window(dip: Optional[dict], seed: int, task: int, reset: int) -> tuple[i
     uniform in ``dip["start"]`` and the length in ``dip["length"]`` (both inclusive ranges)."""
     if not dip or float(dip.get("fraction", 0)) <= 0:
         return 0, 0
+    check_dip(dip)                                  # the parse-time rule, for direct callers too
     (s0, s1), (l0, l1) = dip["start"], dip["length"]
-    if not (0 <= int(s0) <= int(s1) and 1 <= int(l0) <= int(l1)):
-        raise ValueError(f"demos.dip: start {list(dip['start'])} and length {list(dip['length'])} "
-                         f"must be [lo, hi] ranges with 0 <= start and 1 <= length")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset), 1]))
     if rng.random() >= float(dip["fraction"]):
         return 0, 0
