@@ -107,7 +107,7 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
     ex.reset(env.inner)
     rng = noise_rng(seed, task, reset)
     d0, d1 = dip_window(dip, seed, task, reset)
-    imgs, labels, execd, prop, dipped = [], [], [], [], []
+    imgs, labels, execd, prop = [], [], [], []
     success = False
     for t in range(int(max_steps or env.max_steps)):
         imgs.append(prepare_image(obs[IMAGE_KEY], image_size))
@@ -120,14 +120,13 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
             e[:6] = DIP_ACTION
         labels.append(a)
         execd.append(e)
-        dipped.append(d0 <= t < d1)
         obs, _, _, _ = env.step(e)
         if env.check_success():
             success = True
             break
     return {"images": np.stack(imgs), "actions": np.asarray(labels, np.float32),
             "executed": np.asarray(execd, np.float32), "proprio": np.asarray(prop, np.float32),
-            "dip": np.asarray(dipped, bool), "success": success, "steps": len(labels), "scene": scene}
+            "dip": (np.arange(len(labels)) >= d0) & (np.arange(len(labels)) < d1), "success": success, "steps": len(labels), "scene": scene}
 
 
 def demo_resets(dcfg: dict) -> list[int]:
