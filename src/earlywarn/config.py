@@ -260,7 +260,13 @@ def check_scene_leak(cfg: dict) -> None:
         return
     cols = cfg["collections"]
     d = cfg["demos"]
-    seeds_of = [("demos.placements", d["placements"])] if d.get("placement", "fresh") == "fresh" else []
+    seeds_of = []
+    if d.get("placement", "fresh") == "fresh":
+        seeds_of.append(("demos.placements", d["placements"]))
+        for t, rng in sorted((d.get("task_placements") or {}).items(), key=lambda kv: int(kv[0])):
+            if int(rng[0]) >= int(rng[1]):
+                raise ConfigError(f"config: demos.task_placements.{t} = {list(rng)} is empty (start >= stop)")
+            seeds_of.append((f"demos.task_placements.{t}", rng))
     dag = cfg["train"]["dagger"]
     if int(dag["rounds"]) > 0:
         seeds_of.append(("train.dagger.placements", dag["placements"]))

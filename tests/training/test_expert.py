@@ -222,6 +222,18 @@ def test_dip_window_is_seeded_and_inside_its_ranges():
             dip_window(bad, 11, 0, 1000)
 
 
+def test_task_placements_replace_the_placement_range_of_their_task_only():
+    from earlywarn.training.demos import demo_resets
+
+    d = {"placement": "fresh", "placements": [1000, 1050], "resets": [0, 50], "stride": 1,
+         "task_placements": {"0": [1000, 1100]}}
+    assert demo_resets(d, 0) == list(range(1000, 1100))
+    assert demo_resets(d, 4) == list(range(1000, 1050))
+    assert demo_resets(dict(d, task_placements={0: [1200, 1210]}, stride=3), 0) == [1200, 1203, 1206, 1209]
+    assert demo_resets(dict(d, task_placements=None), 0) == list(range(1000, 1050))
+    assert demo_resets(dict(d, placement="benchmark"), 0) == list(range(0, 50))     # init states: no override
+
+
 @pytest.mark.libero
 def test_demo_dip_executes_a_plain_descent_and_keeps_the_expert_labels():
     from earlywarn.training.demos import DIP_ACTION, record_episode

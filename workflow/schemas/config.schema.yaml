@@ -817,6 +817,20 @@ properties:
         minItems: 2
         maxItems: 2
         default: [1000, 1050]
+      task_placements:
+        description: >-
+          per-task "[start, stop)" of placement seeds that replaces placements for that task
+          (keys: task ids of env.tasks), e.g. more demonstrations of a task the policy fails
+          more often; the same parse-time checks as placements
+        type: object
+        patternProperties:
+          "^[0-9]+$":
+            type: array
+            items: {type: integer, minimum: 0}
+            minItems: 2
+            maxItems: 2
+        additionalProperties: false
+        default: {}
       resets:
         description: "[start, stop) of the init states demonstrated (placement benchmark)"
         type: array

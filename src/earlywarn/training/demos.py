@@ -6,7 +6,8 @@ the episodes over the scenes ``range(start, stop, demos.stride)[k::shards]``.
 
 Scenes (``demos.placement``): ``fresh`` (the default) draws each scene from LIBERO's own
 placement sampler, ``env.seed(s); env.reset()`` with no benchmark init state loaded, for the
-placement seeds ``s`` in ``demos.placements``; the config check refuses seeds that are a
+placement seeds ``s`` in ``demos.placements`` (or the task's own range in
+``demos.task_placements``); the config check refuses seeds that are a
 collection's seed or a fresh collection's placement seed. Each drawn scene is compared with
 every benchmark init state of its task (:func:`earlywarn.collect.placement.check_fresh`): one
 that is not farther from its nearest benchmark state than the benchmark states' own
@@ -129,9 +130,18 @@ def record_episode(env: LiberoEnv, task: int, reset: int, seed: int, noise: floa
             "dip": (np.arange(len(labels)) >= d0) & (np.arange(len(labels)) < d1), "success": success, "steps": len(labels), "scene": scene}
 
 
-def demo_resets(dcfg: dict) -> list[int]:
-    """The scenes demonstrated: placement seeds (``placement: fresh``) or init states."""
-    a, b = dcfg["placements"] if dcfg.get("placement", "fresh") == "fresh" else dcfg["resets"]
+def task_placements(dcfg: dict, task: int) -> list[int]:
+    """``[start, stop)`` of the placement seeds demonstrated on ``task``: its entry in
+    ``demos.task_placements`` if it has one (keys are task ids, int or str), else
+    ``demos.placements``."""
+    per = {int(k): v for k, v in (dcfg.get("task_placements") or {}).items()}
+    return [int(v) for v in per.get(int(task), dcfg["placements"])]
+
+
+def demo_resets(dcfg: dict, task: int) -> list[int]:
+    """The scenes demonstrated on ``task``: placement seeds (``placement: fresh``, see
+    :func:`task_placements`) or init states (``placement: benchmark``)."""
+    a, b = task_placements(dcfg, task) if dcfg.get("placement", "fresh") == "fresh" else dcfg["resets"]
     return list(range(int(a), int(b), int(dcfg["stride"])))
 
 
@@ -143,10 +153,10 @@ def record_task(cfg: dict, task: int, out: str | Path, progress: bool = True, pa
     shards = int(dcfg.get("shards", 1))
     if not 0 <= int(part) < shards:
         raise ValueError(f"demos: part {part} outside 0..demos.shards-1 = {shards - 1}")
-    resets = demo_resets(dcfg)[int(part)::shards]
+    resets = demo_resets(dcfg, task)[int(part)::shards]
     if not resets:
         raise ValueError(f"demos: part {part} gets no init state (demos.shards = {shards} > "
-                         f"{len(demo_resets(dcfg))} init states from demos.resets/stride)")
+                         f"{len(demo_resets(dcfg, task))} scenes from demos.placements (or resets)/stride)")
     eps = []
     t0 = time.time()
     bar = None
