@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -112,8 +113,13 @@ def _coerce(inst: Any, sch: Mapping, root: Mapping) -> Any:
     if isinstance(inst, dict):
         props = sch.get("properties", {})
         extra = sch.get("additionalProperties")
+        pats = sch.get("patternProperties", {})
+        if pats:                        # YAML reads `{0: ...}` with int keys; the schema names str keys
+            for k in [k for k in inst if not isinstance(k, str)]:
+                inst[str(k)] = inst.pop(k)
         for k in list(inst):
-            sub = props.get(k, extra if isinstance(extra, dict) else None)
+            sub = props.get(k) or next((v for p, v in pats.items() if re.fullmatch(p, str(k))), None)
+            sub = sub if sub is not None else (extra if isinstance(extra, dict) else None)
             if sub is not None:
                 inst[k] = _coerce(inst[k], sub, root)
         return inst
