@@ -33,6 +33,12 @@ env:
     mesh_cell: 0.004          # visual-mesh vertex clustering grid, metres (0 = original meshes)
   observables: [agentview_image, robot0_eef_pos, robot0_eef_quat, robot0_gripper_qpos]   # or all
 
+# Demonstrations for the mini-VLA (rule demos; the rest of the block: schema defaults,
+# docs/policy.md). Task 0 gets twice the placement seeds of the others: with 50 its policy
+# succeeded 3 of 20 clean, with 100 (the committed checkpoint) 11 of 20.
+demos:
+  task_placements: {0: [1000, 1100]}
+
 # Rollout collections: each makes one shard per (shift, task) at its seed over init states
 # [resets[0], resets[1]). Action disagreement is computed only on the shards its tables read
 # (disagreement: auto = fit.shift of the collections a protocol evaluates; or a list of shifts).

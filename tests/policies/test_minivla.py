@@ -153,6 +153,7 @@ def test_committed_default_checkpoint():
     assert prov["config"]["env"]["tasks"] == cfg["env"]["tasks"]
     assert prov["config"]["demos"]["placement"] == "fresh"
     assert prov["config"]["demos"]["placements"] == cfg["demos"]["placements"]
+    assert prov["config"]["demos"].get("task_placements", {}) == cfg["demos"]["task_placements"]
     demo_files = sorted(prov["inputs"])
     assert {int(f.split("task")[-1].split("_")[0]) for f in demo_files} == set(cfg["env"]["tasks"])
     pol = make_policy(cfg)
