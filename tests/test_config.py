@@ -23,3 +23,12 @@ def test_study_config_layers_files_then_command_line(tmp_path):
     assert cfg == {"labels": {"horizon_k": 20, "seed": "4"}, "collections": {"quick": {"seed": 3}}}
     with pytest.raises(ConfigError, match=r"config: file .*nope.yaml does not exist"):
         study_config(tmp_path / "base.yaml", [tmp_path / "nope.yaml"])
+
+
+def test_layer_meets_int_and_str_task_keys_on_one_key():
+    """config.yaml's `task_placements: {0: ...}` (an int key) and a later layer's `{"0": ...}`
+    (a --configfile or --config names it as str) are the same entry: the later layer wins."""
+    base = {"demos": {"task_placements": {0: [1000, 1100]}, "placements": [1000, 1050]}}
+    out = layer(base, {"demos": {"task_placements": {"0": [1200, 1300], 4: [5, 6]}}})
+    assert out["demos"]["task_placements"] == {"0": [1200, 1300], "4": [5, 6]}
+    assert out["demos"]["placements"] == [1000, 1050]

@@ -351,9 +351,17 @@ def _set_dotted(out: dict, key: str, value: Any) -> None:
     out[parts[-1]] = value
 
 
+def _str_keys(d: Any) -> Any:
+    """``d`` with every int map key spelled as a str (YAML reads ``{0: ...}`` with int keys, the
+    schema and ``--config`` name them as str), so that layers meet on the same key."""
+    if isinstance(d, Mapping):
+        return {(str(k) if isinstance(k, int) and not isinstance(k, bool) else k): _str_keys(v) for k, v in d.items()}
+    return d
+
+
 def deep_merge(base: dict, over: Mapping) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
+    out = _str_keys(copy.deepcopy(base))
+    for k, v in _str_keys(over).items():
         if isinstance(v, Mapping) and isinstance(out.get(k), dict):
             out[k] = deep_merge(out[k], v)
         else:

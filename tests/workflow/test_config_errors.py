@@ -34,9 +34,9 @@ CASES = {
     "task_placements_hold_a_collection_seed": ({"demos": {"task_placements": {"4": [5, 60]}}},
                                               "demos.task_placements.4", "disjoint from every collection seed"),
     "fresh_collection_on_task_placements": (
-        {"demos": {"task_placements": {"4": [1000, 1100]}},
-         "collections": {"fresh": {"seed": 10, "resets": [1080, 1090], "placement": "fresh", "shifts": ["clean"]}}},
-        "demos.task_placements.4", "evaluated on scenes it was trained on"),
+        {"demos": {"task_placements": {"0": [1200, 1300]}},
+         "collections": {"fresh": {"seed": 10, "resets": [1280, 1290], "placement": "fresh", "shifts": ["clean"]}}},
+        "demos.task_placements.0", "evaluated on scenes it was trained on"),
     "task_placements_empty": ({"demos": {"task_placements": {"4": [1100, 1000]}}},
                               "demos.task_placements.4", "start >= stop"),
     "dagger_placement_seed_is_a_collection_seed": ({"train": {"dagger": {"rounds": 1, "placements": [5, 10]}}},
