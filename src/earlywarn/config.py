@@ -114,12 +114,9 @@ def _coerce(inst: Any, sch: Mapping, root: Mapping) -> Any:
         props = sch.get("properties", {})
         extra = sch.get("additionalProperties")
         pats = sch.get("patternProperties", {})
-        if pats:                        # YAML reads `{0: ...}` with int keys; the schema names str keys
-            for k in [k for k in inst if not isinstance(k, str)]:
-                inst[str(k)] = inst.pop(k)
         for k in list(inst):
-            sub = props.get(k) or next((v for p, v in pats.items() if re.fullmatch(p, str(k))), None)
-            sub = sub if sub is not None else (extra if isinstance(extra, dict) else None)
+            sub = props[k] if k in props else next((v for p, v in pats.items() if re.fullmatch(p, str(k))),
+                                                   extra if isinstance(extra, dict) else None)
             if sub is not None:
                 inst[k] = _coerce(inst[k], sub, root)
         return inst
@@ -360,13 +357,14 @@ def _str_keys(d: Any) -> Any:
 
 
 def deep_merge(base: dict, over: Mapping) -> dict:
-    out = _str_keys(copy.deepcopy(base))
-    for k, v in _str_keys(over).items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+    """``over`` merged into a copy of ``base`` (maps key by key, other values replaced); int map
+    keys of either are spelled as str first (:func:`_str_keys`), so that they meet."""
+    def merge(out: dict, over: Mapping) -> dict:
+        for k, v in over.items():
+            out[k] = merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+        return out
+
+    return merge(copy.deepcopy(_str_keys(base)), _str_keys(over))
 
 
 #: maps that an override replaces wholesale instead of merging into: their entries are named by the
@@ -422,6 +420,7 @@ def load_config(source: str | Path | Mapping | None = None, overrides: Mapping |
                 cfg = yaml.safe_load(fh) or {}
         except FileNotFoundError:
             raise ConfigError(f"config: file {source} does not exist") from None
+    cfg = _str_keys(cfg)                # YAML's `{0: ...}` is an int key; the schema names str keys
     if overrides:
         cfg = deep_merge(cfg, overrides)
     return validate(cfg)
