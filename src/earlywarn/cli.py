@@ -10,6 +10,10 @@ every offline stage) back to the trace shards, checks each shard's ``manifest.js
 shards the numbers (and, for tables, each row) came from. Exit status 0 when everything
 matches, 1 when something changed or is missing, 2 when there is no provenance record.
 
+``earlywarn runtimes`` reads the rules' benchmark files (``logs/benchmark/<rule>/<job>.tsv``) of a
+study run and prints the wall time per stage, the job and CPU time, peak memory and the cost per
+rollout step as a Markdown table (:mod:`earlywarn.runtimes`); ``--md FILE`` also writes it.
+
 ``earlywarn synthetic ROOT`` writes synthetic contract-format shards (see
 :mod:`earlywarn.traces.synthetic`).
 """
@@ -151,6 +155,10 @@ def main(argv=None) -> int:
     a.add_argument("output", help="e.g. paper_outputs/tab_layer_performance.tex")
     a.add_argument("--shards", action="store_true",
                    help="also check every file of each trace shard against its manifest (reads activations)")
+    r = sub.add_parser("runtimes", help="wall time per stage of a study run, from the rules' benchmark files")
+    r.add_argument("--logs", default="logs", help="the study's logs/ (benchmark files under logs/benchmark)")
+    r.add_argument("--results", default="results", help="the study's results/ (rollout shards: steps per job)")
+    r.add_argument("--md", default=None, help="also write the table to this Markdown file")
     s = sub.add_parser("synthetic", help="write synthetic contract-format shards for a config")
     s.add_argument("root")
     s.add_argument("--config", default=None)
@@ -159,6 +167,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.cmd == "audit":
         return audit(args.output, check_shards=args.shards)
+    if args.cmd == "runtimes":
+        from earlywarn.runtimes import BenchmarkError, main as runtimes
+
+        try:
+            return runtimes(args.logs, args.results, args.md)
+        except BenchmarkError as err:
+            print(err, file=sys.stderr)
+            return 1
     if args.cmd == "synthetic":
         from earlywarn.traces.synthetic import main as syn
 

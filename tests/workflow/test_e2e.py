@@ -190,3 +190,25 @@ def test_another_live_layer_reruns_the_live_rollouts_only(built):
     jobs = {l.split()[0] for l in out.split("Job stats:")[1].splitlines()[3:] if l.strip() and l.split()[0] != "total"}
     assert "rollout_live" in jobs and "online" in jobs, jobs
     assert not jobs & {"rollout", "label", "split", "fit", "score", "warnings"}, jobs
+
+
+def test_every_rule_benchmarks_its_jobs_and_runtimes_reads_them(built):
+    """Each job of the real DAG left logs/benchmark/<rule>/<job>.tsv; ``earlywarn runtimes``
+    gives one row per stage that ran, and the rollout stage's steps are its shards' steps."""
+    from earlywarn import runtimes
+    from earlywarn.traces.shard import read_shard
+
+    work, _ = built
+    jobs = runtimes.read_benchmarks(work / "logs")
+    ran = set(jobs["rule"])
+    assert {"rollout", "rollout_live", "label", "audit", "split", "fit", "score", "metrics", "bootstrap",
+            "warnings", "conformal", "online", "paper"} <= ran, ran
+    shards = sorted((work / "results" / "rollouts" / "minivla").glob("*/task0/seed*"))
+    passive = [s for s in shards if "_" not in s.name]
+    assert (jobs["rule"] == "rollout").sum() == len(passive)
+    jobs["steps"] = runtimes.rollout_steps(jobs, work / "results")
+    t = runtimes.stage_table(jobs).set_index("stage")
+    assert t.loc["rollout", "steps"] == sum(len(read_shard(s).steps) for s in passive)
+    assert 0 < t.loc["rollout", "wall_s"] <= t.loc["rollout", "job_s"]
+    assert t.loc["total", "wall_s"] <= t.loc["total", "end"] - t.loc["total", "start"] + 1e-6
+    assert (t.loc["paper", "jobs"]) == len(list((work / "paper_outputs").glob("*.prov.json")))

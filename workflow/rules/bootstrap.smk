@@ -14,6 +14,8 @@ rule bootstrap:
                                           "bootstrap.level"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/bootstrap_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/bootstrap/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=3000,

@@ -74,6 +74,9 @@ PAPER = "paper_outputs"
 LOGS = "logs"
 OFFLINE_LOGS = f"{LOGS}/offline/{POLICY}/K{{k}}"
 PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
+# one Snakemake benchmark TSV per job, logs/benchmark/<rule>/<job>.tsv (wall s, CPU s, max RSS);
+# `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
+BENCHMARKS = f"{LOGS}/benchmark"
 STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
                "bootstrap": BOOTSTRAP, "online": ONLINE, "conformal": CONFORMAL,
                "conformal_traces": CONFORMAL_TRACES}

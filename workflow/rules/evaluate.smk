@@ -18,6 +18,8 @@ rule score:
         cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/score_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/score/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=3000,
@@ -37,6 +39,8 @@ rule metrics:
         cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/metrics_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/metrics/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=2000,
@@ -56,6 +60,8 @@ rule warnings:
         cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"] + WARNING_KEYS), wc.k),
     log:
         f"{OFFLINE_LOGS}/warnings_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/warnings/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=2000,
@@ -76,6 +82,8 @@ rule conformal:
         cfg=lambda wc: with_k(subset(EW, CONFORMAL_KEYS), wc.k),
     log:
         f"{OFFLINE_LOGS}/conformal_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/conformal/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=2000,
@@ -97,6 +105,8 @@ rule online:
                                "online_shards": online_shard_map(wc.protocol)}, wc.k),
     log:
         f"{OFFLINE_LOGS}/online_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/online/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=2000,

@@ -15,6 +15,8 @@ rule fit:
         cfg=lambda wc: with_k(subset(EW, FIT_KEYS), wc.k),
     log:
         f"{OFFLINE_LOGS}/fit_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/fit/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=4000,

@@ -16,6 +16,8 @@ rule label:
                                           "labels.audit_file"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/label_{{collection}}.log",
+    benchmark:
+        f"{BENCHMARKS}/label/{POLICY}/K{{k}}/{{collection}}.tsv",
     threads: 1
     resources:
         mem_mb=2000,
@@ -38,6 +40,8 @@ rule audit:
         cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k"]), wc.k),
     log:
         f"{OFFLINE_LOGS}/audit_{{collection}}.log",
+    benchmark:
+        f"{BENCHMARKS}/audit/{POLICY}/K{{k}}/{{collection}}.tsv",
     threads: 1
     resources:
         mem_mb=2000,

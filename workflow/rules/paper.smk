@@ -17,6 +17,8 @@ rule paper:
         caption=lambda wc: caption_text(wc.file),
     log:
         f"{PAPER_LOGS}/{{file}}.log",
+    benchmark:
+        f"{BENCHMARKS}/paper/{POLICY}/{{file}}.tsv",
     wildcard_constraints:
         file="|".join(re.escape(f) for f in PAPER_FILES),
     localrule: True

@@ -16,6 +16,8 @@ rule demos:
                         "env.render", "env.observables", "train.model.image_size"]),
     log:
         f"{LOGS}/policy/demos_task{{task}}_part{{part}}.log",
+    benchmark:
+        f"{BENCHMARKS}/demos/task{{task}}_part{{part}}.tsv",
     threads: 1
     resources:
         mem_mb=4000,
@@ -35,6 +37,8 @@ rule train_bc:
         cfg=subset(EW, ["train", "demos", "env.tasks"]),
     log:
         f"{LOGS}/policy/train_bc.log",
+    benchmark:
+        f"{BENCHMARKS}/train_bc/train_bc.tsv",
     threads: EW["train"]["threads"]
     resources:
         mem_mb=6000,
@@ -55,6 +59,8 @@ rule dagger_rollouts:
                         "env.render", "env.observables"]),
     log:
         f"{LOGS}/policy/dagger{{round}}_task{{task}}.log",
+    benchmark:
+        f"{BENCHMARKS}/dagger_rollouts/round{{round}}_task{{task}}.tsv",
     threads: 1
     resources:
         mem_mb=4000,
@@ -76,6 +82,8 @@ rule train_dagger:
         cfg=subset(EW, ["train", "demos", "env.tasks"]),
     log:
         f"{LOGS}/policy/train_dagger{{next}}.log",
+    benchmark:
+        f"{BENCHMARKS}/train_dagger/round{{next}}.tsv",
     threads: EW["train"]["threads"]
     resources:
         mem_mb=8000,
@@ -94,6 +102,8 @@ rule train_policy:
         prov=f"{POLICY_DIR}/policy.prov.json",
     log:
         f"{LOGS}/policy/train_policy.log",
+    benchmark:
+        f"{BENCHMARKS}/train_policy/train_policy.tsv",
     threads: 1
     resources:
         mem_mb=500,

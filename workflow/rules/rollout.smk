@@ -19,6 +19,8 @@ rule rollout:
         spec=rollout_spec,
     log:
         f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}.log",
+    benchmark:
+        f"{BENCHMARKS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}.tsv",
     threads: EW["rollout"]["envs"]     # rollout.envs env worker processes (+ the policy's)
     resources:
         mem_mb=BACKEND.resources(EW)["mem_mb"],
@@ -43,4 +45,6 @@ use rule rollout as rollout_live with:
         spec=live_spec,
     log:
         f"{LOGS}/rollout/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}.log",
+    benchmark:
+        f"{BENCHMARKS}/rollout_live/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}.tsv",
     threads: EW["rollout"]["envs"]

@@ -15,6 +15,8 @@ rule split:
                                      + [f"collections.{c}" for c in PROTO_COLS[wc.protocol]]), wc.k),
     log:
         f"{OFFLINE_LOGS}/split_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/split/{POLICY}/K{{k}}/{{protocol}}.tsv",
     threads: 1
     resources:
         mem_mb=1000,
