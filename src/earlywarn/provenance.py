@@ -31,15 +31,26 @@ TRACKED_PACKAGES = ("earlywarn", "numpy", "torch", "transformers", "tokenizers",
                     "robosuite", "mujoco")
 
 
+#: tracked folders that are the DAG's own products, not its sources: the study rewrites them (Snakemake
+#: deletes a job's old output before it runs), so a change there does not make the checkout dirty
+PRODUCT_DIRS = ("paper_outputs",)
+
+
 def git_state(repo: str | Path = REPO_ROOT) -> dict:
-    """``{"commit": sha or None, "dirty": bool or None}`` of the project checkout."""
+    """``{"commit": sha or None, "dirty": bool or None}`` of the project checkout.
+
+    ``dirty`` is true when a tracked file outside :data:`PRODUCT_DIRS` differs from the commit
+    (untracked files do not count): the committed paper outputs are rebuilt by the very study
+    whose provenance this records, and would otherwise make every output after the first one
+    say dirty."""
     def run(*args):
         return subprocess.run(["git", *args], cwd=repo, capture_output=True, text=True, timeout=10)
     try:
         head = run("rev-parse", "HEAD")
         if head.returncode != 0:
             return {"commit": None, "dirty": None}
-        status = run("status", "--porcelain", "--untracked-files=no")
+        status = run("status", "--porcelain", "--untracked-files=no", "--", ".",
+                     *(f":(exclude){d}" for d in PRODUCT_DIRS))
         return {"commit": head.stdout.strip(), "dirty": bool(status.stdout.strip())}
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
