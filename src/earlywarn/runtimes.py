@@ -107,19 +107,21 @@ def stage_table(jobs: pd.DataFrame) -> pd.DataFrame:
     """One row per stage (rule), in :data:`STAGE_ORDER`, plus a ``total`` row.
 
     Columns: ``stage``, ``jobs``, ``wall_s`` (union of the jobs' intervals), ``job_s`` (sum of
-    durations), ``cpu_s``, ``max_rss_mb`` (largest of any job), ``steps`` (rollout stages: the
-    shards' steps), ``s_per_step`` (``job_s / steps``), ``start``/``end`` (POSIX seconds).
+    durations), ``cpu_s``, ``max_rss_mb`` (largest of any job), ``steps`` (the steps of the jobs
+    with a shard, :func:`rollout_steps`; NaN without any), ``s_per_step`` (those jobs' seconds
+    over their steps), ``start``/``end`` (POSIX seconds).
     """
-    has_steps = "steps" in jobs.columns
-    order = [r for r in STAGE_ORDER if r in set(jobs["rule"])] + sorted(set(jobs["rule"]) - set(STAGE_ORDER))
+    rules = set(jobs["rule"])
+    order = [r for r in STAGE_ORDER if r in rules] + sorted(rules - set(STAGE_ORDER))
 
     def row(name, g):
-        steps = float(g["steps"].sum(min_count=1)) if has_steps else float("nan")
+        sharded = g[g["steps"].notna()] if "steps" in g.columns else g.iloc[:0]
+        steps = float(sharded["steps"].sum())
         return {"stage": name, "jobs": len(g), "wall_s": union_seconds(g["start"], g["end"]),
                 "job_s": float(g["s"].sum()), "cpu_s": float(g["cpu_s"].sum(min_count=1)),
-                "max_rss_mb": float(g["max_rss_mb"].max()), "steps": steps,
-                "s_per_step": float(g.loc[g["steps"].notna(), "s"].sum()) / steps if steps == steps and steps > 0
-                else float("nan"),
+                "max_rss_mb": float(g["max_rss_mb"].max()),
+                "steps": steps if len(sharded) else float("nan"),
+                "s_per_step": float(sharded["s"].sum()) / steps if steps > 0 else float("nan"),
                 "start": float(g["start"].min()), "end": float(g["end"].max())}
 
     rows = [row(r, jobs[jobs["rule"] == r]) for r in order]
