@@ -69,6 +69,9 @@ def test_stage_table_wall_job_time_and_cost_per_step(study):
     assert t.loc["total", "s_per_step"] == pytest.approx(230 / 1100)
     md = runtimes.to_markdown(runtimes.stage_table(jobs))
     assert "| rollout | 2 | 0:02:30 | 0:03:20 |" in md and "span 0:05:05" in md
+    bare = runtimes.stage_table(jobs.drop(columns="steps")).set_index("stage")   # steps not read
+    assert bare["steps"].isna().all() and bare["s_per_step"].isna().all()
+    assert bare.loc["rollout", "wall_s"] == pytest.approx(150)
 
 
 def test_cli_prints_and_writes_the_table(study, tmp_path):

@@ -111,11 +111,12 @@ def stage_table(jobs: pd.DataFrame) -> pd.DataFrame:
     with a shard, :func:`rollout_steps`; NaN without any), ``s_per_step`` (those jobs' seconds
     over their steps), ``start``/``end`` (POSIX seconds).
     """
+    jobs = jobs.assign(steps=jobs.get("steps", float("nan")))      # a table without steps: no job has a shard
     rules = set(jobs["rule"])
     order = [r for r in STAGE_ORDER if r in rules] + sorted(rules - set(STAGE_ORDER))
 
     def row(name, g):
-        sharded = g[g["steps"].notna()] if "steps" in g.columns else g.iloc[:0]
+        sharded = g[g["steps"].notna()]
         steps = float(sharded["steps"].sum())
         return {"stage": name, "jobs": len(g), "wall_s": union_seconds(g["start"], g["end"]),
                 "job_s": float(g["s"].sum()), "cpu_s": float(g["cpu_s"].sum(min_count=1)),
