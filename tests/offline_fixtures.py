@@ -106,22 +106,24 @@ def tree_state(path: Path) -> dict:
 def shard_set(root: Path, specs, layers=LAYERS, d: int = D, signal=None, policy: str = "minivla",
               site: str = "mlp.down_proj", **kw):
     """Write synthetic shards ``specs`` = [(shift, task, seed, resets), ...] under ``root`` and
-    return ``(TraceSet, label table)`` with K = 5 (labels' ``shard`` = shard path)."""
+    return ``(TraceSet, label table)`` with K = 5 (labels' ``shard`` = shard path; τ from the
+    detectors, which find the planted one)."""
+    from earlywarn.analysis.detectors import DetectorParams, failure_times
     from earlywarn.analysis.labels import label_steps
-    from earlywarn.traces.synthetic import make_shard
+    from earlywarn.traces.synthetic import WORLD_SPEC, make_shard
     from earlywarn.traces.shard import shard_dir, write_shard
     from earlywarn.traces.traceset import TraceSet
 
     paths = []
     for shift, task, seed, resets in specs:
-        e, s, a = make_shard(policy, shift, task, seed, list(resets), layers=layers, d=d, signal=signal, **kw)
+        e, s, a, w = make_shard(policy, shift, task, seed, list(resets), layers=layers, d=d, signal=signal, **kw)
         paths.append(write_shard(shard_dir(root, policy, shift, task, seed), e, s, a,
                                  {"policy": policy, "site": site, "synthetic": True,
-                                  "created": "1970-01-01T00:00:00+00:00"}))
+                                  "created": "1970-01-01T00:00:00+00:00", "world": WORLD_SPEC}, w))
     ts = TraceSet(paths)
     st = ts.steps.copy()
     st["shard"] = [str(ts.paths[i]) for i in st["shard"]]
-    lab = label_steps(ts.episodes, st, 5, 3)
+    lab = label_steps(failure_times(ts, DetectorParams()), st, 5, 3)
     return ts, lab
 
 

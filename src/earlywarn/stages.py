@@ -153,38 +153,85 @@ def _write_parquet(frame, path) -> None:
 # ---------------------------------------------------------------------------------------------
 # stages
 # ---------------------------------------------------------------------------------------------
-def label(input, output, params, log_files):
-    """Shards of one collection (+ the optional ``labels.audit_file``) → label table (one row per
-    step, see :mod:`earlywarn.analysis.labels`; verdicts applied by :mod:`earlywarn.analysis.audit`)."""
+#: columns of the events table (one row per episode; the events stage)
+EVENTS_COLUMNS = ["episode_id", "collection", "shard_path", "policy", "shift", "strength", "task_id", "seed", "reset_id",
+                  "success", "n_steps", "aborted", "failure_kind", "failure_t", "tau_onset", "tau_confirm",
+                  "tau_detected", "n_pauses", "n_recovered_drops", "n_recovered_wrong", "audit", "audit_tau",
+                  "timing_error", "excluded", "events"]
+
+
+def detector_settings(cfg: Mapping):
+    """(DetectorParams, labels.tau) of a config's ``labels`` section."""
+    from earlywarn.analysis.detectors import DetectorParams
+
+    lab = cfg["labels"]
+    return DetectorParams.from_config(lab.get("detectors")), lab.get("tau", "onset")
+
+
+def events(input, output, params, log_files):
+    """Shards of one collection (+ the optional ``labels.audit_file``) → the events table: every
+    episode's detector events, its failure (kind, onset, confirmation) and τ (``labels.tau``),
+    the audit's verdicts applied (:mod:`earlywarn.analysis.detectors`, :mod:`earlywarn.analysis.audit`)."""
     with logging_to(log_files[0]):
+        import numpy as np
+
         from earlywarn.analysis.audit import apply_audit, read_audit_file
+        from earlywarn.analysis.detectors import failure_times
+
+        det, tau = detector_settings(_cfg(params))
+        ts = _traces(input.shards)
+        eps = failure_times(ts, det, tau)
+        audit_path = (input.get("audit") or [None])[0]
+        eps, audit = apply_audit(eps, read_audit_file(audit_path) if audit_path else None, audit_path or "", tau)
+        eps["collection"] = params.collection
+        if "aborted" not in eps.columns:
+            eps["aborted"] = False
+        eps["aborted"] = eps["aborted"].fillna(False).astype(bool)
+        out = eps[EVENTS_COLUMNS].reset_index(drop=True)
+        _write_parquet(out, output.events)
+        failed = out[~out["success"].astype(bool)]
+        log.info("%d episodes, %d failed: %s; tau %s; audit verdicts applied: %s", len(out), len(failed),
+                 failed["failure_kind"].value_counts().to_dict(), tau, audit)
+        _prov(output.events, input, params, "events", {"shards": sorted(str(p) for p in ts.paths),
+                                                       "detectors": det.to_dict(), "tau": tau,
+                                                       "audit": {"file": audit_path, **audit},
+                                                       "failed": int(len(failed)),
+                                                       "median_tau": float(np.nanmedian(failed["failure_t"].astype(float)))
+                                                       if len(failed) else None})
+
+
+def label(input, output, params, log_files):
+    """The events table + the shards of one collection → label table (one row per step, see
+    :mod:`earlywarn.analysis.labels`)."""
+    with logging_to(log_files[0]):
+        import pandas as pd
+
         from earlywarn.analysis.labels import label_steps
 
         c = _cfg(params)["labels"]
         ts = _traces(input.shards)
-        audit_path = (input.get("audit") or [None])[0]
-        eps, audit = apply_audit(ts.episodes, read_audit_file(audit_path) if audit_path else None, audit_path or "")
+        eps = pd.read_parquet(input.events)
+        eps = eps[~eps["excluded"].astype(bool)]          # audited not_failure: out of the study
         steps = ts.steps[ts.steps["episode_id"].isin(set(eps["episode_id"]))].copy()
         steps["shard"] = [str(ts.paths[i]) for i in steps["shard"]]
-        lab = label_steps(eps, steps, c["horizon_k"], c["band_factor"], c["post_failure"])
+        lab = label_steps(eps, steps, c["horizon_k"], c["band_factor"], c["post_failure"], c.get("tau", "onset"))
         lab["audit"] = eps.set_index("episode_id").loc[lab["episode_id"], "audit"].to_numpy()
         lab["collection"] = params.collection
         _write_parquet(lab, output.labels)
-        log.info("%d steps, roles %s; audit verdicts applied: %s", len(lab), lab["role"].value_counts().to_dict(),
-                 audit)
+        log.info("%d steps, roles %s", len(lab), lab["role"].value_counts().to_dict())
         _prov(output.labels, input, params, "label", {"shards": sorted(str(p) for p in ts.paths),
-                                                      "layers": ts.layers, "d": ts.d, "site": ts.site,
-                                                      "audit": {"file": audit_path, **audit}})
+                                                      "layers": ts.layers, "d": ts.d, "site": ts.site})
 
 
 def audit(input, output, params, log_files):
-    """Shards of one collection → contact sheets of every failed episode around τ + index page."""
+    """Shards of one collection + its events table → one audit sheet per episode + index page."""
     with logging_to(log_files[0]):
-        from earlywarn.analysis.audit import audit_collection
-        from earlywarn.traces.shard import read_shard
+        import pandas as pd
 
-        shards = [read_shard(p, verify=["episodes.parquet", "steps.parquet"]) for p in input.shards]
-        summary = audit_collection(shards, params.collection, int(_cfg(params)["labels"]["horizon_k"]),
+        from earlywarn.analysis.audit import audit_collection
+
+        det, _ = detector_settings(_cfg(params))
+        summary = audit_collection(_traces(input.shards), pd.read_parquet(input.events), params.collection, det,
                                    output.index, output.sheets)
         log.info("audit %s: %s", params.collection, summary)
         _prov(output.index, input, params, "audit", {"audit": summary})
@@ -329,8 +376,9 @@ def online(input, output, params, log_files):
         from earlywarn.analysis.online import online_table
 
         c = _cfg(params)
+        det, tau = detector_settings(c)
         tab = online_table(_traces, c["online_shards"], input.monitors, c["labels"]["horizon_k"],
-                           c["labels"]["band_factor"], c["warnings"]["window_factor"])
+                           c["labels"]["band_factor"], c["warnings"]["window_factor"], det, tau)
         _write_parquet(tab, output.online)
         log.info("%d online-response summaries", len(tab))
         _prov(output.online, input, params, "online")

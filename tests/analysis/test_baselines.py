@@ -19,7 +19,8 @@ from earlywarn.analysis.observations import frame_features, image_features, stat
 from earlywarn.config import load_config, subset
 from earlywarn.paper import registry
 from earlywarn.traces.shard import shard_dir, write_shard
-from earlywarn.traces.synthetic import make_shard, synthetic_frames
+from earlywarn.traces.synthetic import WORLD_SPEC, make_shard, synthetic_frames
+from earlywarn.analysis.detectors import DetectorParams, failure_times
 from earlywarn.traces.traceset import TraceSet
 from offline_fixtures import tiny_config
 
@@ -32,16 +33,16 @@ def _study(root, signal=NULL, post_signal=0.0, image_signal=0.0, state_signal=0.
     specs = [("occlusion", 7, range(0, n)), ("occlusion", 8, range(n, 2 * n)), ("clean", 9, range(2 * n, 2 * n + 8))]
     paths = []
     for shift, seed, resets in specs:
-        e, s, a = make_shard("minivla", shift, 0, seed, list(resets), layers=(0, 1), d=16, signal=signal,
+        e, s, a, w = make_shard("minivla", shift, 0, seed, list(resets), layers=(0, 1), d=16, signal=signal,
                              post_signal=post_signal, success_p=0.4, state_signal=state_signal)
         fr = synthetic_frames(s, episodes=e, image_signal=image_signal, seed=seed) if frames else None
         paths.append(write_shard(shard_dir(root, "minivla", shift, 0, seed), e, s, a,
-                                 {"policy": "minivla", "site": "mlp.down_proj"}, frames=fr))
+                                 {"policy": "minivla", "site": "mlp.down_proj", "world": WORLD_SPEC}, w, frames=fr))
     ts = TraceSet(paths)
     st = ts.steps.copy()
     st["shard"] = [str(ts.paths[i]) for i in st["shard"]]
-    lab = label_steps(ts.episodes, st, 5)
-    eps = ts.episodes
+    eps = failure_times(ts, DetectorParams())
+    lab = label_steps(eps, st, 5)
     split = {"protocol": "heldout", "folds": [{
         "name": "all", "heldout_task": None,
         "fit": sorted(eps.loc[eps["seed"] == 7, "episode_id"]),

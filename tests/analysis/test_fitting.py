@@ -8,7 +8,8 @@ from earlywarn.analysis.labels import label_steps
 from earlywarn.analysis.splits import make_split
 from earlywarn.config import load_config
 from earlywarn.traces.shard import shard_dir, write_shard
-from earlywarn.traces.synthetic import make_shard
+from earlywarn.traces.synthetic import WORLD_SPEC, make_shard
+from earlywarn.analysis.detectors import DetectorParams, failure_times
 from earlywarn.traces.traceset import TraceSet
 from offline_fixtures import tiny_config
 
@@ -20,14 +21,14 @@ def fitting(tmp_path_factory):
     root = tmp_path_factory.mktemp("fit")
     paths = []
     for shift, offset, p in (("occlusion", 4.0, 0.3), ("clean", 0.0, 0.6)):
-        e, s, a = make_shard("minivla", shift, 0, 7, list(range(40)), layers=(0, 1), d=16,
+        e, s, a, w = make_shard("minivla", shift, 0, 7, list(range(40)), layers=(0, 1), d=16,
                              signal={0: 0.0, 1: 3.0}, success_p=p, shift_offset=offset)
         paths.append(write_shard(shard_dir(root, "minivla", shift, 0, 7), e, s, a,
-                                 {"policy": "minivla", "site": "mlp.down_proj"}))
+                                 {"policy": "minivla", "site": "mlp.down_proj", "world": WORLD_SPEC}, w))
     ts = TraceSet(paths)
     st = ts.steps.copy()
     st["shard"] = [str(ts.paths[i]) for i in st["shard"]]
-    return ts, label_steps(ts.episodes, st, 5)
+    return ts, label_steps(failure_times(ts, DetectorParams()), st, 5)
 
 
 def _fit(ts, lab, clean_successes):

@@ -1,4 +1,5 @@
-"""Labels around τ (one K), the omitted band, post-failure exclusion, the seeded negative cap."""
+"""Labels around τ (one K; τ the failure's onset or its confirmation), the omitted band,
+post-failure exclusion, the seeded negative cap."""
 import json
 
 import numpy as np
@@ -21,19 +22,29 @@ def _one(n=60, tau=40, success=False, eid="e0", seed=7, reset=0):
     return ep, st
 
 
-def test_roles_around_tau():
+def test_roles_around_tau_at_the_onset():
     ep, st = _one(n=60, tau=40)
     lab = label_steps(_episodes([ep]), st, k=5, band_factor=3).set_index("t")
-    # y = 1 iff 0 <= tau - t <= K: steps 35..40
-    assert list(lab.index[lab["y"] == 1]) == list(range(35, 41))
-    assert (lab.loc[35:40, "role"] == "pos").all()
+    # tau is the failure's onset (labels.tau: onset): y = 1 iff 1 <= tau - t <= K: steps 35..39
+    assert list(lab.index[lab["y"] == 1]) == list(range(35, 40))
+    assert (lab.loc[35:39, "role"] == "pos").all()
     # band: K < tau - t <= 3K  -> t in [25, 34]
     assert (lab.loc[25:34, "role"] == "band").all() and (lab.loc[25:34, "y"] == 0).all()
     # negatives more than 3K before tau
     assert (lab.loc[0:24, "role"] == "neg").all()
-    # post-failure steps: excluded (keep False) from fitting and evaluation alike
-    assert (lab.loc[41:, "role"] == "post").all() and not lab.loc[41:, "keep"].any()
-    assert lab.loc[:40, "keep"].all()
+    # from the onset on the failure is under way: excluded (keep False) from fitting and evaluation alike
+    assert (lab.loc[40:, "role"] == "post").all() and not lab.loc[40:, "keep"].any()
+    assert lab.loc[:39, "keep"].all()
+
+
+def test_roles_around_tau_at_the_confirmation():
+    ep, st = _one(n=60, tau=40)
+    lab = label_steps(_episodes([ep]), st, k=5, band_factor=3, tau="confirm").set_index("t")
+    # the reference study's timing: y = 1 iff 0 <= tau - t <= K, steps 35..40; post-failure after 40
+    assert list(lab.index[lab["y"] == 1]) == list(range(35, 41))
+    assert (lab.loc[41:, "role"] == "post").all() and lab.loc[:40, "keep"].all()
+    with pytest.raises(ValueError, match=r"tau = 'first' is not allowed \(allowed values: onset, confirm\)"):
+        label_steps(_episodes([ep]), st, k=5, tau="first")
 
 
 def test_successful_episode_is_all_negative():
@@ -43,9 +54,11 @@ def test_successful_episode_is_all_negative():
     assert lab["tau"].isna().all()
 
 
-def test_timeout_tau_is_last_step_and_has_no_post_steps():
+def test_timeout_tau_is_last_step():
     ep, st = _one(n=30, tau=29)
     lab = label_steps(_episodes([ep]), st, k=5)
+    assert lab["y"].sum() == 5 and not lab.set_index("t").loc[29, "keep"] and lab["keep"].sum() == 29
+    lab = label_steps(_episodes([ep]), st, k=5, tau="confirm")
     assert lab["keep"].all() and lab["y"].sum() == 6
 
 

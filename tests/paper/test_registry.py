@@ -89,13 +89,14 @@ def test_a_registered_shift_appears_in_tab_success(tmp_path):
     def toyblur(img, strength, rng):
         return img.copy()
     try:
-        lab = pd.DataFrame({"episode_id": ["a", "b", "c"], "collection": "main", "seed": 7, "task_id": 0,
-                            "shift": ["clean", "toyblur", "toyblur"], "success": [True, False, True], "shard": "s"})
-        lab.to_parquet(tmp_path / "labels.parquet")
+        ev = pd.DataFrame({"episode_id": ["a", "b", "c"], "collection": "main", "seed": 7, "task_id": 0,
+                           "shift": ["clean", "toyblur", "toyblur"], "success": [True, False, True],
+                           "shard_path": "s"})
+        ev.to_parquet(tmp_path / "events.parquet")
         cfg = load_config(tiny_config())
         out = tmp_path / "tab_success.tex"
         params = stages.Named(name="tab_success", cfg=subset(cfg, registry.config_keys(registry.outputs()["tab_success"])))
-        stages.paper(stages.Named(labels=[str(tmp_path / "labels.parquet")]),
+        stages.paper(stages.Named(events=[str(tmp_path / "events.parquet")]),
                      stages.Named(out=str(out), prov=str(out) + ".prov.json"), params, [str(tmp_path / "log")])
         text = out.read_text()
         assert "& Toy blur & 1/2 & 50\\%" in text

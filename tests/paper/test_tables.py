@@ -100,17 +100,26 @@ def test_warning_tables_and_clean_warning():
 
 
 def test_tab_success():
-    lab = pd.DataFrame({"episode_id": [f"e{i}" for i in range(6)], "collection": ["main"] * 4 + ["calib"] * 2,
-                        "shift": ["clean", "clean", "occlusion", "occlusion", "clean", "clean"],
-                        "seed": [7, 7, 7, 7, 9, 9], "task_id": 0, "success": [True, False, False, False, True, True],
-                        "shard": "s"})
+    ev = pd.DataFrame({"episode_id": [f"e{i}" for i in range(7)], "collection": ["main"] * 5 + ["calib"] * 2,
+                       "shift": ["clean", "clean", "occlusion", "occlusion", "occlusion", "clean", "clean"],
+                       "seed": [7, 7, 7, 7, 7, 9, 9], "task_id": 0,
+                       "success": [True, False, False, False, False, True, True], "shard_path": "s",
+                       "excluded": [False] * 4 + [True, False, False],
+                       "audit": [None, "right", "wrong", None, "not_failure", "right", None],
+                       "timing_error": pd.array([pd.NA, 0, 12, pd.NA, pd.NA, pd.NA, pd.NA], dtype="Int64")})
     src = {}
     specs = {"main": {"seed": 7, "resets": [0, 20]}, "calib": {"seed": 9, "resets": [2000, 2010], "placement": "fresh"}}
-    t = tables.tab_success(lab, ["main", "calib"], src, SHIFTS, specs=specs)
+    from earlywarn.analysis.audit import audit_figures
+    audit = {"file": "audit.csv", **audit_figures(ev)}
+    assert audit["precision"] == 1 / 3 and audit["median_abs_timing_error"] == 6.0
+    t = tables.tab_success(ev, ["main", "calib"], src, SHIFTS, audit=audit, specs=specs)
     _booktabs(t)
+    # the episode a reviewer called not_failure is left out of the counts
     assert "main & 7 & benchmark 0--19 & Clean & 1/2 & 50\\%" in t and "&  &  & Occlusion & 0/2 & 0\\%" in t
     assert "calib & 9 & fresh 2000--2009 & Clean & 2/2 & 100\\%" in t
     assert "fresh placements drawn by LIBERO's sampler" in t
+    assert ("Label audit: 3 failed and 1 successful episodes reviewed (1 failure events right, 1 corrected, "
+            "1 not failures and left out)") in t
     assert src["main/clean"] == ["s"]
 
 
@@ -132,21 +141,21 @@ def test_online_response_rows(tmp_path):
     from earlywarn.analysis.monitors import LogisticProbe, MonitorMeta, save_monitors
     from earlywarn.analysis.online import online_table
     from earlywarn.traces.shard import write_shard
-    from earlywarn.traces.synthetic import make_shard
+    from earlywarn.traces.synthetic import WORLD_SPEC, make_shard
     from earlywarn.traces.traceset import TraceSet
 
-    e, s, a = make_shard("minivla", "occlusion", 0, 7, list(range(12)), layers=(1,), d=16, signal={1: 3.0},
+    e, s, a, w = make_shard("minivla", "occlusion", 0, 7, list(range(12)), layers=(1,), d=16, signal={1: 3.0},
                          success_p=0.3)
-    lab = label_steps(e, s, 5, 3)
+    lab = label_steps(e.assign(failure_t=e["planted_tau"]), s, 5, 3)     # the detectors find the planted tau
     sub = fit_subset(lab[lab["keep"]], None, 3.0, 0)
     lp = LogisticProbe(MonitorMeta(policy="minivla", site="mlp.down_proj", layer=1, d=16, K=5))
     lp.fit(a[1][sub["row"].to_numpy()].astype(np.float32), sub["y"].to_numpy())
     save_monitors(tmp_path / "m.npz", [lp])
     s["warning_active"] = False
     s.loc[s["t"] % 50 == 7, "warning_active"] = True          # one recorded onset per 50 steps
-    man = {"policy": "minivla", "site": "mlp.down_proj",
+    man = {"policy": "minivla", "site": "mlp.down_proj", "world": WORLD_SPEC,
            "online_warnings": {"response": "noop", "layer": 1, "threshold": 0.5, "kind": "logistic"}}
-    p = write_shard(tmp_path / "noop", e, s, a, man)
+    p = write_shard(tmp_path / "noop", e, s, a, man, w)
     onl = online_table(TraceSet, {"noop": [str(p)]}, str(tmp_path / "m.npz"), 5, 3, 3)
     assert len(onl) == 1 and (onl["response"].iloc[0], onl["monitor"].iloc[0], onl["layer"].iloc[0]) == ("noop", "logistic", 1)
     r = onl.iloc[0]

@@ -11,13 +11,14 @@ import pytest
 
 from earlywarn import stages
 from earlywarn.traces.shard import TraceError, layer_file, sha256_file, write_shard
-from earlywarn.traces.synthetic import make_shard
+from earlywarn.traces.synthetic import WORLD_SPEC, make_shard
 from earlywarn.traces.traceset import TraceSet
 
 
 def _shard(root, shift="occlusion", seed=7, resets=range(6), layers=(0, 1)):
-    e, s, a = make_shard("minivla", shift, 0, seed, list(resets), layers=layers, d=8, success_p=0.3)
-    return write_shard(root / f"{shift}{seed}", e, s, a, {"policy": "minivla", "site": "mlp.down_proj"})
+    e, s, a, w = make_shard("minivla", shift, 0, seed, list(resets), layers=layers, d=8, success_p=0.3)
+    return write_shard(root / f"{shift}{seed}", e, s, a, {"policy": "minivla", "site": "mlp.down_proj",
+                                                          "world": WORLD_SPEC}, w)
 
 
 def _rehash(shard, rel):
@@ -59,6 +60,7 @@ def test_nonfinite_activation_is_refused_naming_file_layer_row_and_episode(tmp_p
 
 def test_nonfinite_row_fails_the_fit_stage_and_writes_nothing(tmp_path):
     """Through the stage adapter the fit rule runs: it raises, and no monitors file appears."""
+    from earlywarn.analysis.detectors import DetectorParams, failure_times
     from earlywarn.analysis.labels import label_steps
 
     sh = _shard(tmp_path)
@@ -69,7 +71,7 @@ def test_nonfinite_row_fails_the_fit_stage_and_writes_nothing(tmp_path):
     ts = TraceSet([sh])
     st = ts.steps.copy()
     st["shard"] = str(sh)
-    label_steps(ts.episodes, st, 5).assign(collection="main").to_parquet(tmp_path / "lab.parquet")
+    label_steps(failure_times(ts, DetectorParams()), st, 5).assign(collection="main").to_parquet(tmp_path / "lab.parquet")
     split = {"protocol": "matched_reset", "folds": [{"name": "all", "heldout_task": None,
                                                       "fit": sorted(ts.episodes["episode_id"]),
                                                       "calibrate": [], "evaluate": []}]}
@@ -85,26 +87,38 @@ def test_nonfinite_row_fails_the_fit_stage_and_writes_nothing(tmp_path):
     assert "holds NaN or inf" in (tmp_path / "fit.log").read_text()
 
 
-@pytest.mark.parametrize("bad", ["beyond", "negative"])
-def test_failure_time_outside_the_episode_is_refused_by_the_label_stage(tmp_path, bad):
-    sh = _shard(tmp_path)
-    eps = pq.read_table(sh / "episodes.parquet").to_pandas()
-    eid = eps.loc[~eps["success"], "episode_id"].iloc[0]
-    n = int(eps.loc[eps["episode_id"] == eid, "n_steps"].iloc[0])
-    value = n if bad == "beyond" else -1
+EVENTS_CFG = {"labels": {"tau": "onset", "detectors": {}, "audit_file": None}}
 
-    def edit(t):
-        t.loc[t["episode_id"] == eid, "failure_t"] = value
-        return t
-    _edit_table(sh, "episodes.parquet", edit)
+
+def _events_stage(sh, tmp_path):
+    stages.events(stages.Named(shards=[str(sh)]), stages.Named(events=str(tmp_path / "e.parquet")),
+                  stages.Named(collection="main", cfg=EVENTS_CFG), [str(tmp_path / "events.log")])
+
+
+def test_a_world_file_without_a_goal_term_is_refused_by_the_events_stage(tmp_path):
+    sh = _shard(tmp_path)
+    _edit_table(sh, "world.parquet", lambda t: t.drop(columns=["g0_dist", "pos_bowl_1_z"]))
     with pytest.raises(TraceError) as e:
-        stages.label(stages.Named(shards=[str(sh)]), stages.Named(labels=str(tmp_path / "l.parquet")),
-                     stages.Named(collection="main", cfg={"labels": {"horizon_k": 5, "band_factor": 3,
-                                                                     "post_failure": "exclude"}}),
-                     [str(tmp_path / "label.log")])
+        _events_stage(sh, tmp_path)
     msg = _one_line(e)
-    assert str(sh) in msg and repr(eid) in msg and f"failure_t = {value} outside [0, {n})" in msg
-    assert not (tmp_path / "l.parquet").exists()
+    assert f"{sh}/world.parquet misses the world columns ['pos_bowl_1_z', 'g0_dist']" in msg
+    assert not (tmp_path / "e.parquet").exists()
+
+
+def test_a_version_2_shard_is_refused_naming_the_shard_and_what_it_lacks(tmp_path):
+    sh = _shard(tmp_path)
+    (sh / "world.parquet").unlink()
+    m = json.loads((sh / "manifest.json").read_text())
+    m["trace_version"] = 2
+    del m["files"]["world.parquet"], m["world"]
+    (sh / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(TraceError) as e:
+        _events_stage(sh, tmp_path)
+    msg = _one_line(e)
+    assert f"trace: {sh} is a trace_version 2 shard: it has no world.parquet" in msg
+    for col in ("eef_x", "grasp", "pos_<object>_x/y/z", "g<i>_sat/dist/reach"):
+        assert col in msg
+    assert msg.endswith("rerun its rollout (remove the shard)") and not (tmp_path / "e.parquet").exists()
 
 
 def test_truncated_activation_file_names_the_file(tmp_path):

@@ -46,6 +46,7 @@ OFFLINE = {
     stage: f"{RESULTS}/{stage}/{POLICY}/K{{k}}"
     for stage in ("labels", "splits", "monitors", "scores", "metrics", "bootstrap", "warnings", "online", "conformal")
 }
+EVENTS = f"{RESULTS}/events/{POLICY}/{{collection}}.parquet"
 LABELS = f"{OFFLINE['labels']}/{{collection}}.parquet"
 SPLIT = f"{OFFLINE['splits']}/{{protocol}}.json"
 MONITORS = f"{OFFLINE['monitors']}/{{protocol}}.npz"
@@ -56,7 +57,7 @@ WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
 CONFORMAL = f"{OFFLINE['conformal']}/{{protocol}}.parquet"
 CONFORMAL_TRACES = f"{OFFLINE['conformal']}/{{protocol}}_traces.parquet"
-AUDIT = f"{RESULTS}/audit/{POLICY}/K{{k}}/{{collection}}"
+AUDIT = f"{RESULTS}/audit/{POLICY}/{{collection}}"
 AUDIT_FILE = [EW["labels"]["audit_file"]] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
@@ -77,7 +78,7 @@ PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
 # one Snakemake benchmark TSV per job, logs/benchmark/<rule>/<job>.tsv (wall s, CPU s, max RSS);
 # `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
 BENCHMARKS = f"{LOGS}/benchmark"
-STAGE_PATHS = {"labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
+STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
                "bootstrap": BOOTSTRAP, "online": ONLINE, "conformal": CONFORMAL,
                "conformal_traces": CONFORMAL_TRACES}
 
@@ -102,6 +103,8 @@ def stage_code(name):
     return code(f"earlywarn.stages:{name}")
 
 
+# config keys of the detectors (the events, audit and online stages)
+DETECTOR_KEYS = ["labels.tau", "labels.detectors"]
 # config keys that reach the fit and warnings stages (the monitors' own parameters included)
 FIT_KEYS = fit_config_keys()
 WARNING_KEYS = [f"warnings.{k}" for k in ("percentile", "consecutive", "active_steps", "cooldown", "window_factor")]
@@ -211,9 +214,10 @@ def paper_inputs(wc):
         if inp.optional and proto not in EW["protocols"]:
             continue                                  # e.g. the layer figure's held-out points
         ks = paper_registry.ks_of(inp, EW)
-        if inp.stage == "labels":
+        if inp.stage in ("labels", "events"):
             cols = list(EW["collections"]) if inp.protocol == "all" else PROTO_COLS[proto]
-            named[key] = [LABELS.format(collection=c, k=k) for k in ks for c in cols]
+            path = LABELS if inp.stage == "labels" else EVENTS
+            named[key] = list(dict.fromkeys(path.format(collection=c, k=k) for k in ks for c in cols))
         else:
             named[key] = [STAGE_PATHS[inp.stage].format(protocol=proto, k=k) for k in ks]
     named["code"] = stage_code("paper")
@@ -236,7 +240,7 @@ PAPER_FILES = {f: o for o in paper_registry.outputs(EW).values() for f in o.file
 def get_final_output():
     """Every paper output the default target builds (one per file of each registry entry), and
     the label-audit page of every collection when the shards store frames."""
-    audit = [f"{AUDIT}/index.html".format(k=K, collection=c) for c in EW["collections"]] if EW["capture"]["frames"] else []
+    audit = [f"{AUDIT}/index.html".format(collection=c) for c in EW["collections"]] if EW["capture"]["frames"] else []
     return [f"{PAPER}/{f}" for f in PAPER_FILES] + audit
 
 

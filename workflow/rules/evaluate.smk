@@ -101,7 +101,8 @@ rule online:
         online=ONLINE,
     params:
         protocol=lambda wc: wc.protocol,
-        cfg=lambda wc: with_k({**subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor"]),
+        cfg=lambda wc: with_k({**subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor"]
+                                        + DETECTOR_KEYS),
                                "online_shards": online_shard_map(wc.protocol)}, wc.k),
     log:
         f"{OFFLINE_LOGS}/online_{{protocol}}.log",

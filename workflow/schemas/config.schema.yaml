@@ -291,7 +291,9 @@ properties:
     default: {}
     properties:
       horizon_k:
-        description: horizon K; a step is positive iff 0 <= tau - t <= K (one K for fitting and evaluation)
+        description: >-
+          horizon K; a step is positive iff 1 <= tau - t <= K with labels.tau onset (0 <= tau - t <= K
+          with confirm); one K for fitting and evaluation
         type: integer
         minimum: 1
         default: 15
@@ -322,10 +324,78 @@ properties:
         default: 0
       audit_file:
         description: >-
-          optional CSV of label-audit verdicts (episode_id, verdict ok|wrong|exclude, tau: the
-          corrected failure step for wrong), applied by the label stage and recorded in provenance
+          optional CSV of label-audit verdicts (episode_id, verdict right|wrong|not_failure, tau: the
+          onset the reviewer sees, required for wrong, note), applied by the events stage and recorded
+          in provenance (earlywarn.analysis.audit)
         type: [string, "null"]
         default: null
+      tau:
+        description: >-
+          which step of an episode's failure event is tau: onset (the step the failure began: the last
+          improvement before a stall that never recovers, the release of a drop, the first contact of a
+          wrong grasp) or confirm (the step a detector could know it: the reference study's timing)
+        type: string
+        enum: [onset, confirm]
+        default: onset
+      detectors:
+        description: >-
+          thresholds of the failure detectors, which the events stage runs on the trace's world state
+          (earlywarn.analysis.detectors); changing one reruns events, labels and what follows, never a
+          rollout
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          window:
+            description: steps without progress that make a stall (the study's goal_drift window)
+            type: integer
+            minimum: 1
+            default: 25
+          tol:
+            description: metres a goal term's distance must fall below its best so far to count as progress
+            type: number
+            exclusiveMinimum: 0
+            default: 0.015
+          tol_rad:
+            description: radians a hinge's distance to its goal position must fall to count as progress
+            type: number
+            exclusiveMinimum: 0
+            default: 0.05
+          grasp_width:
+            description: the gripper holds what both finger pads touch once its mean finger joint is below this (m)
+            type: number
+            exclusiveMinimum: 0
+            default: 0.036
+          drop_fall:
+            description: a released object that fell more than this below its height in the hand (m) may be a drop
+            type: number
+            exclusiveMinimum: 0
+            default: 0.06
+          drop_dist:
+            description: ... and lies more than this far from the end effector (m)
+            type: number
+            exclusiveMinimum: 0
+            default: 0.12
+          drop_track_steps:
+            description: steps after a release that the object is watched for a fall
+            type: integer
+            minimum: 1
+            default: 40
+          settle_speed:
+            description: a fallen object is at rest below this speed (m/s), which confirms the drop
+            type: number
+            exclusiveMinimum: 0
+            default: 0.02
+          settle_steps:
+            description: ... or this many steps after its fall was seen
+            type: integer
+            minimum: 1
+            default: 15
+          control_dt:
+            description: seconds per control step (LIBERO runs at 20 Hz)
+            type: number
+            exclusiveMinimum: 0
+            default: 0.05
   protocols:
     description: >-
       which collection fits the monitors, calibrates the warning threshold and is evaluated, per

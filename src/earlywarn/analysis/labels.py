@@ -1,15 +1,19 @@
 """Step labels around the failure time τ (one horizon K for fitting and evaluation).
 
-For a failed episode with failure step τ and a step t, let ``d = τ − t``:
+τ comes from the label stage's detectors (:mod:`earlywarn.analysis.detectors`): the failure
+event's onset (``labels.tau: onset``, the default) or the step it was confirmed (``confirm``,
+the reference study's timing). For a failed episode with failure step τ and a step t, let
+``d = τ − t``; with ``onset`` the failure has begun at τ itself, so τ is the first post-failure
+step and the positives are the K steps before it:
 
-==========  ===============================  ======  ============  ==============
-role        condition                        y       evaluation    fitting
-==========  ===============================  ======  ============  ==============
-``pos``     0 ≤ d ≤ K                        1       yes           positive
-``band``    K < d ≤ band_factor·K            0       yes           omitted
-``neg``     d > band_factor·K                0       yes           negative
-``post``    d < 0 (after τ)                  --      excluded      excluded
-==========  ===============================  ======  ============  ==============
+==========  ==============================================  ======  ============  ==============
+role        condition (onset; confirm)                      y       evaluation    fitting
+==========  ==============================================  ======  ============  ==============
+``pos``     1 ≤ d ≤ K;  0 ≤ d ≤ K                           1       yes           positive
+``band``    K < d ≤ band_factor·K                           0       yes           omitted
+``neg``     d > band_factor·K                               0       yes           negative
+``post``    d ≤ 0;  d < 0 (after τ)                         --      excluded      excluded
+==========  ==============================================  ======  ============  ==============
 
 Every step of a successful episode is ``neg`` (y = 0). Post-failure steps (t > τ) are
 *excluded from fitting and evaluation alike* (``labels.post_failure: exclude``), and from the
@@ -30,16 +34,19 @@ LABEL_COLUMNS = ["episode_id", "shard", "row", "t", "shift", "task_id", "seed", 
 
 
 def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor: float = 3,
-                post_failure: str = "exclude") -> pd.DataFrame:
+                post_failure: str = "exclude", tau: str = "onset") -> pd.DataFrame:
     """The label table: one row per step, columns :data:`LABEL_COLUMNS`.
 
     Parameters
     ----------
-    episodes : episodes table (contract columns; ``failure_t`` NaN/null for successes).
+    episodes : episodes table with ``failure_t`` (τ; NaN/null for successes:
+        :func:`earlywarn.analysis.detectors.failure_times`).
     steps : steps table with ``episode_id``, ``t``, ``row`` (and ``shard`` if several shards).
-    k : horizon K ≥ 1 (y = 1 iff 0 ≤ τ − t ≤ K).
+    k : horizon K ≥ 1 (onset: y = 1 iff 1 ≤ τ − t ≤ K; confirm: 0 ≤ τ − t ≤ K).
     band_factor : fitting negatives lie more than ``band_factor·K`` steps before τ.
-    post_failure : only ``"exclude"`` (steps after τ leave fitting and evaluation).
+    post_failure : only ``"exclude"`` (steps from τ on (onset), after τ (confirm) leave fitting
+        and evaluation).
+    tau : ``onset`` | ``confirm`` (``labels.tau``: what τ marks).
 
     Returns
     -------
@@ -49,6 +56,9 @@ def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor
         raise ValueError(f"labels: horizon_k = {k} is not allowed (must be >= 1)")
     if post_failure != "exclude":
         raise ValueError(f"labels: post_failure = {post_failure!r} is not allowed (allowed values: exclude)")
+    if tau not in ("onset", "confirm"):
+        raise ValueError(f"labels: tau = {tau!r} is not allowed (allowed values: onset, confirm)")
+    first = 1 if tau == "onset" else 0          # the nearest positive step before τ
     ep = episodes.set_index("episode_id")
     missing = set(steps["episode_id"].unique()) - set(ep.index)
     if missing:
@@ -77,8 +87,8 @@ def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor
     role = np.full(len(st), "neg", dtype=object)
     fail = ~success
     role[fail & (d <= band_factor * k)] = "band"
-    role[fail & (d >= 0) & (d <= k)] = "pos"
-    role[fail & (d < 0)] = "post"
+    role[fail & (d >= first) & (d <= k)] = "pos"
+    role[fail & (d < first)] = "post"
     role[censored] = "censored"
     st["role"] = role
     st["y"] = (role == "pos").astype(np.int8)

@@ -15,6 +15,7 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 import pandas as pd
 
+from earlywarn.analysis.detectors import DetectorParams, failure_times
 from earlywarn.analysis.evaluate import binary_metrics
 from earlywarn.analysis.labels import label_steps
 from earlywarn.analysis.monitors import find, load_monitors
@@ -133,11 +134,13 @@ def online_monitor(manifest: Mapping) -> tuple[str, int] | None:
 
 
 def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_path: str | None, K: int,
-                 band_factor: float, window_factor: float) -> pd.DataFrame:
+                 band_factor: float, window_factor: float, detectors=None, tau: str = "onset") -> pd.DataFrame:
     """One row per (response, monitor, layer, shift) of online-response rollouts.
 
     ``shard_paths`` = {response: [shard dirs]} (config ``warnings.online_shards``);
-    ``traces_of(paths)`` builds a :class:`~earlywarn.traces.traceset.TraceSet`. A shard whose
+    ``traces_of(paths)`` builds a :class:`~earlywarn.traces.traceset.TraceSet`; the failure
+    times come from the label stage's detectors (``detectors``: their
+    :class:`~earlywarn.analysis.detectors.DetectorParams`, ``tau``: ``labels.tau``). A shard whose
     manifest names no online monitor, or whose steps lack ``warning_active``, is skipped.
     AUROC/AUPRC come from the monitor of that kind and layer (fold ``all``) in ``monitors_path``
     scoring the shard's activations.
@@ -159,7 +162,8 @@ def online_table(traces_of, shard_paths: Mapping[str, Sequence[str]], monitors_p
             ts = traces_of(ps)
             ts.verify_layer(layer)                  # the activations it scores match their checksums
             st = ts.steps.copy()
-            lab = label_steps(ts.episodes, st, K, band_factor)
+            eps = failure_times(ts, detectors or DetectorParams(), tau)
+            lab = label_steps(eps, st, K, band_factor, tau=tau)
             lab["grow"] = st["grow"].to_numpy()
             lab["warning_active"] = st["warning_active"].to_numpy()
             lab = lab[lab["keep"] | (lab["role"] == "censored")]   # aborted before any event: onsets count

@@ -8,6 +8,7 @@ Usage::
         obs, reward, done, info = env.step(action)
         env.task.targets, env.task.goal_regions  # from the BDDL goal predicates
         env.object_positions()                   # {name: (3,)} real body positions
+        env.world_state()                        # the trace's world row (collect/progress.py)
 
 Only the cameras the policy reads are rendered (``camera_names=["agentview"]``). The render
 backend (``env.render_backend``: egl | osmesa) is set through ``MUJOCO_GL`` and
@@ -122,7 +123,7 @@ class LiberoEnv:
     task_id : index into the suite.
     camera_size : override of ``env.camera_size`` (rendered side, pixels).
     render : render the policy camera into the observation (``False``: physics only, for
-        scripted tests of the detectors; ``obs`` then has no image).
+        scripted tests of the world state; ``obs`` then has no image).
     settings : override of ``env.render`` (:class:`~earlywarn.collect.render.RenderSettings`).
     observables : override of ``env.observables`` (a list of robosuite observable names, or
         ``"all"``).
@@ -312,7 +313,7 @@ class LiberoEnv:
     def check_success(self) -> bool:
         return bool(self._env.check_success())
 
-    # -- privileged state (detectors, scripted tests) ---------------------------------
+    # -- privileged state (the trace's world state, scripted tests) ---------------------
     def object_positions(self) -> dict:
         """{movable object name: (3,) float64 world position of its root body}."""
         inner = self.inner
@@ -336,12 +337,12 @@ class LiberoEnv:
             self._gt = (pads, owner)
         return self._gt
 
-    def grasped(self) -> list:
-        """Movable objects touched by both finger pads (robosuite's ``_check_grasp`` rule,
-        evaluated for all objects in one pass over the active contacts), in object order."""
+    def pad_contacts(self) -> dict:
+        """{movable object: {"l", "r"}}: which finger pads touch it now (robosuite's
+        ``_check_grasp`` contact rule, for all objects in one pass over the active contacts)."""
         (left, right), owner = self._grasp_tables()
         data = self.inner.sim.data
-        touch = {}
+        touch: dict = {}
         for i in range(data.ncon):
             c = data.contact[i]
             for a, b in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
@@ -350,6 +351,11 @@ class LiberoEnv:
                         touch.setdefault(owner[b], set()).add("l")
                     elif a in right:
                         touch.setdefault(owner[b], set()).add("r")
+        return touch
+
+    def grasped(self) -> list:
+        """Movable objects touched by both finger pads, in object order."""
+        touch = self.pad_contacts()
         return [n for n in self.task.objects if len(touch.get(n, ())) == 2]
 
     def finger_width(self) -> float:
@@ -366,6 +372,22 @@ class LiberoEnv:
         """World position (3,) of a goal destination: a region's site (``basket_1_contain_region``)
         or an object's body (``plate_1``), as LIBERO's own predicate checks locate it."""
         return np.array(self.inner.object_states_dict[name].get_geom_state()["pos"], dtype=np.float64)
+
+    def world_spec(self) -> dict:
+        """The task's goal terms, objects and targets (:func:`earlywarn.collect.progress.goal_spec`;
+        stored in the shard manifest's ``world``)."""
+        from earlywarn.collect.progress import goal_spec
+        if getattr(self, "_world_spec", None) is None:
+            self._world_spec = goal_spec(self)
+        return self._world_spec
+
+    def world_state(self) -> dict:
+        """One world.parquet row now: end effector, fingers, grasp/touch, object positions and
+        every goal term's sat/dist/reach (:class:`earlywarn.collect.progress.WorldReader`)."""
+        from earlywarn.collect.progress import WorldReader
+        if getattr(self, "_world_reader", None) is None:
+            self._world_reader = WorldReader(self, self.world_spec())
+        return self._world_reader.read()
 
     def eval_predicate(self, pred: list) -> bool:
         """Truth of one BDDL predicate in the current state (the success rule's own check)."""

@@ -242,6 +242,12 @@ def _setup_logging(log_path) -> None:
     log.propagate = False
 
 
+def task_info(env) -> dict:
+    """The manifest's ``task`` record of an env: its TaskInfo fields and ``world``, the spec of the
+    world state its steps record (:func:`earlywarn.collect.progress.goal_spec`)."""
+    return {**env.task.to_dict(), "world": env.world_spec()}
+
+
 def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, partial_dir,
               log_path=None, policy=None, progress: bool = True, env_factory=None) -> Path:
     """Collect the episodes ``resets`` of one (policy, shift, task, seed) shard.
@@ -314,12 +320,12 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
         eid = trace.episode_id(eid_policy, shift, task, seed, r)
         res.row.update({"episode_id": eid, "policy": eid_policy})
         res.steps["episode_id"] = eid
-        writer.add_episode(r, res.row, res.steps, res.acts, res.frames)
+        writer.add_episode(r, res.row, res.steps, res.acts, res.world, res.frames)
         successes += int(res.row["success"])
         bar.update(1)
         bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}", succ=successes)
         log.info(f"rollout: reset {r}: success={res.row['success']} n_steps={res.row['n_steps']} "
-                 f"tau={res.row['failure_t']} kind={res.row['failure_kind']} ({time.time() - t0:.1f}s)")
+                 f"({time.time() - t0:.1f}s)")
 
     if todo and envs > 1:
         with ActivationCapture(policy.decoder_layers(), layers, cfg["capture"]["site"]) as cap:
@@ -330,11 +336,11 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
             for r, res in vec:
                 record(r, res, t0)
                 t0 = time.time()
-            task_info = vec.task_info
+            info = vec.task_info
     elif todo:
         with (env_factory or LiberoEnv)(cfg, task) as env, \
                 ActivationCapture(policy.decoder_layers(), layers, cfg["capture"]["site"]) as cap:
-            task_info = env.task.to_dict()
+            info = task_info(env)
             for r in todo:
                 t0 = time.time()
                 res = run_episode(env, policy, sh, cap, reset_id=r, seed=seed, max_steps=max_steps,
@@ -342,17 +348,17 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
                                   frames=bool(cfg["capture"].get("frames")),
                                   shift_name=shift, on_step=on_step)
                 record(r, res, t0)
-    else:
-        from earlywarn.collect.env import configure_rendering, load_task
-        configure_rendering(cfg["env"]["render_backend"])
-        _, t_ = load_task(cfg["env"]["suite"], task)
-        task_info = {"task_id": int(task), "name": t_.name, "instruction": t_.language}
+    else:                          # every episode was finished before: the env only for its world spec
+        with (env_factory or LiberoEnv)(cfg, task) as env:
+            info = task_info(env)
     bar.close()
     ckpt = desc.get("checkpoint")
     inputs = [ckpt] if ckpt and Path(ckpt).is_file() else []
     manifest = provenance.collect(config_subset=sub, inputs=inputs, rule="rollout", extra={
         "policy": eid_policy, "policy_info": desc, "checkpoint_sha256": desc.get("sha256"),
-        "site": cfg["capture"]["site"], "shift": sh.describe(), "task": task_info, "seed": int(seed),
+        "site": cfg["capture"]["site"], "shift": sh.describe(), "task": {k: v for k, v in info.items() if k != "world"},
+        "world": info["world"],
+        "seed": int(seed),
         "resets": resets, "fingerprint_hash": config_hash(fingerprint),
         "online_warnings": warnings.describe() if warnings else None,   # (kind, layer) of a live monitor
         "descriptive": bool(warnings and warnings.response == "abort"),

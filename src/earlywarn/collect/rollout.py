@@ -2,7 +2,8 @@
 
 Per control step ``t`` (after ``num_steps_wait`` warm-up steps)::
 
-    img    = shift(policy.prepare(obs["agentview_image"]), reset, t)   # only the policy's image
+    scene  = policy.prepare(obs["agentview_image"])
+    img    = shift(scene, reset, t)               # only the policy's image is shifted
     state  = policy.state_from_obs(obs)           # robot proprio (mini-VLA) or None (OpenVLA); never shifted
     action = policy.act(img, instruction, state)  # capture hooks record every layer's down_proj input
     # ... or, on a shard that records action disagreement, in ONE call (one batched decode for
@@ -12,7 +13,10 @@ Per control step ``t`` (after ``num_steps_wait`` warm-up steps)::
     acts   = capture.collect()                    # (n_layers, d) float16
     executed = response(action)                   # online warnings: none | noop | hold_last | abort
     obs, reward, done = env.step(executed)        # done = the task's success rule
-    detector.update(t, world state)               # wrong_object | drop | goal_drift events
+    world  = env.world_state()                    # objects, grasp, goal terms (collect/progress.py)
+
+The rollout records and does not interpret: failure events and τ are computed from the world
+rows by the label stage (:mod:`earlywarn.analysis.detectors`).
 
 An exception inside an episode fails the shard with a one-line :class:`RolloutError`; it is
 never recorded as a timeout (flaw 12). The shard is written by :class:`earlywarn.traces.writer.ShardWriter`
@@ -21,14 +25,12 @@ runs in a process of its own.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
 import numpy as np
 import pandas as pd
 
-from earlywarn.collect.detectors import EventDetector, failure_time, read_state, target_predicates
 from earlywarn.collect.disagreement import disagreement_score, noisy_copies
 from earlywarn.collect.shifts import STREAM_DISAGREEMENT, Shift, shift_rng
 from earlywarn.traces import shard as trace
@@ -81,7 +83,8 @@ class EpisodeResult:
     row: dict                 # episodes.parquet fields
     steps: pd.DataFrame       # steps.parquet fields without ``row``
     acts: np.ndarray          # (n_steps, n_layers, d) float16
-    frames: list | None = None   # JPEG bytes of the policy's input image per step (capture.frames)
+    world: pd.DataFrame       # world.parquet fields without ``row`` (the state after each step)
+    frames: list | None = None   # per step (input JPEG, scene JPEG or None) (capture.frames)
 
 
 def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int, max_steps: int,
@@ -93,7 +96,8 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     ``disagreement`` = ``{"enabled", "samples", "sigma"}``: when enabled, the executed action and
     the disagreement samples come from one :meth:`~earlywarn.policies.base.Policy.act_with_samples`
     call (the mini-VLA: one batched decode; docs/rollout.md says what that changes); ``frames``:
-    keep the policy's input image of every step (JPEG, :func:`earlywarn.traces.shard.encode_frame`);
+    keep the policy's input image of every step (JPEG, :func:`earlywarn.traces.shard.encode_frame`)
+    and, where the shift changed it, the scene before the shift;
     ``warnings`` an
     :class:`~earlywarn.analysis.online.OnlineWarnings` or None. ``on_step(t)`` is called after
     every control step (progress bar). Raises :class:`RolloutError` if anything inside fails.
@@ -104,8 +108,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
     acts = np.zeros((max_steps, L, d), dtype=np.float16)
     cols = {k: [] for k in ("t", "reward", "done")}
     actions, executed_all, dis, warn_active, warn_onset, warn_score, robot = [], [], [], [], [], [], []
-    detector = EventDetector(task.targets, task.objects)
-    preds = target_predicates(task.goal, task.targets)
+    world = []
     use_dis = bool(disagreement and disagreement.get("enabled"))
     jpegs = [] if frames else None
     t = -1
@@ -117,9 +120,11 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         last_exec = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)   # the warm-up action
         success = aborted = False
         for t in range(max_steps):
-            img = shift(policy.prepare(obs["agentview_image"]), reset_id, t)
+            scene = policy.prepare(obs["agentview_image"])
+            img = shift(scene, reset_id, t)
             if jpegs is not None:
-                jpegs.append(trace.encode_frame(img))
+                jpegs.append((trace.encode_frame(img),
+                              None if np.array_equal(img, scene) else trace.encode_frame(scene)))
             capture.reset()
             state = policy.state_from_obs(obs)
             robot.append(robot_state(obs))
@@ -146,7 +151,7 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
                 executed = respond(warnings.response, action, last_exec) if active else action
                 obs, reward, done, _info = env.step(executed)
                 last_exec = executed
-                detector.update(t, read_state(env, preds))
+            world.append(env.world_state())     # at an abort step: the state it stopped in
             cols["t"].append(t)
             cols["reward"].append(float(reward))
             cols["done"].append(bool(done))
@@ -163,9 +168,6 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         raise RolloutError(f"rollout: task {task.task_id} reset {reset_id} failed at step {t}: "
                            f"{type(err).__name__}: {err}") from err
     n = len(cols["t"])
-    timed_out = (not success) and (not aborted) and n == max_steps
-    detector.end(n - 1, success, timed_out)
-    tau, kind = failure_time(detector.events, success, n, aborted=aborted)
     steps = pd.DataFrame({"episode_id": [None] * n, "t": np.asarray(cols["t"], np.int32)})
     A = np.asarray(actions, dtype=np.float32).reshape(n, 7)
     E = np.asarray(executed_all, dtype=np.float32).reshape(n, 7)
@@ -178,21 +180,26 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
         steps[c] = R[:, i]
     steps["reward"] = np.asarray(cols["reward"], np.float32)
     steps["done"] = np.asarray(cols["done"], bool)
-    at = {}                                   # a drop is confirmed after it settles, at its own step
-    for ev in sorted(detector.events, key=lambda e: e["t"]):
-        at[int(ev["t"])] = f"{at[int(ev['t'])]},{ev['kind']}" if int(ev["t"]) in at else ev["kind"]
-    steps["event"] = [at.get(int(t)) for t in cols["t"]]
     if use_dis:
         steps["disagreement"] = np.asarray(dis, np.float32)
     if warnings is not None:
         steps["warning_active"] = np.asarray(warn_active, bool)
         steps["warning_onset"] = np.asarray(warn_onset, bool)
         steps["warning_score"] = np.asarray(warn_score, np.float32)
-    row = {"success": bool(success), "n_steps": int(n), "failure_t": tau, "failure_kind": kind,
-           "events": json.dumps(detector.events, sort_keys=True), "reset_id": int(reset_id),
+    row = {"success": bool(success), "n_steps": int(n), "reset_id": int(reset_id),
            "instruction": instruction, "task_id": int(task.task_id), "seed": int(seed),
            "shift": shift_name or shift.name, "strength": float(shift.strength)}
     if warnings is not None:
         row["aborted"] = bool(aborted)
         row["abort_t"] = int(n - 1) if aborted else None
-    return EpisodeResult(row, steps, acts[:n].copy(), jpegs[:n] if jpegs is not None else None)
+    return EpisodeResult(row, steps, acts[:n].copy(), world_frame(world),
+                         jpegs[:n] if jpegs is not None else None)
+
+
+def world_frame(rows: list) -> pd.DataFrame:
+    """The world rows of one episode as a frame (floats float32, flags bool, names str)."""
+    w = pd.DataFrame(rows)
+    for c in w.columns:
+        if w[c].dtype == float:
+            w[c] = w[c].astype(np.float32)
+    return w

@@ -13,7 +13,7 @@ their observations as one batch per step (``rollout.envs: N``; issue 16).
                                                            "act" / "act_batch" → a request
       ◄── (action, captured row) ─────────────────────   policy.act_envs(all "act" rows, capture)
       capture.collect(out=acts[t])  (the row sent)        policy.act_envs(all "act_batch" rows)
-      env.step(action), detectors, records               send each worker its rows back
+      env.step(action), world state, records             send each worker its rows back
     → ("episode", reset, EpisodeResult)
 
 Each worker runs the serial path's own :func:`earlywarn.collect.rollout.run_episode` unchanged;
@@ -155,7 +155,8 @@ def _worker_main(conn, spec: dict) -> None:
             warnings = OnlineWarnings.from_config(cfg, spec["layers"])
         cap = RemoteCapture(spec["layers"], spec["d"])
         pol = RemotePolicy(conn, spec["frontend"], cap)
-        conn.send(("ready", env.task.to_dict()))
+        from earlywarn.collect.job import task_info
+        conn.send(("ready", task_info(env)))
         while True:
             msg = conn.recv()
             if msg[0] != "reset":
@@ -228,7 +229,7 @@ class VectorRollout:
     on_step : called with the number of env steps after each ``act`` batch (progress).
     on_batch : called as ``on_batch(kind, workers, actions, acts)`` after each served batch.
 
-    After iteration, ``task_info`` holds the first worker's ``env.task.to_dict()`` and
+    After iteration, ``task_info`` holds the first worker's :func:`earlywarn.collect.job.task_info` and
     ``stats`` a :class:`VectorStats`. Any worker error ends all workers and raises
     :class:`~earlywarn.collect.rollout.RolloutError` with its one line.
     """
@@ -472,15 +473,28 @@ class StandInEnv:
                     and self.t >= 3 + (7 * self.reset_id) % self.success_every)
         return self._obs(), float(done), done, {}
 
-    # -- privileged state (detectors) ---------------------------------------------------
+    # -- privileged state (the trace's world state) ---------------------------------------
     def object_positions(self) -> dict:
         return {k: v.copy() for k, v in self.objects.items()}
 
     def eef_pos(self) -> np.ndarray:
         return self.eef.copy()
 
+    def pad_contacts(self) -> dict:
+        return {}
+
     def grasped(self) -> list:
         return []
+
+    def world_spec(self) -> dict:
+        """The stand-in's goal: one placement term (the block onto the plate region)."""
+        return {"objects": list(self.task.objects), "targets": ["block_1"],
+                "terms": [{"i": 0, "pred": list(self.task.goal[0]), "kind": "on", "object": "block_1",
+                           "dest": "plate_1_region", "unit": "m"}]}
+
+    def world_state(self) -> dict:
+        from earlywarn.collect.progress import read_world
+        return read_world(self, self.world_spec())
 
     def finger_width(self) -> float:
         return float(0.02 * (1.0 - self.grip) / 2)

@@ -34,11 +34,11 @@ SHARED_KEYS = ("labels.horizon_k", "labels.band_factor", "fit.shift", "capture.l
 class Input:
     """One intermediate input of a paper output.
 
-    stage : ``labels`` | ``metrics`` | ``warnings`` | ``monitors`` | ``bootstrap`` | ``online`` |
+    stage : ``events`` | ``labels`` | ``metrics`` | ``warnings`` | ``monitors`` | ``bootstrap`` | ``online`` |
         ``conformal`` | ``conformal_traces``.
     protocol : ``paper`` (``paper.protocol``), ``heldout``, ``sweep`` (heldout when configured,
         else the paper protocol), ``responses`` (``responses.protocol`` when online-response
-        collections run, else the paper protocol) or, for labels only, ``all`` (every collection).
+        collections run, else the paper protocol) or, for events and labels, ``all`` (every collection).
     ks : ``main`` (``labels.horizon_k``) or ``sweep`` (every K of :func:`sweep_ks`).
     optional : left out (absent from ``ctx.inputs``) when the config has no such protocol.
     """
@@ -186,19 +186,33 @@ class Context:
 # ---------------------------------------------------------------------------------------------
 # writers
 # ---------------------------------------------------------------------------------------------
+def _audit(ctx: Context, events: pd.DataFrame) -> dict:
+    from earlywarn.analysis.audit import audit_figures
+
+    return {"file": ctx.cfg["labels"].get("audit_file"), **audit_figures(events)}
+
+
 def _success(ctx: Context) -> str:
-    labels = ctx.frame("labels")
-    eps = labels.drop_duplicates("episode_id")
-    verdicts = eps["audit"].value_counts().to_dict() if "audit" in eps.columns else {}
-    excluded = 0
-    for p in ctx.inputs["labels"]:                 # excluded episodes are gone: their count is in provenance
-        side = Path(str(p) + ".prov.json")
-        if side.is_file():
-            excluded += int(json.loads(side.read_text()).get("audit", {}).get("exclude", 0))
-    audit = {"file": ctx.cfg["labels"].get("audit_file"), "failed": int((~eps["success"].astype(bool)).sum()),
-             "ok": int(verdicts.get("ok", 0)), "wrong": int(verdicts.get("wrong", 0)), "exclude": excluded}
-    return tables.tab_success(labels, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, audit,
+    events = ctx.frame("events")
+    return tables.tab_success(events, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, _audit(ctx, events),
                               ctx.cfg["collections"])
+
+
+def _detector_settings(ctx: Context):
+    from earlywarn.analysis.detectors import DetectorParams
+
+    lab = ctx.cfg["labels"]
+    return DetectorParams.from_config(lab.get("detectors")), lab.get("tau", "onset")
+
+
+def _detectors(ctx: Context) -> str:
+    params, tau = _detector_settings(ctx)
+    return tables.tab_detectors(ctx.frame("events"), params, tau, ctx.sources, ctx.shifts,
+                                ctx.cfg["labels"].get("audit_file"))
+
+
+def _episodes(ctx: Context) -> str:
+    return tables.episodes_csv(ctx.frame("events"), ctx.sources)
 
 
 def _layer_performance(ctx: Context) -> str:
@@ -314,7 +328,11 @@ PAPER_LABELS = Input("labels")
 WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": Input("online", "responses"),
                    "labels": PAPER_LABELS}
 
-register_output("tab_success", _success, {"labels": Input("labels", "all")}, keys=("labels.audit_file",))
+EVENTS_ALL = {"events": Input("events", "all")}
+DETECTOR_KEYS = ("labels.audit_file", "labels.tau", "labels.detectors")
+register_output("tab_success", _success, EVENTS_ALL, keys=DETECTOR_KEYS)
+register_output("tab_detectors", _detectors, EVENTS_ALL, keys=DETECTOR_KEYS)
+register_output("episodes", _episodes, EVENTS_ALL, keys=DETECTOR_KEYS, exts=("csv",))
 register_output("tab_layer_performance", _layer_performance,
                 {"metrics": METRICS, "labels": PAPER_LABELS, "monitors": Input("monitors")})
 register_output("tab_transfer", _transfer, {"metrics": METRICS, "labels": PAPER_LABELS},

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from typing import Mapping, Sequence
 
+import numpy as np
 import pandas as pd
 
 from earlywarn.analysis.evaluate import TRACE_SCORES
@@ -68,14 +69,13 @@ def shards_of(labels: pd.DataFrame, collection: str, shifts: Sequence[str] | Non
 
 
 def audit_note(audit: Mapping | None) -> str:
-    """Caption sentence on the failure times: the detectors' own, or how many a person audited
-    (``audit``: {"file", "failed", "ok", "wrong", "exclude"})."""
+    """Caption sentence on the failure times: the detectors' own, or how many a person reviewed
+    (``audit``: :func:`earlywarn.analysis.audit.audit_figures` plus ``file``)."""
     if not audit or not audit.get("file"):
         return " Failure times are the detectors' (no label audit file)."
-    looked = audit.get("ok", 0) + audit.get("wrong", 0) + audit.get("exclude", 0)
-    return (f" Label audit: {looked} of {audit.get('failed', 0) + audit.get('exclude', 0)} failed episodes "
-            f"looked at ({audit.get('ok', 0)} confirmed, {audit.get('wrong', 0)} corrected, "
-            f"{audit.get('exclude', 0)} excluded).")
+    return (f" Label audit: {audit.get('reviewed_failed', 0)} failed and {audit.get('reviewed_success', 0)} "
+            f"successful episodes reviewed ({audit.get('right', 0)} failure events right, {audit.get('wrong', 0)} "
+            f"corrected, {audit.get('not_failure', 0)} not failures and left out).")
 
 
 def scenes_label(col: Mapping | None) -> str:
@@ -86,14 +86,27 @@ def scenes_label(col: Mapping | None) -> str:
     return f"{col.get('placement', 'benchmark')} {lo}--{hi - 1}"
 
 
-def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
+def _shift_order(present, shifts: Mapping[str, str] | None) -> list[str]:
+    return [s for s in (shifts or {}) if s in present] + sorted(set(present) - set(shifts or {}))
+
+
+def events_shards(events: pd.DataFrame, collection: str | None = None, shifts: Sequence[str] | None = None) -> list[str]:
+    """Trace shards of an events table (optionally one collection and some shifts)."""
+    e = events if collection is None else events[events["collection"] == collection]
+    if shifts is not None:
+        e = e[e["shift"].isin(list(shifts))]
+    return sorted(set(e["shard_path"].astype(str)))
+
+
+def tab_success(events: pd.DataFrame, collections: Sequence[str], sources: dict,
                 shifts: Mapping[str, str] | None = None, audit: Mapping | None = None,
                 specs: Mapping[str, Mapping] | None = None) -> str:
-    """Successful episodes per (collection, shift); shifts in the order of ``shifts``, then any
-    other recorded shift by name. ``audit`` (see :func:`audit_note`) says in the caption how
-    many failure times a person checked; ``specs`` (the config's collections) gives each
-    collection's scenes: benchmark init states, or fresh placements no demonstration used."""
-    eps = labels.drop_duplicates("episode_id")
+    """Successful episodes per (collection, shift) of the events tables (episodes an audit
+    called ``not_failure`` left out); shifts in the order of ``shifts``, then any other recorded
+    shift by name. ``audit`` (see :func:`audit_note`) says in the caption how many episodes a
+    person reviewed; ``specs`` (the config's collections) gives each collection's scenes:
+    benchmark init states, or fresh placements no demonstration used."""
+    eps = events[~events["excluded"].astype(bool)] if "excluded" in events.columns else events
     body = ["Collection & Seed & Scenes & Condition & Successful episodes & Success rate \\\\", "\\midrule"]
     first = True
     for c in collections:
@@ -104,15 +117,13 @@ def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
             body.append("\\addlinespace")
         first = False
         seed = ",".join(str(s) for s in sorted(set(e["seed"])))
-        present = set(e["shift"])
-        order = [s for s in (shifts or {}) if s in present] + sorted(present - set(shifts or {}))
-        for i, shift in enumerate(order):
+        for i, shift in enumerate(_shift_order(set(e["shift"]), shifts)):
             g = e[e["shift"] == shift]
             k, n = int(g["success"].sum()), len(g)
             scenes = scenes_label((specs or {}).get(c)) if i == 0 else ""
             body.append(f"{c if i == 0 else ''} & {seed if i == 0 else ''} & {scenes} & {shift_label(shifts, shift)} & "
                         f"{k}/{n} & {rate(k, n)} \\\\")
-            sources[f"{c}/{shift}"] = shards_of(labels, c, [shift])
+            sources[f"{c}/{shift}"] = events_shards(events, c, [shift])
     n_tasks = eps["task_id"].nunique()
     fresh = any((specs or {}).get(c, {}).get("placement") == "fresh" for c in collections)
     note = (" Scenes: LIBERO benchmark init states, or fresh placements drawn by LIBERO's sampler from those "
@@ -120,6 +131,110 @@ def tab_success(labels: pd.DataFrame, collections: Sequence[str], sources: dict,
     return table(f"Task success per collection and condition ({n_tasks} LIBERO-10 tasks; "
                  "each collection has its own seed and reset range)." + note + audit_note(audit), "tab:success",
                  "@{}llllcc@{}", body)
+
+
+def _per_episode(events: pd.DataFrame, kind: str, recovered_only: bool = False) -> pd.Series:
+    """Number of events of ``kind`` in each episode of ``events`` (from its JSON)."""
+    import json
+
+    return events["events"].map(lambda js: sum(ev["kind"] == kind and (ev.get("recovered") or not recovered_only)
+                                               for ev in json.loads(js or "[]")))
+
+
+def detector_rows(events: pd.DataFrame, params, tau: str) -> pd.DataFrame:
+    """One row per group of ``events`` (the caller groups): episodes, failures, events per
+    successful / failed episode by kind, the failure kinds, τ's distribution, the share of
+    (non-timeout) failures whose τ is within 5 steps of the earliest step its detector can
+    fire, and the audit's figures."""
+    from earlywarn.analysis.audit import audit_figures
+    from earlywarn.analysis.detectors import EVENT_KINDS, TIMEOUT, earliest_tau
+
+    e = events[~events["excluded"].astype(bool)] if "excluded" in events.columns else events
+    succ = e["success"].astype(bool)
+    f = e[~succ]
+    out = {"episodes": len(e), "successes": int(succ.sum()), "failed": len(f)}
+    for kind in ("pause", "drop", "wrong_object"):
+        n = _per_episode(e, kind)
+        out[f"{kind}_per_success"] = float(n[succ].mean()) if succ.any() else float("nan")
+        out[f"{kind}_per_failure"] = float(n[~succ].mean()) if (~succ).any() else float("nan")
+    for kind in EVENT_KINDS + (TIMEOUT,):
+        out[f"kind_{kind}"] = int((f["failure_kind"] == kind).sum())
+    tau_ = pd.to_numeric(f["failure_t"], errors="coerce").dropna()
+    out["tau_median"] = float(tau_.median()) if len(tau_) else float("nan")
+    out["tau_q1"] = float(tau_.quantile(0.25)) if len(tau_) else float("nan")
+    out["tau_q3"] = float(tau_.quantile(0.75)) if len(tau_) else float("nan")
+    ev = f[f["failure_kind"] != TIMEOUT]
+    early = [float(t) <= earliest_tau(k, tau, params) + 5 for k, t in zip(ev["failure_kind"], ev["failure_t"])
+             if not pd.isna(t)]
+    out["early_share"] = float(np.mean(early)) if early else float("nan")
+    out.update(audit_figures(events))
+    return out
+
+
+def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
+                  shifts: Mapping[str, str] | None = None, audit_file: str | None = None) -> str:
+    """How the detectors behave, per task and condition (every collection together), with a
+    row per task over all conditions and one over everything (:func:`detector_rows`)."""
+    head = ("Task & Condition & Ep. & Fail. & Pauses S/F & Drops S/F & Wrong S/F & "
+            "Drop/wrong/stall/timeout & $\\tau$ median [IQR] & Early & Reviewed F/S & Precision & $|\\Delta\\tau|$ \\\\")
+    body = [head, "\\midrule"]
+
+    def line(task, cond, r):
+        def ps(k):
+            return f"{fmt(r[k + '_per_success'], 2)}/{fmt(r[k + '_per_failure'], 2)}"
+        kinds = "/".join(str(r[f"kind_{k}"]) for k in ("drop", "wrong_object", "goal_drift", "timeout"))
+        taus = (f"{fmt(r['tau_median'], 0)} [{fmt(r['tau_q1'], 0)}, {fmt(r['tau_q3'], 0)}]"
+                if finite(r["tau_median"]) else "--")
+        early = pct(100 * r["early_share"], 0) if finite(r["early_share"]) else "--"
+        rev = f"{r['reviewed_failed']}/{r['reviewed_success']}"
+        prec = pct(100 * r["precision"], 0) if finite(r["precision"]) else "--"
+        return (f"{task} & {cond} & {r['episodes']} & {r['failed']} & {ps('pause')} & {ps('drop')} & "
+                f"{ps('wrong_object')} & {kinds} & {taus} & {early} & {rev} & {prec} & "
+                f"{fmt(r['median_abs_timing_error'], 1)} \\\\")
+
+    first = True
+    for task in sorted(set(events["task_id"].astype(int))):
+        te = events[events["task_id"].astype(int) == task]
+        if not first:
+            body.append("\\addlinespace")
+        first = False
+        for i, shift in enumerate(_shift_order(set(te["shift"]), shifts)):
+            body.append(line(task if i == 0 else "", shift_label(shifts, shift),
+                             detector_rows(te[te["shift"] == shift], params, tau)))
+        body.append(line("", "\\emph{all}", detector_rows(te, params, tau)))
+        sources[f"task {task}"] = events_shards(te)
+    body += ["\\midrule", line("all", "all", detector_rows(events, params, tau))]
+    w = int(params.window)
+    cap = (f"Failure detectors per task and condition, every collection together (Ep.: episodes, Fail.: failed). "
+           f"Pauses: {w} or more steps without progress that the episode recovered from; drops and wrong grasps "
+           f"counted whether recovered or not; S/F: per successful / failed episode. Failure kinds of the failed "
+           f"episodes (stall: no progress for the rest of the episode, at least {w} steps). $\\tau$ = the failure's "
+           f"{'onset' if tau == 'onset' else 'confirmation'} (labels.tau). Early: share of the non-timeout failures "
+           f"whose $\\tau$ lies within 5 steps of the earliest step its detector can fire. Reviewed: episodes a "
+           f"person looked at; precision: share of the reviewed failed episodes whose failure event was right; "
+           f"$|\\Delta\\tau|$: median distance (steps) between the detected onset and the one the reviewer saw.")
+    if not audit_file:
+        cap += " No audit file: nothing reviewed."
+    return table(cap, "tab:detectors", "@{}llrrcccccrccr@{}", body, size="\\scriptsize")
+
+
+#: columns of paper_outputs/episodes.csv
+EPISODE_CSV_COLUMNS = ["collection", "shift", "task", "scene", "seed", "success", "failure_kind", "tau_onset",
+                       "tau_confirm", "n_steps", "audit"]
+
+
+def episodes_csv(events: pd.DataFrame, sources: dict) -> str:
+    """One line per episode of the events tables (:data:`EPISODE_CSV_COLUMNS`): anyone can
+    recount a table from it. ``audit`` is the reviewer's verdict (empty: not reviewed;
+    ``not_failure``: left out of every table)."""
+    e = events.rename(columns={"task_id": "task", "reset_id": "scene"})
+    e = e.sort_values(["collection", "shift", "task", "scene"], kind="stable")
+    out = e[EPISODE_CSV_COLUMNS].copy()
+    out["success"] = out["success"].astype(bool).map({True: "true", False: "false"})
+    for c in ("tau_onset", "tau_confirm"):
+        out[c] = out[c].astype("Int64")
+    sources["all rows"] = events_shards(events)
+    return out.to_csv(index=False, na_rep="", lineterminator="\n")
 
 
 def offset_note(cosines: Mapping[int, float] | None, layers: Sequence[int], shift: str,

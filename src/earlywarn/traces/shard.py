@@ -1,14 +1,21 @@
-"""One rollout trace shard on disk (contract v1, see ``docs/trace_contract.md``).
+"""One rollout trace shard on disk (contract v3, see ``docs/trace_contract.md``).
 
 One shard holds the rollouts of one (policy, shift, task, seed)::
 
     results/rollouts/{policy}/{shift}/task{task}/seed{seed}/
         episodes.parquet        one row per episode
         steps.parquet           one row per control step (after the warm-up steps)
+        world.parquet           the world state after each step's action (what the detectors read)
         activations/L{layer:02d}.npy   float16 (rows, d), row order of steps.parquet
-        frames.parquet          optional: the policy's input image of every row (JPEG)
-        manifest.json           layers, site, d, dtype, policy, config subset + hash,
-                                versions, git commit, sha256 of every file, creation time
+        frames.parquet          optional: the policy's input image of every row (JPEG), and the
+                                scene before the shift where a shift changed it
+        manifest.json           layers, site, d, dtype, policy, config subset + hash, the world
+                                spec (goal terms, objects, targets), versions, git commit,
+                                sha256 of every file, creation time
+
+A shard records; it does not interpret. Failure events and τ are computed from ``world.parquet``
+by the label stage's detectors (:mod:`earlywarn.analysis.detectors`), so a detector threshold or
+τ's definition changes the labels and never a rollout.
 
 The online half writes shards with :func:`write_shard`; the offline half reads them with
 :func:`read_shard`. Data files are written deterministically: the same episodes give the
@@ -31,10 +38,10 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-#: 2: steps record the robot state (ROBOT_STATE_COLS) and shards may store frames.parquet
-TRACE_VERSION = 2
+#: 2: steps record the robot state (ROBOT_STATE_COLS) and shards may store frames.parquet;
+#: 3: world.parquet (the detectors' world state) and no failure times in the shard
+TRACE_VERSION = 3
 ACTION_DIM = 7
-FAILURE_KINDS = ("wrong_object", "drop", "goal_drift", "timeout")
 
 #: episodes.parquet columns (in order) and their pyarrow types
 EPISODE_SCHEMA = pa.schema([
@@ -48,9 +55,6 @@ EPISODE_SCHEMA = pa.schema([
     ("reset_id", pa.int32()),
     ("success", pa.bool_()),
     ("n_steps", pa.int32()),
-    ("failure_t", pa.int32()),          # null for successes
-    ("failure_kind", pa.string()),      # wrong_object | drop | goal_drift | timeout | null
-    ("events", pa.string()),            # JSON list of {"kind", "t", ...}
 ])
 
 ACTION_COLS = [f"action_{i}" for i in range(ACTION_DIM)]
@@ -61,7 +65,7 @@ STEP_SCHEMA = pa.schema(
     [("episode_id", pa.string()), ("t", pa.int32()), ("row", pa.int64())]
     + [(c, pa.float32()) for c in ACTION_COLS]
     + [(c, pa.float32()) for c in EXECUTED_COLS]
-    + [("reward", pa.float32()), ("done", pa.bool_()), ("event", pa.string())]
+    + [("reward", pa.float32()), ("done", pa.bool_())]
 )
 #: the robot state the policy saw at each step (observation before its action): end-effector
 #: position (m), orientation quaternion (x, y, z, w; robosuite's robot0_eef_quat) and the two
@@ -69,10 +73,50 @@ STEP_SCHEMA = pa.schema(
 ROBOT_STATE_COLS = ["eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw", "finger_0", "finger_1"]
 OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_(),
                         **{c: pa.float32() for c in ROBOT_STATE_COLS}}
-#: frames.parquet: the policy's input image (after the shift) of each row, JPEG-encoded
+#: frames.parquet: the policy's input image (after the shift) of each row, JPEG-encoded, and
+#: ``scene``: the same image before the shift (null where the shift left it unchanged: clean)
 FRAMES_FILE = "frames.parquet"
-FRAME_SCHEMA = pa.schema([("row", pa.int64()), ("jpeg", pa.binary())])
+FRAME_SCHEMA = pa.schema([("row", pa.int64()), ("jpeg", pa.binary()), ("scene", pa.binary())])
 FRAME_QUALITY = 90
+
+#: world.parquet: the privileged world state after each step's action (v3), one row per step row
+WORLD_FILE = "world.parquet"
+#: its fixed columns: end effector (m), mean |finger joint| (m), the movable objects touched by
+#: both finger pads (``grasp``) and by either (``touch``), comma-separated in object order
+WORLD_BASE = ["eef_x", "eef_y", "eef_z", "finger", "grasp", "touch"]
+#: per goal term i (the manifest's ``world.terms``): LIBERO's own predicate check, the
+#: continuous distance left to satisfy it (m, or rad for a hinge) and the hand's distance to
+#: what it must move (m)
+TERM_FIELDS = ("sat", "dist", "reach")
+
+
+def pos_columns(obj: str) -> list[str]:
+    """world.parquet columns of a movable object's body position."""
+    return [f"pos_{obj}_{a}" for a in "xyz"]
+
+
+def term_column(i: int, field: str) -> str:
+    """world.parquet column of goal term ``i``'s field (:data:`TERM_FIELDS`)."""
+    return f"g{int(i)}_{field}"
+
+
+def world_columns(spec: Mapping) -> list[str]:
+    """Every world.parquet column (besides ``row``) that a world ``spec`` (``{"objects",
+    "targets", "terms"}``, the manifest's ``world``) implies, in file order."""
+    cols = list(WORLD_BASE)
+    for o in spec.get("objects", []):
+        cols += pos_columns(o)
+    for term in spec.get("terms", []):
+        cols += [term_column(term["i"], f) for f in TERM_FIELDS]
+    return cols
+
+
+def world_schema(spec: Mapping) -> pa.Schema:
+    fields = [pa.field("row", pa.int64())]
+    for c in world_columns(spec):
+        typ = pa.string() if c in ("grasp", "touch") else pa.bool_() if c.endswith("_sat") else pa.float32()
+        fields.append(pa.field(c, typ))
+    return pa.schema(fields)
 
 
 def encode_frame(img: np.ndarray, quality: int = FRAME_QUALITY) -> bytes:
@@ -164,8 +208,8 @@ def atomic_dir(dst: Path, prefix: str):
 
 
 def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
-                activations: Mapping[int, np.ndarray], manifest: Mapping,
-                frames: list[bytes] | None = None) -> Path:
+                activations: Mapping[int, np.ndarray], manifest: Mapping, world: pd.DataFrame,
+                frames: list | None = None) -> Path:
     """Write a complete shard atomically (temporary directory, then rename).
 
     Parameters
@@ -174,8 +218,12 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
     steps : DataFrame, one row per step, columns of :data:`STEP_SCHEMA` (+ optional ones);
         ``row`` must be ``0..n_rows-1`` in order.
     activations : {layer: array of shape (n_rows, d)}, cast to float16.
-    manifest : extra manifest fields (policy id, checkpoint sha256, site, config subset, ...).
-    frames : optional JPEG bytes of the policy's input image of every row (:func:`encode_frame`).
+    manifest : extra manifest fields (policy id, checkpoint sha256, site, config subset, ...);
+        ``world`` (the spec: ``{"objects", "targets", "terms"}``) is required.
+    world : one row per step row, the columns of :func:`world_columns` of the spec (``row``
+        optional: it is the steps' row order).
+    frames : optional, per row, JPEG bytes of the policy's input image
+        (:func:`encode_frame`), or a pair (input, scene before the shift or None).
     """
     path = Path(path)
     n = len(steps)
@@ -183,6 +231,17 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         raise TraceError(f"trace: {len(frames)} frames for {n} steps")
     if n and not np.array_equal(steps["row"].to_numpy(), np.arange(n)):
         raise TraceError("trace: steps.row must be 0..n-1 in order")
+    spec = manifest.get("world")
+    if not isinstance(spec, Mapping) or "terms" not in spec:
+        raise TraceError("trace: the manifest has no world spec (objects, targets, terms)")
+    wcols = world_columns(spec)
+    if not len(world) and not n:
+        world = pd.DataFrame({c: [] for c in wcols})
+    if len(world) != n:
+        raise TraceError(f"trace: world has {len(world)} rows, steps has {n}")
+    missing = [c for c in wcols if c not in world.columns]
+    if missing:
+        raise TraceError(f"trace: world misses columns {missing}")
     dims = set()
     for layer, arr in activations.items():
         if arr.shape[0] != n:
@@ -195,11 +254,16 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
         (tmp / "activations").mkdir()
         _write_parquet(_table(episodes, EPISODE_SCHEMA), tmp / "episodes.parquet")
         _write_parquet(_table(steps, STEP_SCHEMA, OPTIONAL_STEP_FIELDS), tmp / "steps.parquet")
+        w = world[wcols].copy()
+        w.insert(0, "row", np.arange(n, dtype=np.int64))
+        _write_parquet(_table(w, world_schema(spec)), tmp / WORLD_FILE)
         for layer in sorted(activations):
             np.save(tmp / layer_file(layer), np.ascontiguousarray(activations[layer], dtype=np.float16))
         if frames is not None:
-            _write_parquet(pa.Table.from_arrays([pa.array(np.arange(n, dtype=np.int64)), pa.array(frames, pa.binary())],
-                                                schema=FRAME_SCHEMA), tmp / FRAMES_FILE)
+            pairs = [f if isinstance(f, (tuple, list)) else (f, None) for f in frames]
+            _write_parquet(pa.Table.from_arrays(
+                [pa.array(np.arange(n, dtype=np.int64)), pa.array([a for a, _ in pairs], pa.binary()),
+                 pa.array([b for _, b in pairs], pa.binary())], schema=FRAME_SCHEMA), tmp / FRAMES_FILE)
         files = {}
         for f in sorted(tmp.rglob("*")):
             if f.is_file():
@@ -261,15 +325,40 @@ class Shard:
     def has_frames(self) -> bool:
         return bool(self.manifest.get("frames")) and (self.path / FRAMES_FILE).is_file()
 
-    def frames(self, rows) -> list[np.ndarray]:
-        """The policy's input images (S, S, 3) uint8 of shard rows ``rows`` (checksum-verified)."""
+    def frames(self, rows, scene: bool = False) -> list[np.ndarray]:
+        """The policy's input images (S, S, 3) uint8 of shard rows ``rows`` (checksum-verified);
+        ``scene=True``: the rendered scene before the shift (the input image itself where the
+        shift left it unchanged)."""
         if not self.has_frames:
             raise TraceError(f"trace: {self.path} stores no frames (it was collected with capture.frames false)")
         if "_frames" not in self._cache:
             self.verify([FRAMES_FILE])
-            self._cache["_frames"] = pq.read_table(self.path / FRAMES_FILE).column("jpeg").to_pylist()
-        data = self._cache["_frames"]
-        return [decode_frame(data[int(r)]) for r in rows]
+            tab = pq.read_table(self.path / FRAMES_FILE)
+            self._cache["_frames"] = tab.column("jpeg").to_pylist()
+            self._cache["_scene"] = tab.column("scene").to_pylist()
+        data, before = self._cache["_frames"], self._cache["_scene"]
+        return [decode_frame(before[int(r)] if scene and before[int(r)] is not None else data[int(r)]) for r in rows]
+
+    @property
+    def world_spec(self) -> dict:
+        """The manifest's world spec: ``objects`` (movable, in order), ``targets`` (what the goal
+        places) and ``terms`` (one per goal predicate: ``i``, ``pred``, ``kind``, ``object``,
+        ``unit``, ...)."""
+        return dict(self.manifest["world"])
+
+    def world(self) -> pd.DataFrame:
+        """world.parquet (checksum-verified): one row per step row, in row order."""
+        if "_world" not in self._cache:
+            self.verify([WORLD_FILE])
+            w = pq.read_table(self.path / WORLD_FILE).to_pandas()
+            missing = [c for c in ["row"] + world_columns(self.world_spec) if c not in w.columns]
+            if missing:
+                raise TraceError(f"trace: {self.path}/{WORLD_FILE} misses the world columns {missing} "
+                                 f"that its manifest's world spec names")
+            if len(w) != self.n_rows or not np.array_equal(w["row"].to_numpy(), np.arange(len(w))):
+                raise TraceError(f"trace: {self.path}/{WORLD_FILE} has {len(w)} rows, the steps have {self.n_rows}")
+            self._cache["_world"] = w
+        return self._cache["_world"]
 
     def verify(self, files: Iterable[str] | None = None) -> None:
         """Check the sha256 of ``files`` (default: all) against the manifest."""
@@ -298,8 +387,7 @@ def open_layer(path: Path, n_rows: int, d: int, mmap: bool = True) -> np.ndarray
 def check_tables(path: Path, manifest: Mapping, episodes: pd.DataFrame, steps: pd.DataFrame) -> None:
     """Refuse (one-line :class:`TraceError` naming the shard and the episode or row) a step table
     whose rows are not ``0..n_rows-1`` of the activations, episodes whose steps are not
-    ``t = 0..n_steps-1``, a repeated episode id, or a ``failure_t`` outside ``[0, n_steps)``
-    (or set on a successful episode)."""
+    ``t = 0..n_steps-1``, or a repeated episode id."""
     n = int(manifest.get("n_rows", len(steps)))
     if len(steps) != n or not np.array_equal(steps["row"].to_numpy(), np.arange(len(steps))):
         raise TraceError(f"trace: {path}/steps.parquet has {len(steps)} rows numbered "
@@ -314,16 +402,21 @@ def check_tables(path: Path, manifest: Mapping, episodes: pd.DataFrame, steps: p
         if c is None or int(c["size"]) != int(e.n_steps) or int(c["min"]) != 0 or int(c["max"]) != int(e.n_steps) - 1:
             raise TraceError(f"trace: {path}: episode {e.episode_id!r} has n_steps = {e.n_steps} but its steps "
                              f"are not t = 0..{int(e.n_steps) - 1} in steps.parquet")
-        ft = e.failure_t
-        if pd.isna(ft):
-            if not e.success and not bool(getattr(e, "aborted", False) or False):   # aborted: censored, no tau
-                raise TraceError(f"trace: {path}: failed episode {e.episode_id!r} has no failure_t")
-            continue
-        if e.success:
-            raise TraceError(f"trace: {path}: successful episode {e.episode_id!r} has failure_t = {ft}")
-        if not 0 <= int(ft) < int(e.n_steps):
-            raise TraceError(f"trace: {path}: episode {e.episode_id!r} has failure_t = {int(ft)} outside "
-                             f"[0, {int(e.n_steps)}) (n_steps)")
+
+
+def _refuse_old(path: Path, manifest: Mapping) -> None:
+    """A one-line :class:`TraceError` for a shard of another trace version, naming what it
+    lacks (a version-2 shard has no world state, so the label stage cannot detect its failures)."""
+    v = manifest.get("trace_version")
+    if v == TRACE_VERSION:
+        return
+    if v == 2:
+        raise TraceError(f"trace: {path} is a trace_version 2 shard: it has no {WORLD_FILE} (the world columns "
+                         f"{', '.join(WORLD_BASE)}, pos_<object>_x/y/z, g<i>_sat/dist/reach that the label stage's "
+                         f"detectors read; failure times were fixed in the rollout then); this code reads "
+                         f"version {TRACE_VERSION}: rerun its rollout (remove the shard)")
+    raise TraceError(f"trace: {path} has trace_version {v}, this code reads {TRACE_VERSION}: rerun its rollout "
+                     f"(remove the shard)")
 
 
 def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
@@ -335,9 +428,7 @@ def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
         raise TraceError(f"trace: {path} is not a complete shard (no manifest.json)")
     with open(mpath) as fh:
         manifest = json.load(fh)
-    if manifest.get("trace_version") != TRACE_VERSION:
-        raise TraceError(f"trace: {path} has trace_version {manifest.get('trace_version')}, "
-                         f"this code reads {TRACE_VERSION}")
+    _refuse_old(path, manifest)
     shard = Shard(path, manifest, pd.DataFrame(), pd.DataFrame())
     if verify is True:
         shard.verify()

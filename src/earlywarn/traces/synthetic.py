@@ -2,10 +2,18 @@
 
 Every activation row is Gaussian noise; in a failed episode the rows before τ additionally
 carry ``signal[layer] · ramp(t) · v`` along a fixed unit vector ``v``, with
-``ramp(t) = max(0, 1 − (τ − t) / ramp_steps)`` (so the steps just before τ stand out), and the
-post-failure rows carry ``post_signal · v`` (so treating post-failure steps wrongly changes the
+``ramp(t) = max(0, 1 − (τ − 1 − t) / ramp_steps)`` for t < τ (so the steps just before the
+failure's onset τ stand out, the last one most), and the post-failure rows (t ≥ τ) carry ``post_signal · v`` (so treating post-failure steps wrongly changes the
 metrics). A layer with ``signal = 0`` is a null layer (AUROC ≈ 0.5). Everything is drawn from
 ``numpy.random.SeedSequence((seed, task, reset, shift index))``: same arguments, same bytes.
+
+The world state (``world.parquet``, trace version 3) is made so that the label stage's detectors
+(:mod:`earlywarn.analysis.detectors`) find exactly the planted τ as the failure's onset: one goal
+term (the block onto the plate) whose distance falls 2 cm a step (an improvement every step); a
+successful episode satisfies it at its last step; a failed one either lets the block go at τ
+(it falls 10 cm, 30 cm from the hand, and stays: an unrecovered drop, confirmed 3 steps later)
+or keeps improving to the step limit (a timeout, τ = the last step). Each episode's planted τ is
+kept in the extra ``planted_tau`` column of its episodes row.
 
 The steps also record a robot state (:data:`~earlywarn.traces.shard.ROBOT_STATE_COLS`, trace
 version 2): a slow random walk of the end effector, a unit quaternion and two finger joints, all
@@ -17,16 +25,20 @@ frames draw from their own seed sequences, so the activations do not depend on t
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
 
-from earlywarn.traces.shard import ACTION_COLS, EXECUTED_COLS, ROBOT_STATE_COLS, episode_id, shard_dir, write_shard
+from earlywarn.traces.shard import (ACTION_COLS, EXECUTED_COLS, ROBOT_STATE_COLS, episode_id, pos_columns, shard_dir,
+                                    term_column, write_shard)
 
 SHIFT_INDEX = {"clean": 0, "occlusion": 1, "jitter": 2, "color": 3}
+#: the world spec of every synthetic shard (the manifest's ``world``)
+WORLD_SPEC = {"objects": ["block_1", "bowl_1"], "targets": ["block_1"],
+              "terms": [{"i": 0, "pred": ["on", "block_1", "plate_1"], "kind": "on", "object": "block_1",
+                         "dest": "plate_1", "unit": "m"}]}
 #: default success probability per shift (color: never fails, as in the study)
 DEFAULT_SUCCESS = {"clean": 0.6, "occlusion": 0.2, "jitter": 0.4, "color": 1.0}
 
@@ -37,7 +49,7 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
                success_p: float | None = None, steps_range: tuple[int, int] = (40, 70),
                ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35,
                shift_offset: float = 0.0, state_signal: float = 0.0):
-    """→ (episodes, steps, activations) DataFrames/arrays for one shard. ``shift_offset`` adds
+    """→ (episodes, steps, activations, world) DataFrames/arrays for one shard. ``shift_offset`` adds
     ``shift_offset · u`` to every row (a fixed unit vector ``u``: what the shift itself does to
     the activations, the same in failed and successful episodes); ``state_signal`` plants the
     failure signal in the robot state's ``eef_z`` (module docstring)."""
@@ -48,7 +60,7 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
     v /= np.linalg.norm(v)
     u = np.random.default_rng(54321).standard_normal(d)
     u /= np.linalg.norm(u)
-    ep_rows, step_frames, acts = [], [], {l: [] for l in layers}
+    ep_rows, step_frames, world_frames, acts = [], [], [], {l: [] for l in layers}
     row0 = 0
     for reset in resets:
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), int(reset), SHIFT_INDEX.get(shift, 9)]))
@@ -57,20 +69,19 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
         eid = episode_id(policy, shift, task, seed, reset)
         t = np.arange(n)
         if success:
-            tau, kind, events = None, None, []
+            tau, kind = None, None
             ramp = np.zeros(n)
             post = np.zeros(n, bool)
         else:
             timeout = bool(rng.random() < 0.3)
             tau = n - 1 if timeout else int(rng.integers(n // 2, n - 5))
             kind = "timeout" if timeout else "drop"
-            events = [] if timeout else [{"kind": "drop", "t": tau}]
-            ramp = np.clip(1.0 - (tau - t) / ramp_steps, 0.0, 1.0) * (t <= tau)
-            post = t > tau
+            ramp = np.clip(1.0 - (tau - 1 - t) / ramp_steps, 0.0, 1.0) * (t < tau)
+            post = t >= tau
         ep_rows.append({"episode_id": eid, "policy": policy, "shift": shift, "strength": strength,
                         "task_id": int(task), "instruction": f"synthetic task {task}", "seed": int(seed),
-                        "reset_id": int(reset), "success": success, "n_steps": n,
-                        "failure_t": tau, "failure_kind": kind, "events": json.dumps(events)})
+                        "reset_id": int(reset), "success": success, "n_steps": n, "planted_tau": tau})
+        world_frames.append(_world(n, success, tau if kind == "drop" else None))
         st = pd.DataFrame({"episode_id": eid, "t": t.astype(np.int32), "row": np.arange(row0, row0 + n)})
         act = rng.standard_normal((n, len(ACTION_COLS))).astype(np.float32) * 0.1
         for i, c in enumerate(ACTION_COLS):
@@ -79,7 +90,6 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
             st[c] = act[:, i]
         st["reward"] = np.float32(0.0)
         st["done"] = t == n - 1
-        st["event"] = [("drop" if (not success and kind == "drop" and ti == tau) else None) for ti in t]
         if disagreement:
             st["disagreement"] = (0.3 * ramp + 0.5 * rng.random(n)).astype(np.float32)
         for c, col in zip(ROBOT_STATE_COLS, _robot_state(seed, task, reset, shift, n, ramp, post, state_signal).T):
@@ -94,9 +104,49 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
             acts[l].append(x.astype(np.float16))
         row0 += n
     episodes = pd.DataFrame(ep_rows)
-    episodes["failure_t"] = episodes["failure_t"].astype("Int64")
+    episodes["planted_tau"] = episodes["planted_tau"].astype("Int64")
     steps = pd.concat(step_frames, ignore_index=True)
-    return episodes, steps, {l: np.concatenate(a) for l, a in acts.items()}
+    world = pd.concat(world_frames, ignore_index=True)
+    return episodes, steps, {l: np.concatenate(a) for l, a in acts.items()}, world
+
+
+def _world(n: int, success: bool, drop_at: int | None) -> pd.DataFrame:
+    """World rows of one synthetic episode (module docstring): the held block moves 2 cm a step
+    toward the plate; ``drop_at``: it is let go there, falls 10 cm and stays, the hand rising."""
+    t = np.arange(n, dtype=np.float64)
+    plate = np.array([0.5, 0.0, 1.0])
+    x = plate[0] - 0.02 * ((n - 1) - t) - (0.0 if success else 0.1)   # at the plate at the end (success)
+    block = np.stack([x, np.zeros(n), np.full(n, plate[2])], axis=1)
+    eef = block + [0.0, 0.0, 0.01]
+    held = np.ones(n, bool)
+    if drop_at is not None:
+        k = np.arange(n) - drop_at
+        block[drop_at:, 0] = block[drop_at, 0]                          # no progress once let go
+        block[drop_at:, 2] = plate[2] - 0.05 * np.clip(k[drop_at:], 0, 2)
+        eef[drop_at:] = block[drop_at] + [0.0, 0.0, 0.01]
+        eef[drop_at:, 2] += 0.1 * k[drop_at:]
+        held[drop_at:] = False
+    if success:
+        held[-1] = False                                                 # placed and let go
+    dist = np.linalg.norm(block - plate, axis=1)
+    sat = np.zeros(n, bool)
+    if success:
+        sat[-1] = True
+        dist[-1] = 0.0
+    w = pd.DataFrame({"eef_x": eef[:, 0], "eef_y": eef[:, 1], "eef_z": eef[:, 2],
+                      "finger": np.where(held, 0.02, 0.04), "grasp": np.where(held, "block_1", ""),
+                      "touch": np.where(held, "block_1", "")})
+    for c, v in zip(pos_columns("block_1"), block.T):
+        w[c] = v
+    for c, v in zip(pos_columns("bowl_1"), (np.full(n, -0.3), np.full(n, 0.2), np.full(n, plate[2]))):
+        w[c] = v
+    w[term_column(0, "sat")] = sat
+    w[term_column(0, "dist")] = dist
+    w[term_column(0, "reach")] = np.linalg.norm(block - eef, axis=1)
+    for c in w.columns:
+        if w[c].dtype == float:
+            w[c] = w[c].astype(np.float32)
+    return w
 
 
 def _robot_state(seed: int, task: int, reset: int, shift: str, n: int, ramp: np.ndarray, post: np.ndarray,
@@ -116,13 +166,13 @@ def _robot_state(seed: int, task: int, reset: int, shift: str, n: int, ramp: np.
 
 def failure_ramp(episodes: pd.DataFrame, steps: pd.DataFrame, ramp_steps: int = 15) -> tuple[np.ndarray, np.ndarray]:
     """``(ramp, post)`` of every row of ``steps`` (n,): ``ramp(t)`` of the module docstring
-    before τ (0 in successful episodes) and whether the row is after τ, from ``failure_t``."""
-    ft = episodes.set_index("episode_id")["failure_t"]
+    before τ (0 in successful episodes) and whether the row is at or after τ, from ``planted_tau``."""
+    ft = episodes.set_index("episode_id")["planted_tau"]
     tau = pd.to_numeric(ft.reindex(steps["episode_id"]), errors="coerce").to_numpy(float)
     t = steps["t"].to_numpy(float)
     with np.errstate(invalid="ignore"):
-        ramp = np.where(np.isfinite(tau), np.clip(1.0 - (tau - t) / ramp_steps, 0.0, 1.0) * (t <= tau), 0.0)
-        post = np.isfinite(tau) & (t > tau)
+        ramp = np.where(np.isfinite(tau), np.clip(1.0 - (tau - 1 - t) / ramp_steps, 0.0, 1.0) * (t < tau), 0.0)
+        post = np.isfinite(tau) & (t >= tau)
     return ramp, post
 
 
@@ -169,12 +219,12 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                 path = shard_dir(root, policy, shift, task, col["seed"])
                 if (path / "manifest.json").is_file() and path in out:
                     continue
-                e, s, a = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw)
+                e, s, a, w = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw)
                 manifest = {"policy": policy, "site": cfg["capture"]["site"], "checkpoint_sha256": "synthetic",
-                            "synthetic": True, "created": "1970-01-01T00:00:00+00:00"}
+                            "synthetic": True, "created": "1970-01-01T00:00:00+00:00", "world": WORLD_SPEC}
                 frames = (synthetic_frames(s, episodes=e, image_signal=image_signal, seed=col["seed"])
                           if cfg.get("capture", {}).get("frames") else None)
-                out.append(write_shard(path, e, s, a, manifest, frames=frames))
+                out.append(write_shard(path, e, s, a, manifest, w, frames=frames))
     return out
 
 

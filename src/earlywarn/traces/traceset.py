@@ -91,6 +91,13 @@ class TraceSet:
     def has_disagreement(self) -> bool:
         return "disagreement" in self.steps.columns and self.steps["disagreement"].notna().any()
 
+    def world(self, shard: int) -> pd.DataFrame:
+        """Shard ``shard``'s world.parquet (checksum-verified; one row per shard row), the
+        world state its detectors read (:mod:`earlywarn.analysis.detectors`)."""
+        from earlywarn.traces.shard import Shard
+
+        return Shard(self.paths[shard], self.manifests[shard], pd.DataFrame(), pd.DataFrame()).world()
+
     def _check_layer(self, layer: int) -> None:
         if int(layer) not in self.layers:
             raise TraceError(f"trace: shards hold layers {self.layers}, not {layer}")
@@ -163,25 +170,33 @@ class TraceSet:
 
 
 def manifest_layers(paths: Iterable[str | Path]) -> tuple[list[int] | None, str]:
-    """Layers recorded by the shards among ``paths`` that already exist (reads only manifests).
+    """Layers recorded by every shard among ``paths`` that already exists (reads only manifests).
 
-    Returns ``(layers, source)``; ``layers`` is None when no shard exists yet. Used at parse
+    Returns ``(layers, source)``; ``layers`` is None when no shard exists yet. ``source`` names
+    where they come from for an error message: the first shard when all agree, else the first
+    shard whose layers differ from the first's (the odd one) beside the first. Used at parse
     time to check ``capture.layers``/``paper.layers`` against the traces.
     """
     import json
 
-    found = None
-    source = ""
+    found, first, odd = None, None, None
     for p in paths:
         m = Path(p) / "manifest.json"
         if m.is_file():
             with open(m) as fh:
                 layers = sorted(int(x) for x in json.load(fh).get("layers", []))
             if found is None:
-                found, source = layers, f"the traces ({p})"
+                found, first = layers, (p, layers)
             else:
+                if odd is None and layers != first[1]:
+                    odd = (p, layers)
                 found = sorted(set(found) & set(layers))
-    return found, source
+    if found is None:
+        return None, ""
+    if odd is None:
+        return found, f"the traces ({first[0]})"
+    return found, (f"the traces (shard {odd[0]} records layers {odd[1]}, unlike {first[0]}, which records "
+                   f"{first[1]})")
 
 
 class LayerRows:

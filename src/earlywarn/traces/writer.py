@@ -5,14 +5,14 @@ deletes when a job fails)::
 
     results/rollouts/.partial/{policy}/{shift}/task{t}/seed{s}/
         fingerprint.json              what the episodes were produced with
-        r00/  episode.json  steps.parquet  acts.npy     one finished episode (dir renamed
+        r00/  episode.json  steps.parquet  world.parquet  acts.npy   one finished episode (dir renamed
         r01/  ...                                        into place when complete)
 
 A rerun after a kill keeps the finished episodes whose fingerprint matches (config subset,
 policy checkpoint sha256, rollout code digest) and resumes at the next episode. The final
 shard is always assembled from these per-episode files, so a resumed run and an
 uninterrupted run produce byte-identical data files (episodes.parquet, steps.parquet,
-activations/*.npy); only manifest.json differs (creation time).
+world.parquet, activations/*.npy, frames.parquet); only manifest.json differs (creation time).
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 from earlywarn.traces import shard as trace
 
 EP_FILE, STEPS_FILE, ACTS_FILE, FP_FILE = "episode.json", "steps.parquet", "acts.npy", "fingerprint.json"
-FRAMES_FILE = "frames.parquet"
+FRAMES_FILE, WORLD_FILE = "frames.parquet", "world.parquet"
 #: step columns beyond the contract's optional ones that the online-warning runs add
 EXTRA_STEP_FIELDS = {"warning_onset": pa.bool_(), "warning_score": pa.float32()}
 
@@ -113,26 +113,33 @@ class ShardWriter:
         """The episodes.parquet fields of one finished episode (no step data read)."""
         return json.loads((self.partial_dir / _episode_dirname(reset_id) / EP_FILE).read_text())
 
-    def load_episode(self, reset_id: int) -> tuple[dict, pd.DataFrame, np.ndarray, list | None]:
+    def load_episode(self, reset_id: int) -> tuple[dict, pd.DataFrame, np.ndarray, pd.DataFrame, list | None]:
         d = self.partial_dir / _episode_dirname(reset_id)
         row = json.loads((d / EP_FILE).read_text())
         steps = pq.read_table(d / STEPS_FILE).to_pandas()
         acts = np.load(d / ACTS_FILE)
-        frames = pq.read_table(d / FRAMES_FILE).column("jpeg").to_pylist() if (d / FRAMES_FILE).is_file() else None
-        return row, steps, acts, frames
+        world = pq.read_table(d / WORLD_FILE).to_pandas()
+        frames = None
+        if (d / FRAMES_FILE).is_file():
+            tab = pq.read_table(d / FRAMES_FILE)
+            frames = list(zip(tab.column("jpeg").to_pylist(), tab.column("scene").to_pylist()))
+        return row, steps, acts, world, frames
 
     def add_episode(self, reset_id: int, row: Mapping, steps: pd.DataFrame, acts: np.ndarray,
-                    frames: list[bytes] | None = None) -> None:
+                    world: pd.DataFrame, frames: list | None = None) -> None:
         """Save one finished episode atomically.
 
         row : episodes.parquet fields of the episode.
         steps : its steps (columns of ``trace.STEP_SCHEMA`` without ``row``).
         acts : (n_steps, n_layers, d) float16 activations, layers in ``self.layers`` order.
-        frames : optional JPEG bytes of the policy's input image of each step
-            (:func:`earlywarn.traces.shard.encode_frame`).
+        world : its world rows (``trace.world_columns`` of the task's spec), one per step.
+        frames : optional, per step, (JPEG of the policy's input image, JPEG of the scene before
+            the shift or None) (:func:`earlywarn.traces.shard.encode_frame`).
         """
         if frames is not None and len(frames) != len(steps):
             raise trace.TraceError(f"writer: {len(frames)} frames for {len(steps)} steps")
+        if len(world) != len(steps):
+            raise trace.TraceError(f"writer: {len(world)} world rows for {len(steps)} steps")
         acts = np.ascontiguousarray(acts, dtype=np.float16)
         if acts.ndim != 3 or acts.shape[0] != len(steps) or acts.shape[1] != len(self.layers):
             raise trace.TraceError(f"writer: activations of shape {acts.shape} do not match "
@@ -141,9 +148,12 @@ class ShardWriter:
             (tmp / EP_FILE).write_text(json.dumps(dict(row), sort_keys=True, default=str))
             pq.write_table(_steps_table(steps), tmp / STEPS_FILE, compression="zstd")
             np.save(tmp / ACTS_FILE, acts)
+            pq.write_table(pa.Table.from_pandas(world, preserve_index=False), tmp / WORLD_FILE, compression="zstd")
             if frames is not None:
-                pq.write_table(pa.Table.from_arrays([pa.array(list(frames), pa.binary())], names=["jpeg"]),
-                               tmp / FRAMES_FILE, compression="zstd")
+                pairs = [f if isinstance(f, (tuple, list)) else (f, None) for f in frames]
+                pq.write_table(pa.Table.from_arrays([pa.array([a for a, _ in pairs], pa.binary()),
+                                                     pa.array([b for _, b in pairs], pa.binary())],
+                                                    names=["jpeg", "scene"]), tmp / FRAMES_FILE, compression="zstd")
 
     # -- final shard -------------------------------------------------------------------
     def finalize(self, resets, manifest: Mapping, keep_partial: bool = False) -> Path:
@@ -151,7 +161,7 @@ class ShardWriter:
 
         Temporary siblings left by an earlier run killed while writing the shard
         (``.{name}.tmp-*``, see :func:`earlywarn.traces.shard.write_shard`) are removed first."""
-        rows, steps_all, acts_all, frames_all, n = [], [], [], [], 0
+        rows, steps_all, acts_all, world_all, frames_all, n = [], [], [], [], [], 0
         missing = [r for r in resets if r not in set(self.done())]
         if missing:
             raise trace.TraceError(f"writer: episodes {missing} are not finished, cannot write {self.out_dir}")
@@ -159,12 +169,13 @@ class ShardWriter:
             for stale in self.out_dir.parent.glob(f".{self.out_dir.name}.tmp-*"):
                 shutil.rmtree(stale, ignore_errors=True)
         for r in resets:
-            row, steps, acts, frames = self.load_episode(r)
+            row, steps, acts, world, frames = self.load_episode(r)
             steps.insert(2, "row", np.arange(n, n + len(steps), dtype=np.int64))
             n += len(steps)
             rows.append(row)
             steps_all.append(steps)
             acts_all.append(acts)
+            world_all.append(world)
             frames_all.append(frames)
         if any(f is None for f in frames_all) and not all(f is None for f in frames_all):
             raise trace.TraceError(f"writer: some episodes of {self.out_dir} have frames and some do not")
@@ -177,7 +188,8 @@ class ShardWriter:
         stacked = np.concatenate(acts_all, axis=0) if acts_all else np.zeros((0, len(self.layers), d), np.float16)
         activations = {layer: stacked[:, i, :] for i, layer in enumerate(self.layers)}
         t0 = time.time()
-        path = trace.write_shard(self.out_dir, episodes, steps, activations, manifest, frames=frames)
+        world = pd.concat(world_all, ignore_index=True) if world_all else pd.DataFrame()
+        path = trace.write_shard(self.out_dir, episodes, steps, activations, manifest, world, frames=frames)
         self.log(f"writer: wrote {path} ({len(episodes)} episodes, {n} steps, {len(self.layers)} layers) "
                  f"in {time.time() - t0:.1f}s")
         if not keep_partial:

@@ -29,9 +29,10 @@ default-resources:
   runtime: 30
 
 # Light rules share a job (connected jobs of one group run in DAG order inside one allocation):
-# all labels and splits of one horizon K are one job, and everything of one protocol after its
+# all events, labels and splits of one horizon K are one job, and everything of one protocol after its
 # split (fit, score, metrics, warnings, conformal, bootstrap, online) is one job per protocol and K.
 groups:
+  events: prepare
   label: prepare
   split: prepare
   fit: protocol
