@@ -71,9 +71,19 @@ def test_snakemake_rollout_tiny_config(work, sm_shard):
     assert (eps["n_steps"] <= 20).all() and len(steps) == eps["n_steps"].sum()
     assert sh.layers == [0, 1, 2] and sh.site == "mlp.down_proj"        # every decoder layer
     assert sh.activations(0).shape == (len(steps), 96)
-    # a failed episode always has a failure time and kind (untrained policy: no success)
-    failed = eps[~eps["success"]]
-    assert failed["failure_kind"].isin(trace.FAILURE_KINDS).all() and failed["failure_t"].notna().all()
+    # the shard records the world state and no failure times; the label stage's detectors give
+    # every failed episode a failure time and kind (untrained policy: no success)
+    assert "failure_t" not in eps and "event" not in steps
+    world = sh.world()
+    assert len(world) == len(steps) and list(world.columns[1:]) == trace.world_columns(sh.world_spec)
+    assert [t["pred"] for t in sh.world_spec["terms"]] == [["in", "alphabet_soup_1", "basket_1_contain_region"],
+                                                          ["in", "tomato_sauce_1", "basket_1_contain_region"]]
+    assert (world["g0_dist"] > 0).all() and (world["g0_reach"] > 0).all() and not world["g0_sat"].any()
+    from earlywarn.analysis.detectors import FAILURE_KINDS, DetectorParams, failure_times
+    from earlywarn.traces.traceset import TraceSet
+    ev = failure_times(TraceSet([path]), DetectorParams())
+    failed = ev[~ev["success"]]
+    assert failed["failure_kind"].isin(FAILURE_KINDS).all() and failed["failure_t"].notna().all()
     assert np.isfinite(steps["disagreement"]).all() and (steps["disagreement"] >= 0).all()
     m = sh.manifest
     assert m["config"]["env"]["max_steps"] == 20 and m["resets"] == [0, 1]
@@ -205,6 +215,12 @@ def _episode(env, pol, max_steps=6, **kw):
                            max_steps=max_steps, **kw)
 
 
+def _detect(env, res):
+    from earlywarn.analysis.detectors import DetectorParams, EpisodeWorld, detect_episode
+    return detect_episode(EpisodeWorld(res.world, env.world_spec()), res.row["success"],
+                          bool(res.row.get("aborted")), DetectorParams())
+
+
 class Boom:
     def __init__(self, pol, at):
         self.pol, self.at, self.n = pol, at, 0
@@ -284,12 +300,12 @@ def test_noop_keeps_a_closed_gripper_closed_and_stops_the_arm(env):
         assert exe[t, 6] == 1.0                          # kept closed, never forced to -1
     assert widths[3] <= widths[0] + 1e-4                 # the fingers really stayed shut (real LIBERO)
     assert np.array_equal(exe[[0, 4, 5, 6]], act[[0, 4, 5, 6]])
-    # ran to max_steps without success: a timeout at the last step, activations of every step
+    # ran to max_steps without success: to the detectors a timeout at the last step (7 steps are
+    # too few for a stall); activations and a world row of every step
     assert res.row["n_steps"] == 7 and not res.row["success"] and not res.row["aborted"]
-    ev = json.loads(res.row["events"])
-    assert ev[-1] == {"kind": "timeout", "t": 6} and res.row["failure_kind"] == "timeout"
-    assert res.row["failure_t"] == 6
-    assert res.acts.shape == (7, 3, 96) and res.acts.dtype == np.float16
+    f = _detect(env, res)
+    assert f["failure"] == {"kind": "timeout", "t_onset": 6, "t_confirm": 6}
+    assert res.acts.shape == (7, 3, 96) and res.acts.dtype == np.float16 and len(res.world) == 7
     assert s["warning_onset"].sum() == 1
 
 
@@ -302,8 +318,8 @@ def test_hold_last_repeats_the_previous_executed_action(env, pol):
 def test_abort_ends_the_episode_without_inventing_a_failure_time(env, pol):
     res = _episode(env, pol, max_steps=10, warnings=_warn("abort"))
     assert res.row["aborted"] and res.row["abort_t"] == 1 and res.row["n_steps"] == 2
-    assert not res.row["success"]
-    assert res.row["failure_t"] is None and res.row["failure_kind"] is None   # flaw 5
+    assert not res.row["success"] and len(res.world) == 2
+    assert _detect(env, res)["failure"] is None           # censored: the abort is no failure time (flaw 5)
     assert np.isnan(res.steps[[f"executed_{i}" for i in range(7)]].to_numpy()[1]).all()
 
 

@@ -3,7 +3,7 @@
 With the stand-in environment (``earlywarn.collect.vector.StandInEnv``: LIBERO's interface, a
 small step cost, images that depend on the executed actions) and the committed mini-VLA
 checkpoint (proprio: states travel through the pipes too): two runs with N = 2 write
-byte-identical shards that read back valid; N = 2 gives the serial path's actions, events
+byte-identical shards that read back valid; N = 2 gives the serial path's actions, world states
 and episode ends (activations equal to float rounding); each act batch holds one row of every
 live worker, in worker order; a failing worker is a one-line RolloutError. One real-LIBERO
 check: 2 workers on 2 tiny episodes give the serial path's actions.
@@ -24,9 +24,9 @@ from earlywarn.collect.vector import StandInEnv, VectorRollout, standin_factory
 from earlywarn.traces import shard as trace
 
 CKPT = REPO / "resources" / "minivla" / "policy.pt"
-DATA = ["episodes.parquet", "steps.parquet"]
+DATA = ["episodes.parquet", "steps.parquet", "world.parquet"]
 RESETS = list(range(0, 5))        # 5 episodes on 2 workers: unequal loads
-STEP_COLS = list(trace.ACTION_COLS) + list(trace.EXECUTED_COLS) + ["reward", "done", "event", "disagreement"]
+STEP_COLS = list(trace.ACTION_COLS) + list(trace.EXECUTED_COLS) + ["reward", "done", "disagreement"]
 
 
 @pytest.fixture(scope="module")
@@ -89,12 +89,13 @@ def test_n_is_in_the_shard_config_and_fingerprint_only_when_not_1(runs):
     assert runs["a"][1].manifest["fingerprint_hash"] != runs["serial"][1].manifest["fingerprint_hash"]
 
 
-def test_two_envs_give_the_serial_paths_actions_events_and_episode_ends(runs):
+def test_two_envs_give_the_serial_paths_actions_world_states_and_episode_ends(runs):
     sa, ss = runs["a"][1], runs["serial"][1]
-    cols = ["reset_id", "n_steps", "success", "failure_t", "failure_kind", "events"]
+    cols = ["reset_id", "n_steps", "success"]
     assert sa.episodes[cols].equals(ss.episodes[cols])
     for c in STEP_COLS:
         assert sa.steps[c].equals(ss.steps[c]), c
+    assert sa.world().equals(ss.world()) and sa.world_spec == ss.world_spec
     for layer in sa.manifest["layers"]:
         np.testing.assert_allclose(np.asarray(sa.activations(layer), np.float32),
                                    np.asarray(ss.activations(layer), np.float32), rtol=0, atol=2e-3)
@@ -149,8 +150,9 @@ def test_tiny_openvla_two_envs_equal_the_serial_path(tmp_path):
         shards[envs] = trace.read_shard(p, verify=True)
     a, s = shards[2], shards[1]
     assert a.episodes["n_steps"].tolist() == s.episodes["n_steps"].tolist()
-    for c in list(trace.ACTION_COLS) + list(trace.EXECUTED_COLS) + ["event"]:
+    for c in list(trace.ACTION_COLS) + list(trace.EXECUTED_COLS):
         assert a.steps[c].equals(s.steps[c]), c
+    assert a.world().equals(s.world())
     assert len({tuple(r) for r in a.steps[list(trace.ACTION_COLS)].to_numpy()}) > 1
     for layer in a.manifest["layers"]:
         np.testing.assert_allclose(np.asarray(a.activations(layer), np.float32),

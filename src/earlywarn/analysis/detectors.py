@@ -33,9 +33,11 @@ detector watching the episode could know it), and ``recovered``:
 - ``timeout``: a failed episode with no unrecovered event (it was still improving when the step
   limit came): ``t_onset = t_confirm`` = its last step.
 
-τ (:func:`detect_episode`): of a failed episode's unrecovered ``wrong_object`` / ``drop`` /
-``goal_drift`` events, the one with the earliest onset is *the* failure (its kind is the
-episode's ``failure_kind``); without one the episode timed out. ``labels.tau: onset`` (default)
+τ (:func:`detect_episode`): of a failed episode's unrecovered ``wrong_object`` and ``drop``
+events, the one with the earliest onset is *the* failure (its kind is the episode's
+``failure_kind``): once it happened the episode could not succeed, and the stall around it is
+its consequence (a can lifted straight up and let go stalls before it falls); without one, the
+final stall (``goal_drift``) is the failure; without that, the episode timed out. ``labels.tau: onset`` (default)
 takes its ``t_onset`` as τ, ``confirm`` its ``t_confirm`` (the reference study's timing: the
 step the detector fires). Successful episodes keep their events (pauses, recovered drops) and
 get no τ; an episode the online ``abort`` response ended before any unrecovered event has none
@@ -161,21 +163,24 @@ class EpisodeWorld:
         return self.sat[rows].all(axis=0) if rows else np.zeros(self.n, bool)
 
 
-def progress_steps(ew: EpisodeWorld, params: DetectorParams) -> np.ndarray:
-    """(n,) bool: the steps at which the episode's best-so-far progress improved (module
-    docstring); step 0 is the reference and never counts."""
+def progress_detail(ew: EpisodeWorld, params: DetectorParams) -> tuple[np.ndarray, np.ndarray]:
+    """``(level_up, gains)``: (n,) bool, the steps that satisfied more predicates than ever
+    before, and (n, n_terms, 2) bool, which unsatisfied term's ``dist`` (0) or ``reach`` (1)
+    fell more than the tolerance below its best so far at each step (module docstring); step 0
+    is the reference and never counts."""
     n, k = ew.n, len(ew.terms)
-    improved = np.zeros(n, bool)
+    level_up = np.zeros(n, bool)
+    gains = np.zeros((n, k, 2), bool)
     if n == 0:
-        return improved
+        return level_up, gains
     level = ew.sat.sum(axis=0)
-    tol = np.array([[params.tol_rad if t.get("unit") == "rad" else params.tol, params.tol] for t in ew.terms])
+    tol = np.array([[params.tol_rad if t.get("unit") == "rad" else params.tol, params.tol] for t in ew.terms]).reshape(k, 2)
     vals = np.stack([ew.dist, ew.reach], axis=1) if k else np.zeros((0, 2, n))     # (k, 2, n)
     best_level = level[0]
     best = np.where(ew.sat[:, None, 0], np.nan, vals[:, :, 0])
     for t in range(1, n):
         if level[t] > best_level:
-            improved[t] = True
+            level_up[t] = True
             best_level = level[t]
             best = np.where(ew.sat[:, None, t], np.nan, vals[:, :, t])
             continue
@@ -185,9 +190,16 @@ def progress_steps(ew: EpisodeWorld, params: DetectorParams) -> np.ndarray:
         best = np.where(fresh, v, best)
         gain = open_[:, None] & (v < best - tol)
         if gain.any():
-            improved[t] = True
+            gains[t] = gain
             best = np.where(gain, v, best)
-    return improved
+    return level_up, gains
+
+
+def progress_steps(ew: EpisodeWorld, params: DetectorParams) -> np.ndarray:
+    """(n,) bool: the steps at which the episode's best-so-far progress improved (a predicate
+    more than ever satisfied, or a term's distance below its best by the tolerance)."""
+    level_up, gains = progress_detail(ew, params)
+    return level_up | gains.reshape(ew.n, -1).any(axis=1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,7 +294,8 @@ def detect_episode(ew: EpisodeWorld, success: bool, aborted: bool, params: Detec
     events.sort(key=lambda e: (e["t_onset"], e["t_confirm"], e["kind"]))
     failure = None
     if not success:
-        cands = [e for e in events if e["kind"] in EVENT_KINDS and not e["recovered"]]
+        cands = [e for e in events if e["kind"] in ("wrong_object", "drop") and not e["recovered"]] or \
+            [e for e in events if e["kind"] == "goal_drift"]
         if cands:
             first = min(cands, key=lambda e: (e["t_onset"], _PRIORITY[e["kind"]], e["t_confirm"]))
             failure = {"kind": first["kind"], "t_onset": int(first["t_onset"]), "t_confirm": int(first["t_confirm"])}

@@ -58,16 +58,17 @@ def _articulation(inner, name: str):
     return obj, list(obj.joints)
 
 
-def goal_spec(env) -> dict:
+def goal_spec(env, goal=None) -> dict:
     """The world spec of a :class:`~earlywarn.collect.env.LiberoEnv`'s task: ``objects`` (movable,
     in the scene's order), ``targets`` (the objects ``On``/``In`` place) and ``terms``, one per goal
     predicate: ``{"i", "pred", "kind", "object", "dest", "joints", "threshold", "side", "all",
-    "unit"}`` (``dest`` for placements; the joint fields for articulated predicates)."""
+    "unit"}`` (``dest`` for placements; the joint fields for articulated predicates). ``goal``:
+    other predicates of the scene than its task's (tests)."""
     inner = env.inner
     model = inner.sim.model
     movable = list(env.task.objects)
     terms = []
-    for i, pred in enumerate(env.task.goal):
+    for i, pred in enumerate(env.task.goal if goal is None else goal):
         kind = str(pred[0]).lower()
         term = {"i": i, "pred": [str(p) for p in pred], "kind": kind}
         if kind in PLACE_KINDS:
