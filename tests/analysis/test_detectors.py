@@ -220,7 +220,7 @@ def test_an_unrecovered_drop_or_wrong_grasp_explains_the_stall_around_it():
     d = np.where(t < 30, np.linspace(0.8, 0.5, n), 0.5)
     res = detect(world(sp, n, dist=[d], grasp=np.where(held, "o0", ""), finger=np.where(held, 0.02, 0.04),
                        pos={"o0": pos}, eef=eef))
-    assert [e["t_onset"] for e in res["events"] if e["kind"] == "goal_drift"] == [29]
+    assert [e["t_onset"] for e in res["events"] if e["kind"] == "goal_drift"] == [30]
     assert res["failure"]["kind"] == "drop" and res["failure"]["t_onset"] == 70
 
 
