@@ -1,7 +1,8 @@
 """The offline DAG with real Snakemake (from a frozen copy of the workflow, so that edits others
 make to the checkout meanwhile do not count): synthetic shards placed where the rollout rule
 writes them, newer than its inputs (checkpoint, rollout code) -> every paper target; a no-op rebuild schedules nothing; a new
-horizon_k reruns label onward and no rollout job; a table-only setting reruns only its table."""
+horizon_k reruns label onward and no rollout job, so does a detector threshold or labels.tau
+(events onward); a table-only setting reruns only its table."""
 import json
 import re
 import time
@@ -10,7 +11,7 @@ import pytest
 
 from offline_fixtures import _BUILT, built_study, snakemake
 
-TARGETS = ["tab_success", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
+TARGETS = ["tab_success", "tab_detectors", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
            "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_k_sweep",
            "tab_baselines", "tab_conformal"]
 FIGURES = ["fig_layer_performance", "fig_score_traces"]
@@ -122,11 +123,47 @@ def test_new_horizon_reruns_label_onward_but_no_rollout(work, how):
     print(f"\nhorizon_k=20 dry run ({how}): {jobs}")
     for rule in ("label", "split", "fit", "score", "metrics", "bootstrap", "warnings", "online", "conformal"):
         assert jobs.get(rule, 0) >= 1, (rule, jobs)
-    assert jobs.get("paper") == len(TARGETS) + 2 * len(FIGURES), jobs          # every table and figure file
+    assert jobs.get("paper") == len(TARGETS) + 2 * len(FIGURES) + 1, jobs      # every table, figure and episodes.csv
     for name in ("tab_layer_performance", "tab_layer_performance_heldout", "tab_transfer", "tab_success"):
         assert f"paper_outputs/{name}.tex" in res.stdout
     assert "rollout" not in jobs and "train_policy" not in jobs, jobs
     assert "results/labels/minivla/K20/main.parquet" in res.stdout
+
+
+@pytest.mark.parametrize("setting", ["labels={tau: confirm}", "labels={detectors: {window: 30}}",
+                                     "labels={detectors: {tol: 0.01, drop_fall: 0.08}}"])
+def test_tau_or_a_detector_threshold_reruns_events_onward_but_no_rollout(work, setting):
+    res = snakemake(work, "-n", "--config", setting, configfile=_BUILT["config"])
+    assert res.returncode == 0, res.stderr[-3000:]
+    _skip_if_rollout_code_edited(res)
+    jobs = _jobs(res)
+    print(f"\n{setting} dry run: {jobs}")
+    assert "rollout" not in jobs and "rollout_live" not in jobs and "train_policy" not in jobs, jobs
+    for rule in ("events", "label", "split", "fit", "score", "metrics", "bootstrap", "warnings", "conformal"):
+        assert jobs.get(rule, 0) >= 1, (rule, jobs)
+    assert jobs["events"] == 3 and "results/events/minivla/main.parquet" in res.stdout   # one per collection
+    for name in ("tab_detectors.tex", "episodes.csv", "tab_success.tex", "tab_layer_performance.tex"):
+        assert f"paper_outputs/{name}" in res.stdout
+
+
+def test_episodes_csv_matches_tab_success(work):
+    """paper_outputs/episodes.csv recounts tab_success for every collection and condition."""
+    import pandas as pd
+
+    ep = pd.read_csv(work / "paper_outputs" / "episodes.csv")
+    assert list(ep.columns) == ["collection", "shift", "task", "scene", "seed", "success", "failure_kind",
+                                "tau_onset", "tau_confirm", "n_steps", "audit"]
+    tab = (work / "paper_outputs" / "tab_success.tex").read_text()
+    ep = ep[ep["audit"] != "not_failure"]
+    n_rows = 0
+    for (col, shift), g in ep.groupby(["collection", "shift"]):
+        label = {"clean": "Clean", "occlusion": "Occlusion", "jitter": "Camera jitter", "color": "Color shift"}[shift]
+        assert re.search(rf"& {label} & {int(g['success'].sum())}/{len(g)} &", tab), (col, shift)
+        n_rows += 1
+    assert n_rows == tab.count("\\%") and n_rows == 9               # main 4 shifts, test 4, calib 1
+    failed = ep[~ep["success"]]
+    assert failed["tau_onset"].notna().all() and ep.loc[ep["success"], "tau_onset"].isna().all()
+    assert (failed["tau_confirm"] >= failed["tau_onset"]).all()
 
 
 def test_table_only_setting_reruns_only_that_table(work):
