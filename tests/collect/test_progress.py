@@ -161,8 +161,7 @@ def test_microwave_door_opened_and_closed_joint_by_joint():
 
 def test_every_libero_10_goal_has_a_term_per_predicate():
     """goal_spec covers all ten tasks' goals; a predicate kind without a term is refused."""
-    from earlywarn.collect.env import EnvError
-    from earlywarn.collect.progress import goal_spec
+    from earlywarn.collect.progress import GoalError, goal_spec
 
     for task in range(10):
         env = _env(task)
@@ -172,7 +171,7 @@ def test_every_libero_10_goal_has_a_term_per_predicate():
             row = env.world_state()
             assert all(row[f"g{t['i']}_dist"] >= 0 for t in sp["terms"])
             if task == 9:
-                with pytest.raises(EnvError, match=r"goal predicate \['up', 'porcelain_mug_1'\] of task 9 has no "
+                with pytest.raises(GoalError, match=r"goal predicate \['up', 'porcelain_mug_1'\] of task 9 has no "
                                                    r"progress term \(supported kinds: on, in, open, close, turnon, turnoff\)"):
                     goal_spec(env, goal=[["up", "porcelain_mug_1"]])
         finally:

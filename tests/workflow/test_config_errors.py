@@ -110,7 +110,7 @@ def test_the_quick_config_is_a_small_valid_study(work):
     shards = sorted(set(re.findall(r"results/rollouts/minivla/(\w+)/task(\d+)/seed(\d+)", out)))
     assert shards == [("clean", "4", "7"), ("clean", "4", "8"), ("clean", "4", "9"), ("occlusion", "4", "7"),
                       ("occlusion", "4", "8")]
-    assert "paper_outputs/tab_layer_performance_heldout.tex" in out and "results/audit/minivla/K15/calib/index.html" in out
+    assert "paper_outputs/tab_layer_performance_heldout.tex" in out and "results/audit/minivla/calib/index.html" in out
 
 
 def test_a_fresh_collection_and_a_benchmark_collection_may_share_numbers(work):

@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 from typing import Mapping
 
-from earlywarn.collect.rollout import RolloutError, online, run_episode
+from earlywarn.collect.rollout import RolloutError, online, run_episode, task_info
 from earlywarn.collect.shifts import Shift
 from earlywarn.traces import shard as trace
 from earlywarn.traces.shard import shard_dir
@@ -240,12 +240,6 @@ def _setup_logging(log_path) -> None:
     log.handlers[:] = [handler]
     log.setLevel(logging.INFO)
     log.propagate = False
-
-
-def task_info(env) -> dict:
-    """The manifest's ``task`` record of an env: its TaskInfo fields and ``world``, the spec of the
-    world state its steps record (:func:`earlywarn.collect.progress.goal_spec`)."""
-    return {**env.task.to_dict(), "world": env.world_spec()}
 
 
 def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, partial_dir,

@@ -16,7 +16,7 @@ per control step, recorded in the trace's ``world.parquet`` (``g<i>_sat``, ``g<i
 What counts as progress and what a stall is (the ratchet over these terms) is the label stage's
 business (:mod:`earlywarn.analysis.detectors`); this module only measures. Every predicate kind
 of LIBERO-10's goals is covered (``on``, ``in``, ``open``, ``close``, ``turnon``, ``turnoff``);
-any other is refused with a one-line :class:`~earlywarn.collect.env.EnvError` naming it.
+any other is refused with a one-line :class:`GoalError` naming it.
 
 :func:`goal_spec` describes the terms once per task (stored in the shard manifest's ``world``);
 :func:`read_world` reads one step's row.
@@ -42,9 +42,8 @@ KINDS = PLACE_KINDS + tuple(JOINT_KINDS)
 _SLIDE, _HINGE = 2, 3
 
 
-def _env_error(msg: str):
-    from earlywarn.collect.env import EnvError
-    return EnvError(msg)
+class GoalError(RuntimeError):
+    """A goal predicate has no progress term (or names nothing the scene can measure)."""
 
 
 def _articulation(inner, name: str):
@@ -73,26 +72,26 @@ def goal_spec(env, goal=None) -> dict:
         term = {"i": i, "pred": [str(p) for p in pred], "kind": kind}
         if kind in PLACE_KINDS:
             if len(pred) != 3 or pred[1] not in movable:
-                raise _env_error(f"progress: goal predicate {pred} of task {env.task.task_id} does not place a movable "
+                raise GoalError(f"progress: goal predicate {pred} of task {env.task.task_id} does not place a movable "
                                  f"object (movable: {', '.join(movable)})")
             term.update(object=str(pred[1]), dest=str(pred[2]), unit="m")
         elif kind in JOINT_KINDS:
             if len(pred) != 2:
-                raise _env_error(f"progress: goal predicate {pred} of task {env.task.task_id} should name one "
+                raise GoalError(f"progress: goal predicate {pred} of task {env.task.task_id} should name one "
                                  f"articulated object")
             owner, joints = _articulation(inner, pred[1])
             key, end, side, every = JOINT_KINDS[kind]
             ranges = (owner.object_properties.get("articulation") or {}).get(key) or []
             if not joints or not ranges:
-                raise _env_error(f"progress: goal predicate {pred} of task {env.task.task_id}: {pred[1]} has no "
+                raise GoalError(f"progress: goal predicate {pred} of task {env.task.task_id}: {pred[1]} has no "
                                  f"joint with {key}")
             types = {int(model.jnt_type[model.joint_name2id(j)]) for j in joints}
             if not types <= {_SLIDE, _HINGE}:
-                raise _env_error(f"progress: goal predicate {pred}: joint types {sorted(types)} are neither slide nor hinge")
+                raise GoalError(f"progress: goal predicate {pred}: joint types {sorted(types)} are neither slide nor hinge")
             term.update(object=str(pred[1]), joints=joints, threshold=float(end(ranges)), side=side, all=every,
                         unit="rad" if types == {_HINGE} else "m")
         else:
-            raise _env_error(f"progress: goal predicate {pred} of task {env.task.task_id} has no progress term "
+            raise GoalError(f"progress: goal predicate {pred} of task {env.task.task_id} has no progress term "
                              f"(supported kinds: {', '.join(KINDS)})")
         terms.append(term)
     return {"objects": movable, "targets": [t["object"] for t in terms if t["kind"] in PLACE_KINDS],

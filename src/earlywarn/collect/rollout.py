@@ -196,6 +196,12 @@ def run_episode(env, policy, shift: Shift, capture, *, reset_id: int, seed: int,
                          jpegs[:n] if jpegs is not None else None)
 
 
+def task_info(env) -> dict:
+    """The manifest's ``task`` record of an env: its TaskInfo fields and ``world``, the spec of the
+    world state its steps record (:func:`earlywarn.collect.progress.goal_spec`)."""
+    return {**env.task.to_dict(), "world": env.world_spec()}
+
+
 def world_frame(rows: list) -> pd.DataFrame:
     """The world rows of one episode as a frame (floats float32, flags bool, names str)."""
     w = pd.DataFrame(rows)

@@ -155,7 +155,7 @@ def _worker_main(conn, spec: dict) -> None:
             warnings = OnlineWarnings.from_config(cfg, spec["layers"])
         cap = RemoteCapture(spec["layers"], spec["d"])
         pol = RemotePolicy(conn, spec["frontend"], cap)
-        from earlywarn.collect.job import task_info
+        from earlywarn.collect.rollout import task_info
         conn.send(("ready", task_info(env)))
         while True:
             msg = conn.recv()
@@ -229,7 +229,7 @@ class VectorRollout:
     on_step : called with the number of env steps after each ``act`` batch (progress).
     on_batch : called as ``on_batch(kind, workers, actions, acts)`` after each served batch.
 
-    After iteration, ``task_info`` holds the first worker's :func:`earlywarn.collect.job.task_info` and
+    After iteration, ``task_info`` holds the first worker's :func:`earlywarn.collect.rollout.task_info` and
     ``stats`` a :class:`VectorStats`. Any worker error ends all workers and raises
     :class:`~earlywarn.collect.rollout.RolloutError` with its one line.
     """
