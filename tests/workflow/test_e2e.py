@@ -1,7 +1,7 @@
 """End to end: the real Snakemake DAG on a tiny config in real LIBERO.
 
-rollout (real LIBERO-10 scene, the embedded mini-VLA acting in closed loop, every-layer capture)
-→ label → split → fit → evaluate → bootstrap → every paper table and the layer figure, each with
+rollout (real LIBERO-10 scene, the embedded mini-VLA acting in closed loop, every-layer capture,
+the world state) → events (the detectors on it) → label → split → fit → evaluate → bootstrap → every paper table and the layer figure, each with
 its provenance sidecar, then ``earlywarn audit`` on one table. One task, a handful of 24-step
 episodes, so the whole DAG runs in a few minutes on a 2-core machine.
 
@@ -72,7 +72,7 @@ def built(tmp_path_factory):
 def test_dag_builds_every_paper_output(built):
     work, _ = built
     out = work / "paper_outputs"
-    names = ["tab_success", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
+    names = ["tab_success", "tab_detectors", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
              "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout"]
     for name in names:
         tex = out / f"{name}.tex"
@@ -86,23 +86,32 @@ def test_dag_builds_every_paper_output(built):
         assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000
 
 
-def test_label_audit_pages_show_the_policys_frames_around_tau(built):
-    """The default target includes one audit page per collection: a contact sheet of what the
-    policy saw around τ for every failed episode of the tiny real rollouts."""
+def test_label_audit_pages_show_every_episode_with_the_scene_and_the_policys_input(built):
+    """The default target includes one audit page per collection: a sheet for every episode of the
+    tiny real rollouts (failed first), from frames that hold the scene before the shift beside
+    the policy's shifted input."""
+    import numpy as np
+    import pandas as pd
+
     from earlywarn.traces.shard import read_shard
 
     work, _ = built
     for col, seed, shifts in (("main", 7, ("clean", "occlusion")), ("calib", 9, ("clean",))):
-        page = (work / "results" / "audit" / "minivla" / "K3" / col / "index.html").read_text()
-        failed = []
+        page = (work / "results" / "audit" / "minivla" / col / "index.html").read_text()
+        events = pd.read_parquet(work / "results" / "events" / "minivla" / f"{col}.parquet")
+        eids = []
         for shift in shifts:
             sh = read_shard(work / "results" / "rollouts" / "minivla" / shift / "task0" / f"seed{seed}")
             assert sh.has_frames and sh.frames([0])[0].shape == (128, 128, 3)
-            failed += list(sh.episodes.loc[~sh.episodes["success"], "episode_id"])
-        assert f"{len(failed)} failed episodes" in page
-        for eid in failed:
-            png = work / "results" / "audit" / "minivla" / "K3" / col / "sheets" / (eid.replace("/", "_") + ".png")
-            assert png.stat().st_size > 5000 and png.name in page
+            scene, seen = sh.frames([5], scene=True)[0], sh.frames([5])[0]
+            assert (shift == "clean") == np.array_equal(scene, seen)       # the occluder is only in the input
+            eids += list(sh.episodes["episode_id"])
+        assert sorted(eids) == sorted(events["episode_id"])
+        n_f = int((~events["success"]).sum())
+        assert f"{len(eids)} episodes, {n_f} failed" in page
+        for eid in eids:
+            jpg = work / "results" / "audit" / "minivla" / col / "sheets" / (eid.replace("/", "_") + ".jpg")
+            assert jpg.stat().st_size > 5000 and jpg.name in page
 
 
 def test_rollout_shards_are_real_closed_loop_traces(built):
@@ -201,7 +210,7 @@ def test_every_rule_benchmarks_its_jobs_and_runtimes_reads_them(built):
     work, _ = built
     jobs = runtimes.read_benchmarks(work / "logs")
     ran = set(jobs["rule"])
-    assert {"rollout", "rollout_live", "label", "audit", "split", "fit", "score", "metrics", "bootstrap",
+    assert {"rollout", "rollout_live", "events", "label", "audit", "split", "fit", "score", "metrics", "bootstrap",
             "warnings", "conformal", "online", "paper"} <= ran, ran
     shards = sorted((work / "results" / "rollouts" / "minivla").glob("*/task0/seed*"))
     passive = [s for s in shards if "_" not in s.name]
