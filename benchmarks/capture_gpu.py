@@ -187,17 +187,18 @@ def writer_cost(acts, layers, tmp):
     steps = {"episode_id": ["bench/e0"] * n, "t": np.arange(n, dtype=np.int32)}
     for c in trace.ACTION_COLS + trace.EXECUTED_COLS:
         steps[c] = np.zeros(n, np.float32)
-    steps.update(reward=np.zeros(n, np.float32), done=np.zeros(n, bool), event=[None] * n)
+    steps.update(reward=np.zeros(n, np.float32), done=np.zeros(n, bool))
     import pandas as pd
+
+    from earlywarn.traces.synthetic import WORLD_SPEC, _world
     steps = pd.DataFrame(steps)
     row = {"episode_id": "bench/e0", "policy": "bench", "shift": "none", "strength": 0.0, "task_id": 0,
-           "instruction": "bench", "seed": 0, "reset_id": 0, "success": True, "n_steps": n,
-           "failure_t": None, "failure_kind": None, "events": "[]"}
+           "instruction": "bench", "seed": 0, "reset_id": 0, "success": True, "n_steps": n}
     tmp = Path(tempfile.mkdtemp(dir=tmp))
     w = ShardWriter(tmp / "shard", tmp / "partial", {"bench": 1}, layers, log=lambda s: None)
     t0 = time.perf_counter()
-    w.add_episode(0, row, steps, acts)
-    w.finalize([0], {"policy": "bench", "site": "mlp.down_proj"})
+    w.add_episode(0, row, steps, acts, _world(n, True, None))
+    w.finalize([0], {"policy": "bench", "site": "mlp.down_proj", "world": WORLD_SPEC})
     ms = (time.perf_counter() - t0) * 1e3
     sh = trace.read_shard(tmp / "shard", verify=True)
     for i, layer in enumerate(layers):

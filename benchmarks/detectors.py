@@ -6,11 +6,14 @@
   plate (``release_above 0.10``). A drop event for a mug that ends on its plate is a false drop
   (the study's criteria, fall > 6 cm and > 12 cm from the hand, are met in mid-air);
 * **real drops** (task 4): the expert grasps the first mug and carries it; the script then lifts
-  it 15 cm more and opens the gripper over the table. Reported: steps from the first step the
-  mug is out of the hand to the drop event (the acceptance: within 5);
+  it 15 cm more and opens the gripper over the table. Reported: the drop's onset and the step its
+  fall was seen, counted from the first step the mug is out of the hand (within 5);
 * **the expert as it is** (``--tasks``): every event the detectors raise in the expert's own
-  episodes, successful or not (a successful episode's events are discarded by the study, but
-  they show what the detectors make of sensible behaviour).
+  episodes, successful or not: pauses (stalls it recovered from) and recovered drops are what
+  the detectors make of sensible behaviour; a successful episode gets no failure.
+
+The world rows are those the rollout records (``LiberoEnv.world_state``); the detectors are the
+label stage's (``earlywarn.analysis.detectors``, default thresholds).
 """
 from __future__ import annotations
 
@@ -21,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -28,59 +33,64 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from helpers_rollout import Scripted, expert_run, tiny_config  # noqa: E402
 
 
+def _world(env, rows):
+    import pandas as pd
+
+    from earlywarn.analysis.detectors import EpisodeWorld
+    return EpisodeWorld(pd.DataFrame(rows), env.world_spec())
+
+
 def _run(env, reset_id, **kw):
-    from earlywarn.collect.detectors import EventDetector, read_state, target_predicates
+    """The expert's episode from ``reset_id``: its world rows as the rollout records them."""
+    rows = []
+    ex = expert_run(env, reset_id, on_step=lambda t: rows.append(env.world_state()), **kw)
+    return rows, ex
 
-    preds = target_predicates(env.task.goal, env.task.targets)
-    det = EventDetector(env.task.targets, env.task.objects)
-    log = []
 
-    def on_step(t):
-        st = read_state(env, preds)
-        det.update(t, st)
-        log.append(st)
+def _events(ew, success):
+    from earlywarn.analysis.detectors import DetectorParams, detect_episode
+    return detect_episode(ew, success, False, DetectorParams())
 
-    ex = expert_run(env, reset_id, on_step=on_step, **kw)
-    return det, log, ex
+
+def _fmt(events):
+    return ",".join(f"{e['kind']}@{e['t_onset']}" + ("(r)" if e.get("recovered") and e["kind"] != "pause" else "")
+                    for e in events) or "-"
 
 
 def placements(env, resets):
     rows = []
     for r in resets:
-        det, log, _ = _run(env, r, release_above=0.10)
-        det.end(len(log) - 1, False, False)
-        placed = {m: bool(log[-1].placed[m]) for m in env.task.targets}
-        drops = [e for e in det.events if e["kind"] == "drop"]
+        w, _ = _run(env, r, release_above=0.10)
+        ew = _world(env, w)
+        res = _events(ew, bool(ew.sat[:, -1].all()))
+        placed = {m: bool(ew.placed(m)[-1]) for m in ew.targets}
+        drops = [e for e in res["events"] if e["kind"] == "drop"]
         rows.append({"reset": r, "placed": sum(placed.values()), "drops": len(drops),
-                     "false_drops": sum(placed[e["object"]] for e in drops),
-                     "events": ",".join(f"{e['kind']}@{e['t']}" for e in det.events) or "-"})
+                     "false_drops": sum(placed[e["object"]] for e in drops), "events": _fmt(res["events"])})
     return rows
 
 
 def real_drops(env, resets):
-    from earlywarn.collect.detectors import SETTLE_STEPS, EventDetector, read_state, target_predicates
+    from earlywarn.analysis.detectors import DetectorParams
 
+    P = DetectorParams()
     rows = []
     for r in resets:
-        _, log, _ = _run(env, r, until=lambda ex: ex.phase == "PickPlace:carry")
-        held = [m for m in env.task.targets if m in log[-1].held]
+        w, _ = _run(env, r, until=lambda ex: ex.phase == "PickPlace:carry")
+        held = [m for m in _world(env, w).targets if _world(env, w).held(m, P)[-1]]
         if not held:
             rows.append({"reset": r, "held": False})
             continue
-        t0, preds = len(log), target_predicates(env.task.goal, env.task.targets)
-        det = EventDetector(env.task.targets, env.task.objects)
-        trace = []
-
-        def on_step(t):
-            st = read_state(env, preds)
-            det.update(t0 + t, st)
-            trace.append(st)
-        s = Scripted(env, on_step, gripper=1.0)
+        s = Scripted(env, lambda t: w.append(env.world_state()), gripper=1.0)
         s.goto(env.eef_pos() + [0, 0, 0.15])
-        s.hold(SETTLE_STEPS + 10, gripper=-1.0)
-        out = t0 + max(i for i, st in enumerate(trace) if held[0] in st.held) + 1
-        drops = [e for e in det.events if e["kind"] == "drop" and e["object"] == held[0]]
-        rows.append({"reset": r, "held": True, "found_after": (drops[0]["t"] - out) if drops else None})
+        s.hold(P.settle_steps + 10, gripper=-1.0)
+        ew = _world(env, w)
+        out = int(np.flatnonzero(ew.held(held[0], P))[-1]) + 1
+        res = _events(ew, False)
+        drops = [e for e in res["events"] if e["kind"] == "drop" and e["object"] == held[0]]
+        rows.append({"reset": r, "held": True, "onset_after": (drops[0]["t_onset"] - out) if drops else None,
+                     "seen_after": (drops[0]["t_seen"] - out) if drops else None,
+                     "failure": (res["failure"] or {}).get("kind")})
     return rows
 
 
@@ -90,12 +100,16 @@ def expert_events(suite_cfg, tasks, resets):
     out = {}
     for task in tasks:
         with LiberoEnv(suite_cfg, task, render=False) as env:
-            kinds, succ = collections.Counter(), 0
+            kinds, succ, n_steps = collections.Counter(), 0, []
             for r in resets:
-                det, log, _ = _run(env, r)
-                succ += int(env.check_success())
-                kinds.update(e["kind"] for e in det.events)
-            out[task] = (succ, len(resets), dict(kinds))
+                w, _ = _run(env, r)
+                ok = bool(env.check_success())
+                succ += int(ok)
+                res = _events(_world(env, w), ok)
+                kinds.update(e["kind"] + ("" if e["kind"] == "pause" or not e.get("recovered") else " (recovered)")
+                             for e in res["events"])
+                n_steps.append(len(w))
+            out[task] = (succ, len(resets), dict(kinds), sum(n_steps) / len(n_steps))
     return out
 
 
@@ -119,14 +133,17 @@ def main(argv=None) -> int:
     print(f"\ntotal: {sum(r['placed'] for r in pl)}/{2 * len(pl)} mugs placed, "
           f"{sum(r['false_drops'] for r in pl)} false drops\n")
     print("## task 4, a mug let go 15 cm above the carry height over the table\n")
-    found = [r["found_after"] for r in rd if r["held"]]
-    print(f"mug held in {len(found)}/{len(rd)} episodes; steps from out of the hand to the drop event: "
-          f"{found}; all within 5: {all(f is not None and 0 <= f <= 5 for f in found)}\n")
+    onset = [r["onset_after"] for r in rd if r["held"]]
+    seen = [r["seen_after"] for r in rd if r["held"]]
+    print(f"mug held in {len(onset)}/{len(rd)} episodes; drop onset minus the first step out of the hand: {onset}; "
+          f"the fall seen after: {seen} steps (all within 5: {all(f is not None and 0 <= f <= 5 for f in seen)}); "
+          f"failure kinds: {collections.Counter(r.get('failure') for r in rd if r['held'])}\n")
     if a.tasks:
-        print("## the expert as it is\n\n| task | expert success | detector events (all episodes) |\n|---|---|---|")
-        for task, (s, n, kinds) in expert_events(tiny_config(tasks=tuple(a.tasks), max_steps=520), a.tasks,
-                                                 resets).items():
-            print(f"| {task} | {s}/{n} | {kinds or '-'} |")
+        print("## the expert as it is\n\n| task | expert success | mean steps | detector events (all episodes) |\n"
+              "|---|---|---|---|")
+        for task, (s, n, kinds, steps) in expert_events(tiny_config(tasks=tuple(a.tasks), max_steps=520), a.tasks,
+                                                        resets).items():
+            print(f"| {task} | {s}/{n} | {steps:.0f} | {kinds or '-'} |")
     print(f"\n({time.time() - t0:.0f} s)")
     return 0
 

@@ -34,7 +34,9 @@ def make_shard(root: Path, rows: int, d: int) -> Path:
     import pandas as pd
 
     from earlywarn.traces.shard import (ACTION_COLS, EPISODE_SCHEMA, EXECUTED_COLS, OPTIONAL_STEP_FIELDS, STEP_SCHEMA,
-                                 TRACE_VERSION, _table, _write_parquet, episode_id, layer_file, sha256_file)
+                                        TRACE_VERSION, WORLD_FILE, _table, _write_parquet, episode_id, layer_file,
+                                        sha256_file, world_schema)
+    from earlywarn.traces.synthetic import WORLD_SPEC, _world
 
     path = root / "rollouts" / "openvla" / "occlusion" / "task0" / "seed7"
     if (path / "manifest.json").is_file():
@@ -44,23 +46,24 @@ def make_shard(root: Path, rows: int, d: int) -> Path:
     rng = np.random.default_rng(0)
     v = rng.standard_normal(d).astype(np.float32)
     v /= np.linalg.norm(v)
-    eps, steps = [], []
+    eps, steps, worlds = [], [], []
     arr = np.lib.format.open_memmap(path / layer_file(LAYER), mode="w+", dtype=np.float16, shape=(rows, d))
     for e in range(n_eps):
         success = e % 5 < 2                      # 40% success
-        tau = None if success else int(rng.integers(200, EP_LEN))
+        tau = None if success else int(rng.integers(200, EP_LEN - 5))      # a drop there (synthetic world)
         eid = episode_id("openvla", "occlusion", 0, 7, e)
         eps.append({"episode_id": eid, "policy": "openvla", "shift": "occlusion", "strength": 0.35, "task_id": 0,
-                    "instruction": "bench", "seed": 7, "reset_id": e, "success": success, "n_steps": EP_LEN,
-                    "failure_t": tau, "failure_kind": None if success else "drop", "events": "[]"})
+                    "instruction": "bench", "seed": 7, "reset_id": e, "success": success, "n_steps": EP_LEN})
+        worlds.append(_world(EP_LEN, success, tau))
         t = np.arange(EP_LEN)
         st = pd.DataFrame({"episode_id": eid, "t": t.astype(np.int32), "row": np.arange(e * EP_LEN, (e + 1) * EP_LEN)})
         for c in ACTION_COLS + EXECUTED_COLS:
             st[c] = np.float32(0)
-        st["reward"], st["done"], st["event"] = np.float32(0), t == EP_LEN - 1, None
+        st["reward"], st["done"] = np.float32(0), t == EP_LEN - 1
         st["disagreement"] = rng.random(EP_LEN).astype(np.float32)
         steps.append(st)
-        ramp = np.zeros(EP_LEN, np.float32) if success else np.clip(1 - (tau - t) / 15.0, 0, 1).astype(np.float32)
+        ramp = (np.zeros(EP_LEN, np.float32) if success
+                else (np.clip(1 - (tau - 1 - t) / 15.0, 0, 1) * (t < tau)).astype(np.float32))
         for a in range(0, EP_LEN, 100):
             x = rng.standard_normal((100, d), dtype=np.float32)
             x += 0.5 * ramp[a:a + 100, None] * v[None]
@@ -68,13 +71,16 @@ def make_shard(root: Path, rows: int, d: int) -> Path:
     arr.flush()
     del arr
     episodes = pd.DataFrame(eps)
-    episodes["failure_t"] = episodes["failure_t"].astype("Int64")
     _write_parquet(_table(episodes, EPISODE_SCHEMA), path / "episodes.parquet")
+    world = pd.concat(worlds, ignore_index=True)
+    world.insert(0, "row", np.arange(rows, dtype=np.int64))
+    _write_parquet(_table(world, world_schema(WORLD_SPEC)), path / WORLD_FILE)
     _write_parquet(_table(pd.concat(steps, ignore_index=True), STEP_SCHEMA, OPTIONAL_STEP_FIELDS),
                    path / "steps.parquet")
     files = {f.relative_to(path).as_posix(): sha256_file(f) for f in sorted(path.rglob("*")) if f.is_file()}
     man = {"trace_version": TRACE_VERSION, "layers": [LAYER], "d": d, "dtype": "float16", "policy": "openvla",
-           "site": "mlp.down_proj", "n_episodes": n_eps, "n_rows": rows, "files": files, "synthetic": True}
+           "site": "mlp.down_proj", "n_episodes": n_eps, "n_rows": rows, "files": files, "synthetic": True,
+           "world": WORLD_SPEC}
     (path / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True))
     return path
 
@@ -98,7 +104,8 @@ def measure(root: Path, shard: Path) -> dict:
     rss0 = peak_rss()
     out = root / "out"
     out.mkdir(exist_ok=True)
-    cfg = {"labels": {"horizon_k": 15, "band_factor": 3, "post_failure": "exclude", "negative_cap": 3.0, "seed": 0},
+    cfg = {"labels": {"horizon_k": 15, "band_factor": 3, "post_failure": "exclude", "negative_cap": 3.0, "seed": 0,
+                      "tau": "onset", "detectors": {}},
            "fit": {"logistic_c": 1.0, "max_iter": 1000}, "capture": {"layers": "all"}}
     times, peaks = {}, {}
 
@@ -108,9 +115,10 @@ def measure(root: Path, shard: Path) -> dict:
         times[name] = time.perf_counter() - t0
         peaks[name] = peak_rss()
 
-    lab, spl, mon, sco, met = (str(out / n) for n in ("labels.parquet", "split.json", "monitors.npz",
-                                                       "scores.parquet", "metrics.parquet"))
-    run("label", stages.label, Named(shards=[str(shard)]), Named(labels=lab), Named(collection="main", cfg=cfg))
+    ev, lab, spl, mon, sco, met = (str(out / n) for n in ("events.parquet", "labels.parquet", "split.json",
+                                                           "monitors.npz", "scores.parquet", "metrics.parquet"))
+    run("events", stages.events, Named(shards=[str(shard)]), Named(events=ev), Named(collection="main", cfg=cfg))
+    run("label", stages.label, Named(shards=[str(shard)], events=ev), Named(labels=lab), Named(collection="main", cfg=cfg))
     run("split", stages.split, Named(labels=[lab]), Named(split=spl),
         Named(protocol="matched_reset", collections=["main"],
               cfg={"protocols": {"matched_reset": {"fit": "main", "calibrate": "main", "evaluate": "main"}},

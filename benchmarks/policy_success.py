@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     from earlywarn.policies import make_policy
     from earlywarn import provenance
     from earlywarn.collect.job import run_shard
-    from shard_success import episode_records
+    from shard_success import episode_records, shard_episodes
 
     over = {"disagreement": {"enabled": False}}
     if a.checkpoint:
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
             out = work / shift / f"task{task}"
             run_shard(cfg, shift, task, a.seed, range(*a.resets), out, work / ".partial" / shift / f"task{task}",
                       policy=policy, progress=True)
-            ep = pd.read_parquet(out / "episodes.parquet")
+            ep = shard_episodes(out)
             rows.append({"shift": shift, "task": task, "episodes": len(ep), "successes": int(ep["success"].sum()),
                          "rate": float(ep["success"].mean()), "wall_s": round(time.time() - t0, 1),
                          "failure_kinds": ep["failure_kind"].value_counts().to_dict()})

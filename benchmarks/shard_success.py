@@ -8,7 +8,9 @@ Reads every ``<shift>/task<t>/seed<s>/`` shard under the directory (``episodes.p
 fresh``), and prints per task and on average: successes, rate, and the change against the
 clean shards of the same scenes and seed. The checkpoint sha256, commit and wall time of every
 shard come from its manifest, so a table is traceable to the runs behind it. ``--json`` writes
-the per-episode outcomes (reset, success, steps, failure kind and onset) beside the table.
+the per-episode outcomes (reset, success, steps, failure kind, its onset and confirmation, as the
+label stage's detectors find them from the shard's world state with their default thresholds)
+beside the table.
 Live online-response shards (``seed<s>_<response>_...``) are skipped.
 """
 from __future__ import annotations
@@ -19,17 +21,24 @@ import sys
 from pathlib import Path
 
 
-def read_shards(root: Path) -> list[dict]:
-    """One record per shard directory under ``root``: manifest facts + its episodes frame."""
-    import pandas as pd
+def shard_episodes(shard):
+    """A shard's episodes with the failure the detectors find (default thresholds, τ = onset)."""
+    from earlywarn.analysis.detectors import DetectorParams, failure_times
+    from earlywarn.traces.traceset import TraceSet
 
+    return failure_times(TraceSet([shard]), DetectorParams(), "onset")
+
+
+def read_shards(root: Path) -> list[dict]:
+    """One record per shard directory under ``root``: manifest facts + its episodes frame (with
+    the detectors' failures)."""
     out = []
     for man in sorted(root.glob("*/task*/seed*/manifest.json")):
         shard = man.parent
         if not shard.name[len("seed"):].isdigit():
             continue                                  # an online-response shard
         m = json.loads(man.read_text())
-        ep = pd.read_parquet(shard / "episodes.parquet")
+        ep = shard_episodes(shard)
         cfg = m.get("config") or {}
         scenes = "fresh" if (cfg.get("env") or {}).get("placement") == "fresh" else "benchmark"
         out.append({"dir": str(shard), "shift": m["shift"]["shift"], "task": int(m["task"]["task_id"]),
@@ -42,11 +51,13 @@ def read_shards(root: Path) -> list[dict]:
 
 
 def episode_records(ep, **keys) -> list[dict]:
-    """Per-episode outcomes of an ``episodes.parquet`` frame, each record led by ``keys``."""
+    """Per-episode outcomes of a :func:`shard_episodes` frame, each record led by ``keys``."""
     import pandas as pd
 
+    def opt(x):
+        return None if pd.isna(x) else int(x)
     return [{**keys, "reset": int(e.reset_id), "success": bool(e.success), "n_steps": int(e.n_steps),
-             "failure_kind": e.failure_kind, "failure_t": None if pd.isna(e.failure_t) else int(e.failure_t)}
+             "failure_kind": e.failure_kind, "failure_t": opt(e.tau_onset), "tau_confirm": opt(e.tau_confirm)}
             for e in ep.itertuples()]
 
 
