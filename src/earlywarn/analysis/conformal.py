@@ -29,9 +29,9 @@ or failed episodes: that is what the evaluation measures.
 Episode outcomes (evaluation partition, per shift; the same for the percentile controller,
 whose "flag" is its first warning onset):
 
-* steps after τ are never scored (post-failure steps are excluded everywhere, flaw 7), so a
-  failed episode is a **true positive** iff it is flagged at some step t ≤ τ (τ itself counts,
-  as in the label window 0 ≤ τ − t ≤ K); TPR is over failed episodes with a failure time
+* post-failure steps are never scored (they are excluded everywhere, flaw 7: from the failure's
+  onset τ on, or after τ with ``labels.tau: confirm``), so a failed episode is a **true
+  positive** iff it is flagged at a scored step t ≤ τ; TPR is over failed episodes with a failure time
   (censored ones, aborted before any event, are left out);
 * a successful episode is a **true negative** iff it is never flagged; TNR over successes;
 * balanced accuracy = (TPR + TNR) / 2;
