@@ -25,7 +25,7 @@ wildcard_constraints:
     part=r"\d+",
     round=r"\d+",
     next=r"[1-9]\d*",
-    response="noop|hold_last|abort",
+    response="|".join(NAMES["live_responses"]),
     kind="[a-z_]+",
     layer=r"deepest|\d+",
 

@@ -37,8 +37,6 @@ def main(argv=None) -> int:
                     help="fresh: resets are LIBERO placement seeds (as a placement: fresh collection)")
     ap.add_argument("--json", default=None, help="write per-episode records here")
     a = ap.parse_args(argv)
-    import pandas as pd
-
     from earlywarn.config import load_config
     from earlywarn.policies import make_policy
     from earlywarn import provenance

@@ -51,9 +51,31 @@ def _with_defaults(validator_class):
 _Validator = _with_defaults(jsonschema.Draft202012Validator)
 
 
-def load_schema() -> dict:
+def load_schema(names: Mapping[str, Iterable[str]] | None = None) -> dict:
+    """The config schema. Name lists that belong to a registry are not written in the YAML: a
+    node ``x-registry: <list>`` gets ``enum`` = ``names[<list>]``, and an object node
+    ``x-registry-keys: <list>`` gets one property per name (its ``additionalProperties``
+    schema each, no other key allowed). ``names`` (:func:`earlywarn.registries.names`: the shift,
+    monitor, response and backend registries) is passed by the workflow; without it those nodes
+    accept any string (or any key) and only their types are checked."""
     with open(SCHEMA_PATH) as fh:
-        return yaml.safe_load(fh)
+        schema = yaml.safe_load(fh)
+    return _resolve_names(schema, names)
+
+
+def _resolve_names(node: Any, names: Mapping[str, Iterable[str]] | None) -> Any:
+    if isinstance(node, list):
+        return [_resolve_names(v, names) for v in node]
+    if not isinstance(node, dict):
+        return node
+    out = {k: _resolve_names(v, names) for k, v in node.items() if k not in ("x-registry", "x-registry-keys")}
+    if names is not None and "x-registry" in node:
+        out["enum"] = list(names[node["x-registry"]])
+    if names is not None and "x-registry-keys" in node:
+        sub = out.get("additionalProperties", {})
+        out["properties"] = {n: copy.deepcopy(sub) for n in names[node["x-registry-keys"]]}
+        out["additionalProperties"] = False
+    return out
 
 
 def _describe(err: jsonschema.ValidationError) -> str:
@@ -131,11 +153,11 @@ def _coerce(inst: Any, sch: Mapping, root: Mapping) -> Any:
     return inst
 
 
-def validate(cfg: dict) -> dict:
-    """Validate ``cfg`` in place against the schema, filling defaults; return it. Strings that
-    spell a number/boolean/list where the schema wants one (Snakemake's nested ``--config``
-    values) are converted first."""
-    schema = load_schema()
+def validate(cfg: dict, names: Mapping[str, Iterable[str]] | None = None) -> dict:
+    """Validate ``cfg`` in place against the schema (registry name lists from ``names``, see
+    :func:`load_schema`), filling defaults; return it. Strings that spell a number/boolean/list
+    where the schema wants one (Snakemake's nested ``--config`` values) are converted first."""
+    schema = load_schema(names)
     _coerce(cfg, schema, schema)
     errors = sorted(_Validator(schema).iter_errors(cfg), key=lambda e: (len(e.path), list(map(str, e.path))))
     if errors:
@@ -402,13 +424,16 @@ def study_config(base: str | Path, configfiles: Iterable[str | Path] = (), cli: 
     return layer(cfg, dict(cli or {}))
 
 
-def load_config(source: str | Path | Mapping | None = None, overrides: Mapping | None = None) -> dict:
+def load_config(source: str | Path | Mapping | None = None, overrides: Mapping | None = None,
+                names: Mapping[str, Iterable[str]] | None = None) -> dict:
     """Load and validate a config.
 
     Parameters
     ----------
     source : path to a YAML file, an already-parsed mapping, or None for ``config.yaml``.
     overrides : nested mapping merged on top (e.g. Snakemake's ``--config``).
+    names : the registries' name lists (:func:`earlywarn.registries.names`; the workflow passes
+        them) that the schema's shift, monitor, response and backend keys must be among.
     """
     if source is None:
         source = REPO_ROOT / "config.yaml"
@@ -423,7 +448,7 @@ def load_config(source: str | Path | Mapping | None = None, overrides: Mapping |
     cfg = _str_keys(cfg)                # YAML's `{0: ...}` is an int key; the schema names str keys
     if overrides:
         cfg = deep_merge(cfg, overrides)
-    return validate(cfg)
+    return validate(cfg, names)
 
 
 def subset(cfg: Mapping, keys: Iterable[str]) -> dict:

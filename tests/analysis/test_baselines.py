@@ -1,4 +1,4 @@
-"""The baselines (earlywarn.analysis.baselines): observation-only probes read the robot state and
+"""The baselines (earlywarn.analysis.monitors: obsstate, obsimage, safemlp, taufree): observation-only probes read the robot state and
 the stored frames, not the activations; the SAFE-style MLP learns a separable signal and is
 byte-deterministic; the outcome-only contrastive monitor never sees τ; the episode-level variant;
 tab_baselines through the paper stage."""
@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from earlywarn import stages
-from earlywarn.analysis.baselines import ImageProbe, SafeMLP, StateProbe, TauFree
+from earlywarn.analysis.monitors import ImageProbe, SafeMLP, StateProbe, TauFree
 from earlywarn.analysis.bootstrap import bootstrap_table
 from earlywarn.analysis.evaluate import episode_rows, metrics_table, score_split
 from earlywarn.analysis.fitting import fit_monitors

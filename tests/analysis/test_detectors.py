@@ -11,8 +11,6 @@ episodes end in success with no failure event.
 """
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pandas as pd
 import pytest
@@ -42,7 +40,6 @@ def spec(n_terms=1, joint=False):
 
 def world(sp, n, dist=None, reach=None, sat=None, grasp=None, touch=None, pos=None, eef=None, finger=None):
     """World rows of ``n`` steps: term arrays default constant (no progress), nothing held."""
-    k = len(sp["terms"])
     w = pd.DataFrame({"eef_x": np.zeros(n), "eef_y": np.zeros(n), "eef_z": np.ones(n)})
     if eef is not None:
         w[["eef_x", "eef_y", "eef_z"]] = np.asarray(eef, float)

@@ -5,6 +5,7 @@ files it really imports."""
 import ast
 import importlib
 import pkgutil
+import re
 
 from earlywarn.analysis.monitors import MONITORS
 from earlywarn.analysis.online import RESPONSES
@@ -132,19 +133,28 @@ def _enum(schema, *path):
     return node["enum"]
 
 
-def test_schema_enums_equal_the_registries():
+def test_the_schema_copies_no_registry_names_and_takes_them_from_the_registries():
+    from earlywarn.collect.placement import PLACEMENTS
+    from earlywarn.registries import names
+
+    text = (REPO_ROOT / "workflow" / "schemas" / "config.schema.yaml").read_text()
+    for name in list(SHIFTS) + list(MONITORS) + [r for r in RESPONSES if r != "none"] + ["minivla", "openvla", "fresh"]:
+        assert not re.search(rf"enum: \[[^\]]*\b{name}\b", text), f"the schema copies {name!r} into an enum"
+    for resp in RESPONSES:
+        assert not re.search(rf"^\s+{resp}:\s*$", text, re.M), f"the schema copies the response key {resp!r}"
     for info in pkgutil.iter_modules([str(PACKAGE_DIR / "policies")]):
         if info.ispkg:
             importlib.import_module(f"earlywarn.policies.{info.name}")   # registers its backend
-    s = load_schema()
+    s = load_schema(names())
     assert _enum(s, "policy", "backend") == list(BACKENDS)
     assert _enum(s, "collections", "*", "shifts", "items") == list(SHIFTS)
+    assert _enum(s, "collections", "*", "placement") == list(PLACEMENTS)
     shifted = [n for n in SHIFTS if n != "clean"]
     assert _enum(s, "fit", "shift") == shifted
     assert _enum(s, "evaluate", "transfer_shifts", "items") == shifted
     assert s["properties"]["fit"]["properties"]["monitors"]["oneOf"][1]["items"]["enum"] == list(MONITORS)
     assert _enum(s, "warnings", "online", "kind") == list(MONITORS)
-    assert _enum(s, "conformal", "monitor") == [k for k in MONITORS if MONITORS[k].warning_table]
+    assert _enum(s, "conformal", "monitor") == list(MONITORS)
     assert _enum(s, "warnings", "online", "response") == list(RESPONSES)
     assert list(s["properties"]["warnings"]["properties"]["online_shards"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
@@ -152,20 +162,24 @@ def test_schema_enums_equal_the_registries():
     assert _enum(s, "responses", "monitors", "items") == [k for k in MONITORS if MONITORS[k].warning_table]
     assert list(s["properties"]["responses"]["properties"]["collections"]["properties"]) == \
         [r for r in RESPONSES if r != "none"]
-    for resp in RESPONSES[1:]:
+    for resp in [r for r in RESPONSES if r != "none"]:
         assert _enum(s, "responses", "collections", resp, "shifts", "items") == list(SHIFTS)
+    # without the registries the same nodes check their types only
+    plain = load_schema()
+    assert "enum" not in plain["properties"]["fit"]["properties"]["shift"]
 
 
 def test_stage_code_inputs_are_what_the_stage_imports():
     fit = code_files("earlywarn.stages:fit")
-    for f in ("analysis/fitting.py", "analysis/monitors.py", "analysis/labels.py", "analysis/splits.py",
+    for f in ("analysis/fitting.py", "analysis/monitors/__init__.py", "analysis/monitors/base.py",
+              "analysis/monitors/taskclock.py", "analysis/labels.py", "analysis/splits.py",
               "traces/traceset.py", "config.py"):
         assert f in fit
     assert not any(f.startswith(("collect/", "policies/", "training/", "paper/")) for f in fit)
     score = code_files("earlywarn.stages:score")
     assert {"analysis/splits.py", "analysis/labels.py", "analysis/evaluate.py"} <= set(score)
     for stage in ("metrics", "bootstrap", "warnings", "conformal"):
-        assert "analysis/monitors.py" in code_files(f"earlywarn.stages:{stage}"), stage
+        assert "analysis/monitors/logistic.py" in code_files(f"earlywarn.stages:{stage}"), stage
     conformal = code_files("earlywarn.stages:conformal")
     assert {"analysis/conformal.py", "analysis/warnings.py", "analysis/evaluate.py"} <= set(conformal)
     assert not any(f.startswith(("collect/", "policies/", "training/", "paper/")) for f in conformal)

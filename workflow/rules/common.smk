@@ -13,6 +13,7 @@ from earlywarn.config import ConfigError, check_layers, load_config, study_confi
 from earlywarn.paper import registry as paper_registry
 from earlywarn.policies import backend
 from earlywarn.provenance import code_files
+from earlywarn.registries import names as registry_names
 from earlywarn.traces.traceset import manifest_layers
 
 
@@ -24,8 +25,9 @@ def _die(err):
 
 try:
     # config.yaml, then each --configfile, then --config (collections/protocols replaced wholesale)
+    NAMES = registry_names()          # the schema's shift, monitor, response and backend names
     EW = load_config(study_config(Path(workflow.basedir) / "config.yaml", workflow.overwrite_configfiles,
-                                  workflow.config_settings.config))
+                                  workflow.config_settings.config), names=NAMES)
     BACKEND = backend(EW["policy"]["backend"])
     BACKEND.check(EW)
 except ConfigError as err:

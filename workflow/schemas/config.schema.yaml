@@ -16,7 +16,7 @@ properties:
           policy backend (one folder under src/earlywarn/policies/): minivla, the embedded
           mini-VLA on the CPU; openvla, OpenVLA-7B from a local checkpoint on a GPU
         type: string
-        enum: [minivla, openvla]
+        x-registry: backends
         default: minivla
       minivla:
         description: settings of the minivla backend
@@ -79,7 +79,7 @@ properties:
           fresh in the config of each shard of a collection with placement fresh, and the env then
           draws the scene from LIBERO's sampler seeded with the reset id (earlywarn.collect.env)
         type: string
-        enum: [benchmark, fresh]
+        x-registry: placements
       suite:
         description: LIBERO benchmark suite
         type: string
@@ -188,14 +188,14 @@ properties:
             LIBERO's own placement sampler seeded with r (env.seed(r); env.reset(), no init state),
             scenes no benchmark collection has; seeds must not be demo placement seeds
           type: string
-          enum: [benchmark, fresh]
+          x-registry: placements
           default: benchmark
         shifts:
           description: visual shifts recorded (registered in earlywarn.collect.shifts)
           type: array
           minItems: 1
           uniqueItems: true
-          items: {type: string, enum: [clean, occlusion, jitter, color]}
+          items: {type: string, x-registry: shifts}
         disagreement:
           description: >-
             shifts of this collection whose rollouts compute action disagreement (with
@@ -203,7 +203,7 @@ properties:
             (the only place a table reads it), else none; or an explicit list of its shifts
           oneOf:
             - {type: string, enum: [auto]}
-            - {type: array, items: {type: string, enum: [clean, occlusion, jitter, color]}, uniqueItems: true}
+            - {type: array, items: {type: string, x-registry: shifts}, uniqueItems: true}
           default: auto
   shift:
     description: the visual shifts' common settings
@@ -423,13 +423,13 @@ properties:
       shift:
         description: the shift whose rollouts fit the monitors
         type: string
-        enum: [occlusion, jitter, color]
+        x-registry: shifted
         default: occlusion
       monitors:
         description: monitors fitted (all registered ones, or a list of their kinds)
         oneOf:
           - {type: string, enum: [all]}
-          - {type: array, items: {type: string, enum: [direction, logistic, obsstate, obsimage, safemlp, taufree]}, minItems: 1, uniqueItems: true}
+          - {type: array, items: {type: string, x-registry: monitors}, minItems: 1, uniqueItems: true}
         default: all
       logistic_c:
         description: inverse L2 strength C of the logistic probe
@@ -449,9 +449,10 @@ properties:
         default: false
   baselines:
     description: >-
-      the baselines beside the activation probes (earlywarn.analysis.baselines): observation-only
-      probes (obsstate, obsimage), a SAFE-style MLP (safemlp) and an outcome-only contrastive
-      monitor (taufree); reported together in tab_baselines
+      the baselines beside the activation probes (earlywarn.analysis.monitors, one file each):
+      observation-only probes (obsstate, obsimage, velocity, action), a SAFE-style MLP (safemlp),
+      an outcome-only contrastive monitor (taufree) and two clocks (stepindex, taskclock); reported
+      together in tab_baselines and beside the activation monitors in every ranking table
     type: object
     additionalProperties: false
     default: {}
@@ -523,6 +524,30 @@ properties:
             type: string
             enum: [max, none]
             default: max
+      clock:
+        description: the task x time prior (taskclock)
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          bandwidth:
+            description: Gaussian-kernel bandwidth (steps) smoothing P(positive | task, t) over t
+            type: number
+            exclusiveMinimum: 0
+            default: 5
+      velocity:
+        description: the robot-motion probe (velocity)
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          lags:
+            description: steps back over which the end effector's and the fingers' motion is measured
+            type: array
+            items: {type: integer, minimum: 1}
+            minItems: 1
+            uniqueItems: true
+            default: [1, 5, 10]
       contrast:
         description: the outcome-only contrastive monitor (taufree) on one layer, trained without failure times
         type: object
@@ -574,7 +599,7 @@ properties:
         description: shifts the fitted monitors are applied to without refitting (tab_transfer)
         type: array
         uniqueItems: true
-        items: {type: string, enum: [occlusion, jitter, color]}
+        items: {type: string, x-registry: shifted}
         default: [jitter, color]
   bootstrap:
     description: whole-episode bootstrap intervals
@@ -631,23 +656,16 @@ properties:
         exclusiveMinimum: 0
         default: 3
       online_shards:
-        description: shard directories of rollouts that ran the controller live, per response (warning tables)
+        description: >-
+          shard directories of rollouts that ran the controller live, per response (warning
+          tables; the responses of earlywarn.analysis.online.RESPONSES but none)
         type: object
         default: {}
-        additionalProperties: false
-        properties:
-          noop:
-            description: shards run with the no-op response
-            type: array
-            items: {type: string}
-          hold_last:
-            description: shards run with the hold-last response
-            type: array
-            items: {type: string}
-          abort:
-            description: shards run with the abort response (descriptive only)
-            type: array
-            items: {type: string}
+        x-registry-keys: live_responses
+        additionalProperties:
+          description: shards run with that response (abort rows are descriptive only)
+          type: array
+          items: {type: string}
       online:
         description: run a fitted monitor and the controller during the rollouts (off in the study)
         type: object
@@ -663,7 +681,7 @@ properties:
               executed action while a warning is active: none; noop (zero motion, gripper
               unchanged); hold_last; abort (ends the episode; descriptive only)
             type: string
-            enum: [none, noop, hold_last, abort]
+            x-registry: responses
             default: none
           monitors:
             description: monitors .npz of the fit stage (results/monitors/...), needed when enabled
@@ -674,7 +692,7 @@ properties:
               which monitor of that file runs (a layer monitor: the observation-only probes
               obsstate and obsimage read no activations and are refused)
             type: string
-            enum: [direction, logistic, obsstate, obsimage, safemlp, taufree]
+            x-registry: monitors
             default: logistic
           layer:
             description: its layer (a captured one, or deepest = the deepest captured), needed when enabled
@@ -717,7 +735,7 @@ properties:
           own; one shard each)
         type: array
         uniqueItems: true
-        items: {type: string, enum: [direction, logistic]}
+        items: {type: string, x-registry: live_monitors}
         default: [logistic]
       layers:
         description: layers run live (deepest = the deepest captured layer, or layer indices; one shard each)
@@ -731,78 +749,34 @@ properties:
       collections:
         description: >-
           one collection per response (noop: zero arm motion, gripper unchanged; hold_last: repeat
-          the last executed action; abort: end the episode, descriptive only), each with its own
-          seed (distinct from every collection's) over benchmark init states
+          the last executed action; abort: end the episode, descriptive only; the responses of
+          earlywarn.analysis.online.RESPONSES), each with its own seed (distinct from every
+          collection's) over benchmark init states
         type: object
         default: {}
-        additionalProperties: false
-        properties:
-          noop:
-            description: rollouts with the no-op response
-            type: object
-            additionalProperties: false
-            required: [seed, resets, shifts]
-            properties:
-              seed:
-                description: env seed and shift RNG key (a shard path names it)
-                type: integer
-                minimum: 0
-              resets:
-                description: "[start, stop) of the LIBERO benchmark init states (0..50)"
-                type: array
-                items: {type: integer, minimum: 0, maximum: 50}
-                minItems: 2
-                maxItems: 2
-              shifts:
-                description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
-                type: array
-                minItems: 1
-                uniqueItems: true
-                items: {type: string, enum: [clean, occlusion, jitter, color]}
-          hold_last:
-            description: rollouts with the hold-last response
-            type: object
-            additionalProperties: false
-            required: [seed, resets, shifts]
-            properties:
-              seed:
-                description: env seed and shift RNG key (a shard path names it)
-                type: integer
-                minimum: 0
-              resets:
-                description: "[start, stop) of the LIBERO benchmark init states (0..50)"
-                type: array
-                items: {type: integer, minimum: 0, maximum: 50}
-                minItems: 2
-                maxItems: 2
-              shifts:
-                description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
-                type: array
-                minItems: 1
-                uniqueItems: true
-                items: {type: string, enum: [clean, occlusion, jitter, color]}
-          abort:
-            description: rollouts with the abort response (descriptive only)
-            type: object
-            additionalProperties: false
-            required: [seed, resets, shifts]
-            properties:
-              seed:
-                description: env seed and shift RNG key (a shard path names it)
-                type: integer
-                minimum: 0
-              resets:
-                description: "[start, stop) of the LIBERO benchmark init states (0..50)"
-                type: array
-                items: {type: integer, minimum: 0, maximum: 50}
-                minItems: 2
-                maxItems: 2
-              shifts:
-                description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
-                type: array
-                minItems: 1
-                uniqueItems: true
-                items: {type: string, enum: [clean, occlusion, jitter, color]}
+        x-registry-keys: live_responses
+        additionalProperties:
+          description: rollouts with that response
+          type: object
+          additionalProperties: false
+          required: [seed, resets, shifts]
+          properties:
+            seed:
+              description: env seed and shift RNG key (a shard path names it)
+              type: integer
+              minimum: 0
+            resets:
+              description: "[start, stop) of the LIBERO benchmark init states (0..50)"
+              type: array
+              items: {type: integer, minimum: 0, maximum: 50}
+              minItems: 2
+              maxItems: 2
+            shifts:
+              description: shifts rolled out (the fit shift for the warning tables; clean for tab_clean_warning)
+              type: array
+              minItems: 1
+              uniqueItems: true
+              items: {type: string, x-registry: shifts}
   conformal:
     description: >-
       functional conformal warning band (earlywarn.analysis.conformal): a time-varying threshold
@@ -848,9 +822,9 @@ properties:
         minimum: 0
         default: 3
       monitor:
-        description: monitor drawn in fig_score_traces (at the layer of paper.transfer_layer)
+        description: monitor drawn in fig_score_traces (at the layer of paper.transfer_layer for a layer monitor)
         type: string
-        enum: [direction, logistic]
+        x-registry: monitors
         default: logistic
       figure_alpha:
         description: the alpha whose band fig_score_traces draws (one of conformal.alphas)
@@ -876,7 +850,7 @@ properties:
           that neighbour a benchmark init state are left out; benchmark: init states resets (refused
           where they overlap a collection's)
         type: string
-        enum: [fresh, benchmark]
+        x-registry: placements
         default: fresh
       placements:
         description: >-

@@ -3,6 +3,3 @@ label audit (:mod:`.audit`), step labels around τ, episode splits per protocol,
 :data:`earlywarn.analysis.monitors.MONITORS`), scores and AUROC/AUPRC, episode-bootstrap
 intervals, the warning controller and its replay, and summaries of online-response rollouts.
 Nothing here imports the rollout, policy or training code."""
-
-# the baseline monitors register themselves on import: wherever the registry is read, they are in it
-from earlywarn.analysis import baselines as _baselines  # noqa: E402,F401

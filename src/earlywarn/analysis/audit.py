@@ -34,7 +34,7 @@ from __future__ import annotations
 import html
 import json
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import numpy as np
 import pandas as pd

@@ -27,7 +27,6 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from earlywarn.analysis import baselines  # noqa: F401  (registers the baseline monitors)
 from earlywarn.analysis.labels import eval_rows
 from earlywarn.analysis.monitors import MONITORS, Monitor
 from earlywarn.analysis.observations import FeaturesUnavailable

@@ -2,12 +2,13 @@
 
 For each fold of a split the fitting episodes' kept label rows are taken once; each monitor
 then learns from the rows its :attr:`~earlywarn.analysis.monitors.Monitor.fit_rows` names
-(every kept step with y = episode failed, the capped label subset with y = the label, or every
-step of the fitting episodes, post-failure ones included, with y = episode failed), read lazily
+(every kept step with y = episode failed, the capped label subset with y = the label, every
+step of the fitting episodes, post-failure ones included, with y = episode failed, or every kept
+step with y = its label), read lazily
 from the traces (:meth:`~earlywarn.traces.traceset.TraceSet.rows`).
 
 Which layers: a monitor with ``sweep`` set (the activation probes) at every layer; a layer
-monitor without it (the learned baselines of :mod:`earlywarn.analysis.baselines`) only at the
+monitor without it (the learned baselines, e.g. :mod:`earlywarn.analysis.monitors.safemlp`) only at the
 layers ``baselines.layers`` names (:func:`~earlywarn.analysis.monitors.baseline_layers`); an
 observation monitor (``source`` ``state`` or ``image``) once per fold, on the rows its
 :meth:`~earlywarn.analysis.monitors.Monitor.features` returns (layer -1; undefined, with the
@@ -27,7 +28,6 @@ from typing import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from earlywarn.analysis import baselines  # noqa: F401  (registers the baseline monitors)
 from earlywarn.analysis.labels import fit_subset
 from earlywarn.analysis.monitors import MONITORS, MeanDirection, Monitor, MonitorMeta, baseline_layers
 from earlywarn.analysis.observations import FeaturesUnavailable
@@ -87,6 +87,7 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
         fa = labels[labels["episode_id"].isin(set(fold["fit"])) & labels["shard"].isin(set(index))]
         rows = {"episodes": (fe, (~fe["success"].to_numpy(bool)).astype(np.int8), fe["episode_id"].to_numpy()),
                 "labelled": (sub, sub["y"].to_numpy(), sub["episode_id"].to_numpy()),
+                "steps": (fe, fe["y"].to_numpy(), fe["episode_id"].to_numpy()),
                 "trajectories": (fa, (~fa["success"].to_numpy(bool)).astype(np.int8), fa["episode_id"].to_numpy())}
         grows = {k: _grows(traces, r, index) for k, (r, _, _) in rows.items()}
         log.info("fold %s: %d episodes, %d kept rows, labelled subset %d pos / %d neg rows",

@@ -1,11 +1,13 @@
 """Observation-only features: what a monitor can read without the policy's activations.
 
-Two feature sources of the trace (trace version 2), each a function of global rows ``grows``
-of a :class:`~earlywarn.traces.traceset.TraceSet`:
+Feature sources of the trace, each a function of global rows ``grows`` of a
+:class:`~earlywarn.traces.traceset.TraceSet`:
 
 * ``state`` (:func:`state_features`): the robot state the policy saw at each step
   (``steps.parquet``'s :data:`~earlywarn.traces.shard.ROBOT_STATE_COLS`: end-effector position,
-  orientation quaternion, two finger joints) plus the time index ``t / max_steps``;
+  orientation quaternion, two finger joints) plus the time index ``t / max_steps``; from the
+  same table, the clock (:func:`clock_features`: task and step index), the robot's recent
+  motion (:func:`velocity_features`) and the policy's own action output (:func:`action_features`);
 * ``image`` (:func:`image_features`): the policy's input image as it saw it (after the shift),
   decoded from the shard's ``frames.parquet`` (stored when ``capture.frames`` is true),
   downsampled to ``size × size × 3`` (box filter, pixel values in [0, 1]) plus three simple
@@ -55,6 +57,59 @@ def state_features(traces, grows: np.ndarray, max_steps: int) -> np.ndarray:
         raise FeaturesUnavailable("the robot state is missing (NaN) at some steps")
     t = sub["t"].to_numpy(np.float64) / float(max_steps)
     return np.column_stack([X, t])
+
+
+def _steps_at(traces, grows: np.ndarray):
+    return traces.steps.set_index("grow").reindex(np.asarray(grows, dtype=np.int64))
+
+
+def clock_features(traces, grows: np.ndarray) -> np.ndarray:
+    """(len(grows), 2) float64: the task id and the step index t of each row (a clock)."""
+    sub = _steps_at(traces, grows)
+    task = traces.episodes.set_index("episode_id")["task_id"].reindex(sub["episode_id"]).to_numpy(np.float64)
+    return np.column_stack([task, sub["t"].to_numpy(np.float64)])
+
+
+def velocity_names(lags) -> list[str]:
+    return [f"{what}_lag{k}" for k in lags for what in ("eef_move", "finger_move")]
+
+
+def velocity_features(traces, grows: np.ndarray, lags=(1, 5, 10)) -> np.ndarray:
+    """The robot's recent motion at each row → (len(grows), 2·len(lags)) float64: for each lag k,
+    how far the end effector moved (m) and how much the fingers moved (m, the sum over both
+    joints) between step max(t − k, 0) and t of the same episode (what the robot saw before
+    acting: causal)."""
+    st = traces.steps
+    missing = [c for c in ROBOT_STATE_COLS if c not in st.columns]
+    if missing:
+        raise FeaturesUnavailable(f"the traces record no robot state (steps.parquet lacks {missing[0]})")
+    order = st.sort_values(["shard", "episode_id", "t"], kind="stable")
+    eef = order[["eef_x", "eef_y", "eef_z"]].to_numpy(np.float64)
+    fin = order[["finger_0", "finger_1"]].to_numpy(np.float64)
+    start = order.groupby(["shard", "episode_id"], sort=False).cumcount().to_numpy()
+    cols = []
+    idx = np.arange(len(order))
+    for k in lags:
+        prev = idx - np.minimum(start, int(k))
+        cols += [np.linalg.norm(eef - eef[prev], axis=1), np.abs(fin - fin[prev]).sum(axis=1)]
+    F = np.column_stack(cols) if cols else np.zeros((len(order), 0))
+    at = np.empty(int(st["grow"].max()) + 1 if len(st) else 0, np.int64)
+    at[order["grow"].to_numpy(np.int64)] = np.arange(len(order))
+    out = F[at[np.asarray(grows, dtype=np.int64)]]
+    if not np.isfinite(out).all():
+        raise FeaturesUnavailable("the robot state is missing (NaN) at some steps")
+    return out
+
+
+def action_features(traces, grows: np.ndarray) -> np.ndarray:
+    """The policy's action output (``action_0..action_6``, before any online response) at each
+    row → (len(grows), 7) float64."""
+    from earlywarn.traces.shard import ACTION_COLS
+
+    X = _steps_at(traces, grows)[ACTION_COLS].to_numpy(np.float64)
+    if not np.isfinite(X).all():
+        raise FeaturesUnavailable("the policy's action is missing (NaN) at some steps")
+    return X
 
 
 def image_names(size: int) -> list[str]:

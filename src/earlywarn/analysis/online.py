@@ -21,8 +21,9 @@ from earlywarn.analysis.labels import label_steps
 from earlywarn.analysis.monitors import find, load_monitors
 from earlywarn.analysis.warnings import WarningController, replay_frame, summarize
 
-#: responses to an active warning (none: record only)
-RESPONSES = ("none", "noop", "hold_last", "abort")
+#: responses to an active warning and their display names (none: record only); the registry the
+#: schema's response keys, the rollout's response rule and the warning tables' rows read
+RESPONSES = {"none": "None", "noop": "No-op", "hold_last": "Hold last", "abort": "Abort"}
 
 
 class OnlineWarnings:

@@ -14,7 +14,6 @@ the LaTeX text, or writes its files itself (figures) and returns None; it record
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Mapping, Sequence

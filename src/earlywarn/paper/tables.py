@@ -22,11 +22,10 @@ import numpy as np
 import pandas as pd
 
 from earlywarn.analysis.evaluate import TRACE_SCORES
-from earlywarn.analysis.baselines import supervision
-from earlywarn.analysis.monitors import MONITORS, sweep_kinds
+from earlywarn.analysis.monitors import MONITORS, supervision, sweep_kinds
+from earlywarn.analysis.online import RESPONSES
 from earlywarn.paper.latex import finite, first_fold, fmt, interval, main_fold, pct, rate, row, table, val
 
-RESPONSES = (("noop", "No-op"), ("abort", "Abort"), ("hold_last", "Hold last"))
 #: above this many layers, layer tables put layers in rows instead of columns
 MAX_LAYER_COLUMNS = 6
 DISAGREEMENT = "disagreement"
@@ -414,7 +413,7 @@ def tab_warnings(kind: str, metrics: pd.DataFrame, warnings: pd.DataFrame, layer
                          val(w, "lead_mean"), val(w, "detected"), val(w, "onsets_per_ep"), val(w, "false_per_ep")))
     if online is not None and len(online) and "shift" in online.columns:
         online = online[online["shift"] == shift]         # the clean no-op rows are tab_clean_warning's
-    for resp, name in RESPONSES:
+    for resp, name in ((r, n) for r, n in RESPONSES.items() if r != "none"):
         body.append("\\midrule")
         for i, l in enumerate(layers):
             o = row(online, response=resp, monitor=kind, layer=int(l)) if online is not None and len(online) else None

@@ -1,4 +1,4 @@
-"""Activation monitors: one estimator interface, one registry.
+"""Monitors: one estimator interface, one registry (the package :mod:`earlywarn.analysis.monitors`).
 
 Every monitor is a small scikit-learn-style estimator over one layer's activations::
 
@@ -17,32 +17,37 @@ monitor's :attr:`Monitor.fit_rows`:
   positives, far negatives, band omitted); ``y`` = the step label, ``groups`` unused;
 * ``"trajectories"``: every step of the fitting episodes, the post-failure steps included, in
   time order within each episode; ``y`` = 1 iff the episode failed, ``groups`` = episode ids.
-  Nothing of τ reaches such a monitor (``"episodes"`` rows end at τ in failed episodes).
+  Nothing of τ reaches such a monitor (``"episodes"`` rows end at τ in failed episodes);
+* ``"steps"``: every kept step of the fitting episodes (no cap, the band included); ``y`` = the
+  step label, ``groups`` = episode ids (a prior over time fitted on the label itself).
 
 What a monitor reads is its :attr:`~Monitor.source`: ``"layer"`` (one layer's activations, the
-default) or an observation the trace records without the policy (``"state"``, ``"image"``,
+default) or something the trace records without the policy's internals (``"state"``: the steps
+table, the robot state, the time, the action output; ``"image"``: the input frames;
 :mod:`earlywarn.analysis.observations`); a monitor of another source is fitted once per fold (not
 per layer) on the rows its :meth:`~Monitor.features` returns and has one score column named by
 its kind. A layer monitor with ``sweep = False`` is fitted only at the layers ``baselines.layers``
 names (:func:`baseline_layers`), and ``running = "max"`` makes its score column the
-max-so-far of its per-step scores within each episode. The learned baselines (observation-only
-probes, a SAFE-style MLP, a τ-free contrastive monitor) live in :mod:`earlywarn.analysis.baselines`.
+max-so-far of its per-step scores within each episode. :attr:`~Monitor.role` says what it is in
+the tables: ``"activations"`` (a monitor of the policy's internals), ``"learned"`` (a learned
+baseline on one layer), ``"observation"`` (no activations) or ``"clock"`` (time alone).
 
-A new monitor is one class decorated with :func:`register_monitor`: the fit stage fits it at
-every layer, the score, metrics, bootstrap and warning stages give it a column, and the paper
-tables and the layer figure show it (its :attr:`~Monitor.name`, :attr:`~Monitor.short`,
+A new monitor is one file in this package with one class decorated with
+:func:`register_monitor`, and its import in the package's ``__init__`` (the registry entry):
+the fit stage fits it, the score, metrics, bootstrap and warning stages give it a column, and
+the paper tables and figures show it (its :attr:`~Monitor.name`, :attr:`~Monitor.short`,
 :attr:`~Monitor.marker` and :attr:`~Monitor.color`). Monitors carry the metadata of what they
 were fitted on (:class:`MonitorMeta`).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
-from scipy.special import expit
 
 CHUNK = 4096
 #: rows per float64 sub-block in scoring / variance (bounds temporaries to ~SUB x d x 8 bytes)
@@ -115,6 +120,8 @@ class Monitor:
     running: str | None = None
     #: what it reads, for tables ("" = the layer)
     reads = ""
+    #: what it is in the tables: activations | learned | observation | clock (module docstring)
+    role = "activations"
 
     def __init__(self, meta: MonitorMeta | None = None):
         self.meta = meta or MonitorMeta()
@@ -185,8 +192,9 @@ class Monitor:
 #: every registered monitor class by kind, in registration order (the order of tables/figures)
 MONITORS: dict[str, type[Monitor]] = {}
 #: the rows a monitor may be fitted on (module docstring) and the feature sources it may read
-FIT_ROWS = ("episodes", "labelled", "trajectories")
+FIT_ROWS = ("episodes", "labelled", "trajectories", "steps")
 SOURCES = ("layer", "state", "image")
+ROLES = ("activations", "learned", "observation", "clock")
 
 
 def sweep_kinds(kinds=None) -> list[str]:
@@ -224,164 +232,10 @@ def register_monitor(cls: type[Monitor]) -> type[Monitor]:
         raise ValueError(f"monitor: {cls.kind}.fit_rows = {cls.fit_rows!r} (allowed: {', '.join(FIT_ROWS)})")
     if cls.source not in SOURCES:
         raise ValueError(f"monitor: {cls.kind}.source = {cls.source!r} (allowed: {', '.join(SOURCES)})")
+    if cls.role not in ROLES:
+        raise ValueError(f"monitor: {cls.kind}.role = {cls.role!r} (allowed: {', '.join(ROLES)})")
     MONITORS[cls.kind] = cls
     return cls
-
-
-@register_monitor
-class MeanDirection(Monitor):
-    """Unit vector between failed and successful episode means; score = signed projection.
-
-    Each episode is first averaged over its (non-post-failure) steps, so long episodes do not
-    weigh more; ``direction_ = (mean_fail − mean_succ) / ||·||``.
-    """
-
-    kind = "direction"
-    name = "Mean direction"
-    short = "Direction"
-    title = "Direction-monitor"
-    marker = "o"
-    color = "#1b6ca8"
-    fit_rows = "episodes"
-    warning_table = True
-
-    def fit(self, X, y, groups=None) -> "MeanDirection":
-        """``X`` (n, d); ``y`` (n,) 1 iff the row's episode failed; ``groups`` (n,) episode
-        ids. Rows are read in chunks (per-episode float64 sums, never a float64 copy of X)."""
-        if groups is None:
-            raise MonitorError("monitor: direction needs groups (the episode id of every row)")
-        failed = np.asarray(y).astype(bool)
-        codes, uniq = _codes(groups)
-        sums = None
-        self.meta.d = int(X.shape[1])
-        for pos, block in _blocks(X):
-            if sums is None:
-                sums = np.zeros((len(uniq), block.shape[1]))
-            c = codes[pos]
-            if np.any(c[1:] < c[:-1]):
-                o = np.argsort(c, kind="stable")
-                c, block = c[o], block[o]
-            starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
-            ends = np.r_[starts[1:], len(c)]
-            for a, b in zip(starts, ends):
-                sums[c[a]] += block[a:b].sum(0, dtype=np.float64)
-        counts = np.bincount(codes, minlength=len(uniq))
-        ep_failed = np.zeros(len(uniq), bool)
-        ep_failed[codes] = failed
-        if sums is None:
-            self.defined_, self.reason_ = False, "no fitting rows"
-            self.direction_ = np.full(self.meta.d, np.nan)
-            return self
-        means = sums / np.maximum(counts, 1)[:, None]
-        nf, ns = int(ep_failed.sum()), int((~ep_failed).sum())
-        self.meta.n_pos, self.meta.n_neg, self.meta.n_fit_rows = nf, ns, int(counts.sum())
-        if nf == 0 or ns == 0:
-            self.defined_ = False
-            self.reason_ = f"needs failed and successful episodes (got {nf} failed, {ns} successful)"
-            self.direction_ = np.full(means.shape[1], np.nan)
-            return self
-        diff = means[ep_failed].mean(0) - means[~ep_failed].mean(0)
-        norm = float(np.linalg.norm(diff))
-        if not norm > 0:
-            self.defined_, self.reason_ = False, "failed and successful means coincide"
-            self.direction_ = np.full(means.shape[1], np.nan)
-            return self
-        self.direction_ = diff / norm
-        self.defined_, self.reason_ = True, ""
-        return self
-
-    def _score_block(self, block):
-        return _matvec(block, self.direction_)
-
-    def _arrays(self):
-        return {"direction": np.asarray(self.direction_, np.float64)}
-
-    def _set_arrays(self, arrays):
-        self.direction_ = arrays["direction"]
-
-
-@register_monitor
-class LogisticProbe(Monitor):
-    """Standardise on the fitting subset, L2 logistic regression (C, balanced classes, lbfgs);
-    score = sigmoid. Fitted on the capped fitting subset only."""
-
-    kind = "logistic"
-    name = "Logistic probe"
-    short = "Logistic"
-    title = "Logistic-probe"
-    marker = "s"
-    color = "#d1495b"
-    fit_rows = "labelled"
-    config_keys = ("fit.logistic_c", "fit.max_iter")
-    warning_table = True
-
-    def __init__(self, meta: MonitorMeta | None = None, C: float = 1.0, max_iter: int = 1000):
-        super().__init__(meta)
-        self.C, self.max_iter = float(C), int(max_iter)
-
-    @classmethod
-    def from_config(cls, meta, cfg):
-        return cls(meta, C=cfg["fit"]["logistic_c"], max_iter=cfg["fit"]["max_iter"])
-
-    def get_params(self):
-        return {"C": self.C, "max_iter": self.max_iter}
-
-    def fit(self, X, y, groups=None) -> "LogisticProbe":
-        """``X`` (n, d) fitting rows (an array is copied; trace rows are gathered once, as
-        float32, and standardised in place), ``y`` (n,) in {0, 1}; ``groups`` unused."""
-        from sklearn.linear_model import LogisticRegression
-
-        y = np.asarray(y).astype(int)
-        self.meta.d = int(X.shape[1])
-        self.meta.n_fit_rows, self.meta.n_pos = int(len(y)), int(y.sum())
-        self.meta.n_neg = int(len(y) - y.sum())
-        if self.meta.n_pos == 0 or self.meta.n_neg == 0:
-            self.defined_ = False
-            self.reason_ = f"needs both classes (got {self.meta.n_pos} positive, {self.meta.n_neg} negative rows)"
-            self.mean_ = self.scale_ = self.coef_ = np.full(self.meta.d, np.nan)
-            self.intercept_ = np.nan
-            return self
-        X = np.asarray(X, dtype=np.float32) if hasattr(X, "iter_blocks") else np.array(X, dtype=np.float32)
-        # two-pass mean/variance in float64 over row chunks: temporaries are SUB x d, never n x d
-        mean = np.zeros(X.shape[1])
-        for i in range(0, X.shape[0], SUB):
-            mean += X[i:i + SUB].sum(0, dtype=np.float64)
-        mean /= X.shape[0]
-        var = np.zeros(X.shape[1])
-        for i in range(0, X.shape[0], SUB):
-            var += ((X[i:i + SUB] - mean) ** 2).sum(0)
-        scale = np.sqrt(var / X.shape[0])
-        scale[scale == 0] = 1.0
-        m32, s32 = mean.astype(np.float32), scale.astype(np.float32)
-        for i in range(0, X.shape[0], SUB):         # standardise in place (float32)
-            X[i:i + SUB] -= m32
-            X[i:i + SUB] /= s32
-        clf = LogisticRegression(C=self.C, class_weight="balanced", max_iter=self.max_iter,
-                                 solver="lbfgs")
-        clf.fit(X, y)
-        self.mean_, self.scale_ = mean, scale
-        self.coef_ = clf.coef_.ravel().astype(np.float64)
-        self.intercept_ = float(clf.intercept_[0])
-        self.n_iter_ = int(np.max(clf.n_iter_))
-        self.defined_, self.reason_ = True, ""
-        return self
-
-    def decision_function(self, X) -> np.ndarray:
-        """``w·(x − mean)/scale + b`` of raw rows ``X`` (n, d), float64, in row sub-blocks."""
-        w = self.coef_ / self.scale_
-        b = self.intercept_ - float(self.mean_ @ w)
-        return _matvec(X, w) + b
-
-    def _score_block(self, block):
-        return expit(self.decision_function(block))
-
-    def _arrays(self):
-        return {"mean": self.mean_, "scale": self.scale_, "coef": self.coef_,
-                "intercept": np.array([self.intercept_])}
-
-    def _set_arrays(self, arrays):
-        self.mean_, self.scale_, self.coef_ = arrays["mean"], arrays["scale"], arrays["coef"]
-        self.intercept_ = float(arrays["intercept"][0])
 
 
 def _codes(groups) -> tuple[np.ndarray, np.ndarray]:
@@ -425,3 +279,90 @@ def find(monitors: Iterable[Monitor], kind: str, layer: int, fold: str = "all") 
         if m.kind == kind and int(m.meta.layer) == int(layer) and m.meta.fold == fold:
             return m
     raise MonitorError(f"monitor: no {kind} monitor for layer {layer}, fold {fold}")
+
+
+# ---------------------------------------------------------------------------------------------
+# shared by the monitors trained from episode outcomes (safemlp, taufree)
+# ---------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _one_thread():
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield torch
+    finally:
+        torch.set_num_threads(old)
+
+
+def _standardise(X) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rows as float64 standardised, mean (d,), scale (d,)) of ``X`` (n, d) (an array or trace rows)."""
+    X = np.asarray(X, dtype=np.float64)
+    mean = X.mean(0)
+    scale = X.std(0)
+    scale[scale == 0] = 1.0
+    return (X - mean) / scale, mean, scale
+
+
+def _episodes(groups, n: int) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """(codes (n,), unique ids, [row positions of each episode, in the given (time) order])."""
+    if groups is None:
+        raise MonitorError("monitor: needs groups (the episode id of every row)")
+    codes, uniq = _codes(groups)
+    if len(codes) != n:
+        raise MonitorError(f"monitor: {len(codes)} groups for {n} rows")
+    order = np.argsort(codes, kind="stable")          # keeps each episode's rows in their order
+    bounds = np.flatnonzero(np.r_[True, codes[order][1:] != codes[order][:-1], True])
+    return codes, uniq, [order[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def _padded(eps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(index (E, T_max), mask (E, T_max)): row positions of each episode, padded with its
+    last row (so a running max over the padding changes nothing)."""
+    T = max(len(e) for e in eps)
+    idx = np.empty((len(eps), T), np.int64)
+    mask = np.zeros((len(eps), T), bool)
+    for i, e in enumerate(eps):
+        idx[i, :len(e)] = e
+        idx[i, len(e):] = e[-1]
+        mask[i, :len(e)] = True
+    return idx, mask
+
+
+def _outcomes(y, codes: np.ndarray, n_eps: int) -> np.ndarray:
+    """Episode failed (E,) from row labels ``y`` (n,) = 1 iff the row's episode failed."""
+    failed = np.zeros(n_eps, bool)
+    failed[codes] = np.asarray(y).astype(bool)
+    return failed
+
+
+def _outcome_rows(mon, X, y, groups):
+    """The shared start of an outcome-trained monitor's ``fit``: records the fitting counts in
+    ``mon.meta``, standardises ``X`` (setting ``mon.mean_``, ``mon.scale_``) and returns
+    ``(Z, failed, eps, idx, mask, nf, ns)``, or a string saying why the monitor is undefined (no
+    rows, or not both failed and successful episodes)."""
+    mon.meta.d = int(X.shape[1])
+    n = int(X.shape[0])
+    if n == 0:
+        return "no fitting rows"
+    codes, uniq, eps = _episodes(groups, n)
+    failed = _outcomes(y, codes, len(uniq))
+    nf, ns = int(failed.sum()), int((~failed).sum())
+    mon.meta.n_pos, mon.meta.n_neg, mon.meta.n_fit_rows = nf, ns, n
+    if nf == 0 or ns == 0:
+        return f"needs failed and successful episodes (got {nf} failed, {ns} successful)"
+    Z, mon.mean_, mon.scale_ = _standardise(X)
+    idx, mask = _padded(eps)
+    return Z, failed, eps, idx, mask, nf, ns
+
+
+#: supervision each ``fit_rows`` implies (tables)
+SUPERVISION = {"labelled": "$\\tau$ window", "episodes": "outcome (to $\\tau$)", "trajectories": "outcome only",
+               "steps": "$\\tau$ window (prior)"}
+
+
+def supervision(cls: type[Monitor]) -> str:
+    """What a monitor class learns from, in words (for tables)."""
+    return SUPERVISION.get(cls.fit_rows, cls.fit_rows)
+
