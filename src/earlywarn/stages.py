@@ -145,6 +145,12 @@ def _verify_layers(ts, layers) -> None:
              len(layers), len(ts.paths), time.perf_counter() - t0)
 
 
+def kept(scores):
+    """The score rows before the failure (``keep``): what the warning replay and the conformal
+    band read (a score table also holds the steps from τ on, for the time-matched metrics)."""
+    return scores[scores["keep"].astype(bool)]
+
+
 def _write_parquet(frame, path) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     frame.to_parquet(path, index=False)
@@ -247,7 +253,9 @@ def split(input, output, params, log_files):
         cfg = _cfg(params)
         labs = pd.concat([pd.read_parquet(p).assign(collection=c)
                           for c, p in zip(params.collections, input.labels)], ignore_index=True)
-        sp = make_protocol_split(params.protocol, cfg, labs.drop_duplicates("episode_id"), params.collections)
+        eps = labs.drop_duplicates("episode_id").merge(labs.groupby("episode_id").size().rename("n_steps"),
+                                                       left_on="episode_id", right_index=True)
+        sp = make_protocol_split(params.protocol, cfg, eps, params.collections)
         for f in sp["folds"]:
             log.info("fold %s: fit %d, calibrate %d, evaluate %d episodes", f["name"], len(f["fit"]),
                      len(f["calibrate"]), len(f["evaluate"]))
@@ -297,7 +305,8 @@ def score(input, output, params, log_files):
         _verify_layers(ts, layers)
         df = score_split(ts, lab, load_split(input.split), mons, layers, progress=True)
         _write_parquet(df, output.scores)
-        log.info("%d scored rows, %d layers, disagreement %s", len(df), len(layers),
+        log.info("%d scored rows (%d of them after the failure), %d layers, disagreement %s", len(df),
+                 int((~df["keep"].astype(bool)).sum()), len(layers),
                  "present" if ts.has_disagreement else "absent")
         _prov(output.scores, input, params, "score", {"layers": layers})
 
@@ -314,16 +323,22 @@ def metrics(input, output, params, log_files):
 
 
 def bootstrap(input, output, params, log_files):
-    """Score table → episode-bootstrap intervals + task/seed summaries."""
+    """Score table → bootstrap intervals (tasks, then episodes within them) + task/seed summaries,
+    and the paired differences of the headline monitors against every baseline on the same draws."""
     with logging_to(log_files[0]):
         import pandas as pd
 
         from earlywarn.analysis.bootstrap import bootstrap_table
 
         c = _cfg(params)["bootstrap"]
-        b = bootstrap_table(pd.read_parquet(input.scores), c["draws"], c["level"], c["seed"], params.protocol)
+        b, paired = bootstrap_table(pd.read_parquet(input.scores), c["draws"], c["level"], c["seed"], params.protocol,
+                                    c["resample"])
         _write_parquet(b, output.bootstrap)
+        _write_parquet(paired, output.paired)
+        log.info("%d interval rows, %d paired differences (%s resampling, %d draws)", len(b), len(paired),
+                 c["resample"], c["draws"])
         _prov(output.bootstrap, input, params, "bootstrap")
+        _prov(output.paired, input, params, "bootstrap")
 
 
 def warnings(input, output, params, log_files):
@@ -335,7 +350,7 @@ def warnings(input, output, params, log_files):
         from earlywarn.analysis.warnings import warning_table
 
         c = _cfg(params)
-        sc = pd.read_parquet(input.scores)
+        sc = kept(pd.read_parquet(input.scores))
         w = c["warnings"]
         tab = warning_table(sc, monitor_columns(sc), c["labels"]["horizon_k"], w["percentile"],
                             w["consecutive"], w["active_steps"], w["cooldown"], w["window_factor"])
@@ -354,7 +369,7 @@ def conformal(input, output, params, log_files):
         from earlywarn.analysis.evaluate import monitor_columns
 
         c = _cfg(params)
-        sc = pd.read_parquet(input.scores)
+        sc = kept(pd.read_parquet(input.scores))
         cols = monitor_columns(sc)
         w, b = c["warnings"], c["conformal"]
         common = dict(alphas=b["alphas"], percentile=w["percentile"], consecutive=w["consecutive"],

@@ -217,12 +217,18 @@ def test_episode_variant_counts_every_episode_and_ignores_post_failure_steps(sig
     r = m[(m["variant"] == "episode") & (m["monitor"] == "logistic") & (m["layer"] == 1)].iloc[0]
     assert r["n_episodes"] == len(ev)
     assert r["n_failed"] == int((~ts.episodes.set_index("episode_id").loc[sorted(ev), "success"]).sum())
-    assert not (sc["role"] == "post").any()                   # the score table never holds them
+    # the score table holds the steps from τ on, flagged; the episode variant's max never reads them
+    post = sc["role"] == "post"
+    assert post.any() and not sc.loc[post, "keep"].any()
+    from earlywarn.analysis.evaluate import variant_rows
+    ep = variant_rows(sc[(sc["partition"] == "evaluate") & (sc["shift"] == "occlusion")], "episode", ["logistic_L01"])
+    kept = sc[(sc["partition"] == "evaluate") & (sc["shift"] == "occlusion") & sc["keep"]]
+    assert ep.set_index("episode_id")["logistic_L01"].equals(kept.groupby("episode_id")["logistic_L01"].max())
 
 
 def test_tab_baselines_through_the_paper_stage(image_study, tmp_path):
     ts, lab, split, cfg, mons, sc, m = image_study
-    boot = bootstrap_table(sc, draws=50, level=0.95, seed=0, protocol="heldout")
+    boot, _ = bootstrap_table(sc, draws=50, level=0.95, seed=0, protocol="heldout")
     assert {"failed", "with_successes", "episode"} <= set(boot["variant"])
     b = boot[(boot["group"] == "episodes") & (boot["variant"] == "episode") & (boot["monitor"] == "obsimage")].iloc[0]
     assert b["auroc_lo"] <= b["auroc"] <= b["auroc_hi"]

@@ -64,9 +64,12 @@ def _row(m, **w):
     return m.iloc[0]
 
 
-def test_score_table_excludes_post_failure_and_covers_partitions(scored):
+def test_score_table_flags_post_failure_and_covers_partitions(scored):
     ets, elab, sc, _ = scored
-    assert sc["keep"].all() and (sc["role"] != "post").all()
+    # every step is scored (the time-matched metrics read them); those from τ on are flagged
+    assert ((sc["role"] == "post") == ~sc["keep"]).all() and (~sc["keep"]).any()
+    assert sc.groupby("episode_id")["t"].count().equals(elab.groupby("episode_id")["t"].count().loc[
+        sorted(set(sc["episode_id"]))].rename("t"))
     assert set(sc["partition"]) == {"calibrate", "evaluate"}
     assert set(sc.loc[sc["partition"] == "calibrate", "shift"]) == {"clean"}
     assert {"direction_L00", "logistic_L00", "direction_L01", "logistic_L01", "disagreement"} <= set(sc.columns)
@@ -85,12 +88,12 @@ def test_planted_high_null_chance_heldout(scored):
 
 def test_metrics_match_sklearn_on_the_evaluated_rows(scored):
     _, _, sc, m = scored
-    r = sc[(sc["partition"] == "evaluate") & (sc["shift"] == "occlusion") & ~sc["success"]]
+    r = sc[(sc["partition"] == "evaluate") & (sc["shift"] == "occlusion") & ~sc["success"] & sc["keep"]]
     row = _row(m, monitor="logistic", layer=1, shift="occlusion", variant="failed")
     assert row["auroc"] == pytest.approx(roc_auc_score(r["y"], r["logistic_L01"]))
     assert row["auprc"] == pytest.approx(average_precision_score(r["y"], r["logistic_L01"]))
     assert row["prevalence"] == pytest.approx(r["y"].mean())
-    r2 = sc[(sc["partition"] == "evaluate") & (sc["shift"] == "occlusion")]
+    r2 = sc[(sc["partition"] == "evaluate") & (sc["shift"] == "occlusion") & sc["keep"]]
     row2 = _row(m, monitor="logistic", layer=1, shift="occlusion", variant="with_successes")
     assert row2["auroc"] == pytest.approx(roc_auc_score(r2["y"], r2["logistic_L01"]))
     assert row2["n_episodes"] > row["n_episodes"] == row["n_failed"]
@@ -177,7 +180,7 @@ def test_task_holdout_folds_are_pooled():
                 y = int(e < 4 and t >= 15)
                 rows.append({"fold": fold, "partition": "evaluate", "episode_id": f"t{task}e{e}", "shift": "occlusion",
                              "task_id": task, "seed": 8, "success": e >= 4, "t": t, "y": y, "keep": True,
-                             "role": "pos" if y else "neg", "logistic_L01": rng.standard_normal() + y + task,
+                             "role": "pos" if y else "neg", "t_min": 20, "logistic_L01": rng.standard_normal() + y + task,
                              "disagreement": np.nan})
     sc = pd.DataFrame(rows)
     m = metrics_table(sc, "task_holdout")

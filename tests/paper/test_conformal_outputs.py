@@ -162,7 +162,7 @@ def test_score_traces_figure_marks_tau_window_threshold_band_and_onsets(study, t
 def test_layer_figure_draws_heldout_points_with_intervals(study, tmp_path):
     sc = study["sc"]
     m = metrics_table(sc, "matched_reset")
-    boot = bootstrap_table(sc, draws=50, protocol="heldout")
+    boot, _ = bootstrap_table(sc, draws=50, protocol="heldout")
     plain = layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "a.png")])
     both = layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "b.png")], boot=boot)
     assert ("Logistic probe", "s") in both and ("Mean direction", "o") in both

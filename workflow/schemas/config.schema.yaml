@@ -602,7 +602,9 @@ properties:
         items: {type: string, x-registry: shifted}
         default: [jitter, color]
   bootstrap:
-    description: whole-episode bootstrap intervals
+    description: >-
+      bootstrap intervals (tasks, then episodes within them) on every metric, and the paired
+      differences of the headline monitors against each baseline on the same draws
     type: object
     additionalProperties: false
     default: {}
@@ -623,6 +625,13 @@ properties:
         exclusiveMinimum: 0
         exclusiveMaximum: 1
         default: 0.95
+      resample:
+        description: >-
+          what a draw resamples: tasks (the tasks with replacement, then the episodes of each drawn
+          task with replacement: the design's two levels) or episodes (the episodes alone)
+        type: string
+        enum: [tasks, episodes]
+        default: tasks
   warnings:
     description: the warning controller, its offline replay, and rollouts that run it live
     type: object

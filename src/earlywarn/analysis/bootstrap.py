@@ -1,22 +1,23 @@
-"""Episode bootstrap: resample whole episodes (with replacement) for intervals on AUROC/AUPRC.
+"""Bootstrap intervals that know the design, and paired differences on the same draws.
 
-Steps of one rollout are correlated, so the unit of resampling is the episode: a draw picks
-``n_episodes`` episodes with replacement (multinomial counts) and every step of an episode
-enters with weight = its count. The metrics of a draw are the *weighted* AUROC and average
+Steps of one rollout are correlated, and episodes of one task share a scene and an instruction,
+so a draw resamples the tasks (with replacement) and then, inside each drawn task, its episodes
+(with replacement) (``bootstrap.resample: tasks``, the default; ``episodes``: the episodes
+alone), and every step of an episode enters with weight = its count. The metrics of a draw are the *weighted* AUROC and average
 precision, identical to scikit-learn's with ``sample_weight`` (and to the metrics of the data
 with repeated episodes), computed for many draws at once by :func:`weighted_auroc_ap`.
 The interval is the percentile interval of the draws where the metric is defined. The
-episode-level variant (``variant = "episode"``, one row per episode scored by its maximum
-step score, :func:`earlywarn.analysis.evaluate.episode_rows`) is resampled the same way (each
-episode is then one row).
+episode-level variants (``episode`` and the time-matched ones, one row per episode,
+:func:`earlywarn.analysis.evaluate.variant_rows`) are resampled the same way (each episode is
+then one row). Every monitor and variant of one shift uses the same draws, so the difference
+of two monitors is bootstrapped as a pair (:func:`bootstrap_table`'s ``paired``).
 """
 from __future__ import annotations
 
 import numpy as np
 import pandas as pd
 
-from earlywarn.analysis.evaluate import EPISODE, VARIANTS, binary_metrics, episode_rows, monitor_columns
-from earlywarn.analysis.labels import eval_rows
+from earlywarn.analysis.evaluate import binary_metrics, monitor_columns
 
 
 def weighted_auroc_ap(y: np.ndarray, s: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -50,83 +51,155 @@ def episode_counts(n_episodes: int, draws: int, rng: np.random.Generator) -> np.
     return rng.multinomial(n_episodes, np.full(n_episodes, 1.0 / n_episodes), size=draws)
 
 
+def design_counts(groups: np.ndarray, draws: int, rng: np.random.Generator, resample: str = "tasks") -> np.ndarray:
+    """(draws, n_episodes) counts of a bootstrap that knows the design: ``resample = "tasks"``
+    draws the tasks (``groups`` (E,): each episode's task) with replacement, then, inside each
+    drawn task, as many of its episodes with replacement; ``"episodes"`` draws the episodes
+    alone (the study's flat episode bootstrap)."""
+    groups = np.asarray(groups)
+    E = len(groups)
+    if resample == "episodes" or E == 0:
+        return episode_counts(E, draws, rng) if E else np.zeros((draws, 0), np.int64)
+    if resample != "tasks":
+        raise ValueError(f"bootstrap.resample = {resample!r} is not allowed (allowed values: tasks, episodes)")
+    tasks, codes = np.unique(groups, return_inverse=True)
+    members = [np.flatnonzero(codes == k) for k in range(len(tasks))]
+    out = np.zeros((draws, E), np.int64)
+    picks = rng.integers(0, len(tasks), size=(draws, len(tasks)))
+    for b in range(draws):
+        for k in picks[b]:
+            m = members[k]
+            out[b, m] += rng.multinomial(len(m), np.full(len(m), 1.0 / len(m)))
+    return out
+
+
+def draw_metrics(y: np.ndarray, scores: dict[str, np.ndarray], rows_ep: np.ndarray, counts: np.ndarray,
+                 chunk: int = 250) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Weighted AUROC and AP (draws,) of every score vector on the same rows: row i of a draw
+    weighs ``counts[draw, rows_ep[i]]`` (its episode's count); NaN where a draw lacks a class or
+    a score is not finite."""
+    B = counts.shape[0]
+    out = {k: (np.full(B, np.nan), np.full(B, np.nan)) for k in scores}
+    for start in range(0, B, chunk):
+        W = counts[start:start + chunk][:, rows_ep]
+        for k, s in scores.items():
+            if not len(s) or not np.all(np.isfinite(s)):
+                continue
+            au, ap = weighted_auroc_ap(y, s, W)
+            out[k][0][start:start + chunk] = au
+            out[k][1][start:start + chunk] = ap
+    return out
+
+
+def percentile_interval(v: np.ndarray, level: float) -> tuple[float, float]:
+    v = v[np.isfinite(v)]
+    a = (1.0 - level) / 2.0
+    return (float(np.quantile(v, a)), float(np.quantile(v, 1 - a))) if len(v) else (np.nan, np.nan)
+
+
 def bootstrap_ci(y: np.ndarray, scores: dict[str, np.ndarray], episodes: np.ndarray, draws: int = 2000,
-                 level: float = 0.95, seed: int = 0, chunk: int = 250) -> dict[str, dict]:
+                 level: float = 0.95, seed: int = 0, chunk: int = 250, tasks: np.ndarray | None = None,
+                 resample: str = "episodes") -> dict[str, dict]:
     """Percentile intervals for every score vector in ``scores`` (each (n,)) on the same rows.
 
     Parameters
     ----------
-    y : (n,) labels; episodes : (n,) episode id of each row (the resampling unit).
+    y : (n,) labels; episodes : (n,) episode id of each row (the resampling unit); tasks : (n,)
+    each row's task (needed with ``resample = "tasks"``, :func:`design_counts`).
     Returns {name: {"auroc": (lo, hi), "auprc": (lo, hi), "valid": draws with both classes}}.
     """
-    codes = np.unique(np.asarray(episodes), return_inverse=True)[1]
-    n_eps = int(codes.max()) + 1 if len(codes) else 0
-    rng = np.random.default_rng(seed)
-    a = (1.0 - level) / 2.0
-    res = {k: {"auroc": [], "auprc": []} for k in scores}
-    if n_eps == 0:
+    uniq, codes = np.unique(np.asarray(episodes), return_inverse=True)
+    if len(uniq) == 0:
         return {k: {"auroc": (np.nan, np.nan), "auprc": (np.nan, np.nan), "valid": 0} for k in scores}
-    done = 0
-    while done < draws:
-        b = min(chunk, draws - done)
-        C = episode_counts(n_eps, b, rng)
-        W = C[:, codes]
-        for k, s in scores.items():
-            if not np.all(np.isfinite(s)):
-                res[k]["auroc"].append(np.full(b, np.nan))
-                res[k]["auprc"].append(np.full(b, np.nan))
-                continue
-            au, ap = weighted_auroc_ap(y, s, W)
-            res[k]["auroc"].append(au)
-            res[k]["auprc"].append(ap)
-        done += b
-    out = {}
-    for k, r in res.items():
-        au, ap = np.concatenate(r["auroc"]), np.concatenate(r["auprc"])
-        ok = np.isfinite(au)
-        out[k] = {"valid": int(ok.sum())}
-        for name, v in (("auroc", au), ("auprc", ap)):
-            v = v[np.isfinite(v)]
-            out[k][name] = (float(np.quantile(v, a)), float(np.quantile(v, 1 - a))) if len(v) else (np.nan, np.nan)
-    return out
+    ep_task = None
+    if tasks is not None:
+        ep_task = np.empty(len(uniq), dtype=np.asarray(tasks).dtype)
+        ep_task[codes] = np.asarray(tasks)
+    counts = design_counts(ep_task if ep_task is not None else np.zeros(len(uniq)), draws,
+                           np.random.default_rng(seed), resample if ep_task is not None else "episodes")
+    res = draw_metrics(y, scores, codes, counts, chunk)
+    return {k: {"valid": int(np.isfinite(au).sum()), "auroc": percentile_interval(au, level),
+                "auprc": percentile_interval(ap, level)} for k, (au, ap) in res.items()}
+
+
+def paired_columns(cols) -> tuple[list, list]:
+    """(headline, baselines) among score columns ``cols`` [(monitor, layer, column)]: the
+    headline monitors are those of the policy's internals (role ``activations`` or ``learned``)
+    at the deepest layer they hold; the baselines every observation and clock monitor and the
+    trace's own scores (action disagreement)."""
+    from earlywarn.analysis.evaluate import TRACE_SCORES
+    from earlywarn.analysis.monitors import MONITORS
+
+    inner = [c for c in cols if c[0] in MONITORS and MONITORS[c[0]].role in ("activations", "learned")]
+    deepest = max((c[1] for c in inner), default=None)
+    head = [c for c in inner if c[1] == deepest]
+    base = [c for c in cols if (c[0] in MONITORS and MONITORS[c[0]].role in ("observation", "clock"))
+            or c[0] in TRACE_SCORES]
+    return head, base
 
 
 def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0,
-                    protocol: str = "") -> pd.DataFrame:
-    """Intervals and task/seed summaries for every monitor column on the evaluate partition.
+                    protocol: str = "", resample: str = "tasks") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Intervals and task/seed summaries for every monitor column on the evaluate partition,
+    and the paired differences of the headline monitors against every baseline.
 
-    Rows: ``group = "episodes"`` (point estimate + bootstrap interval), ``group = "task"`` and
-    ``group = "seed"`` (point estimate within each task / seed, ``group_value``), for the step
-    variants and the episode-level one. Folds are pooled. The same episode draws (seeded)
-    serve every monitor of one (shift, variant).
-    """
+    Returns ``(table, paired)``. ``table``: ``group = "episodes"`` rows (point estimate +
+    bootstrap interval), ``group = "task"`` and ``group = "seed"`` rows (point estimate within
+    each task / seed, ``group_value``), for every variant of
+    :data:`earlywarn.analysis.evaluate.ALL_VARIANTS`. Folds are pooled. Within one shift every
+    variant and every monitor is computed on the *same* draws (:func:`design_counts` over its
+    evaluate episodes: tasks, then episodes within them, by default), so ``paired`` can give,
+    per (shift, variant, headline monitor, baseline), Δ = metric(monitor) − metric(baseline)
+    on the data, the percentile interval of Δ over the draws where both are defined, and the
+    one-sided p-value P(Δ ≤ 0) over those draws (H1: the monitor beats the baseline)."""
+    from earlywarn.analysis.evaluate import ALL_VARIANTS, variant_rows
+
     ev = scores[scores["partition"] == "evaluate"]
     cols = monitor_columns(scores)
-    rows = []
+    names = [c for _, _, c in cols]
+    head, base = paired_columns(cols)
+    rows, pairs = [], []
     for si, shift in enumerate(sorted(set(ev["shift"]))):
         sub = ev[ev["shift"] == shift]
-        for vi, variant in enumerate(VARIANTS + (EPISODE,)):
-            if variant == EPISODE:
-                r = episode_rows(eval_rows(sub, with_successes=True), [c for _, _, c in cols])
-            else:
-                r = eval_rows(sub, with_successes=(variant == "with_successes"))
+        eps = sub.drop_duplicates("episode_id")[["episode_id", "task_id"]]
+        ep_ids = eps["episode_id"].to_numpy()
+        counts = design_counts(eps["task_id"].to_numpy(), draws, np.random.default_rng([seed, si]), resample)
+        pos = {e: i for i, e in enumerate(ep_ids)}
+        for variant in ALL_VARIANTS:
+            r = variant_rows(sub, variant, names)
             y = r["y"].to_numpy()
-            svec = {col: r[col].to_numpy(float) for _, _, col in cols}
-            ci = bootstrap_ci(y, svec, r["episode_id"].to_numpy(), draws, level,
-                              seed=[seed, si, vi]) if len(r) else {}
+            svec = {col: r[col].to_numpy(float) for col in names}
+            res = draw_metrics(y, svec, r["episode_id"].map(pos).to_numpy(np.int64), counts) if len(r) else {}
+            point = {}
             for kind, layer, col in cols:
-                base = {"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift,
-                        "variant": variant, "level": level, "draws": draws}
+                base_row = {"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift,
+                            "variant": variant, "level": level, "draws": draws, "resample": resample}
                 m = binary_metrics(y, svec[col]) if len(r) else {"auroc": np.nan, "auprc": np.nan,
                                                                  "prevalence": np.nan, "n_pos": 0, "n_neg": 0}
-                c = ci.get(col, {"auroc": (np.nan, np.nan), "auprc": (np.nan, np.nan), "valid": 0})
-                rows.append({**base, "group": "episodes", "group_value": "all",
-                             "n_episodes": r["episode_id"].nunique(), **m,
-                             "auroc_lo": c["auroc"][0], "auroc_hi": c["auroc"][1],
-                             "auprc_lo": c["auprc"][0], "auprc_hi": c["auprc"][1], "valid": c["valid"]})
+                point[col] = m
+                au, ap = res.get(col, (np.full(draws, np.nan), np.full(draws, np.nan)))
+                lo, hi = percentile_interval(au, level)
+                plo, phi = percentile_interval(ap, level)
+                rows.append({**base_row, "group": "episodes", "group_value": "all",
+                             "n_episodes": r["episode_id"].nunique(), **m, "auroc_lo": lo, "auroc_hi": hi,
+                             "auprc_lo": plo, "auprc_hi": phi, "valid": int(np.isfinite(au).sum())})
                 for gname, gcol in (("task", "task_id"), ("seed", "seed")):
                     for gv, g in r.groupby(gcol):
                         mg = binary_metrics(g["y"].to_numpy(), g[col].to_numpy(float))
-                        rows.append({**base, "group": gname, "group_value": str(gv),
+                        rows.append({**base_row, "group": gname, "group_value": str(gv),
                                      "n_episodes": g["episode_id"].nunique(), **mg})
-    return pd.DataFrame(rows)
+            for hk, hl, hc in head:
+                for bk, bl, bc in base:
+                    a = res.get(hc, (np.full(draws, np.nan),))[0]
+                    b = res.get(bc, (np.full(draws, np.nan),))[0]
+                    d = a - b
+                    ok = np.isfinite(d)
+                    lo, hi = percentile_interval(d, level)
+                    pairs.append({"protocol": protocol, "shift": shift, "variant": variant, "monitor": hk,
+                                  "layer": hl, "baseline": bk, "baseline_layer": bl,
+                                  "auroc": point[hc]["auroc"], "baseline_auroc": point[bc]["auroc"],
+                                  "delta": point[hc]["auroc"] - point[bc]["auroc"], "delta_lo": lo, "delta_hi": hi,
+                                  "p_one_sided": float((d[ok] <= 0).mean()) if ok.any() else np.nan,
+                                  "valid": int(ok.sum()), "n_episodes": r["episode_id"].nunique(),
+                                  "level": level, "draws": draws, "resample": resample})
+    return pd.DataFrame(rows), pd.DataFrame(pairs)

@@ -4,11 +4,18 @@ Variants
 --------
 * ``failed`` (main): the labelled steps (t ≤ τ) of failed episodes of one shift;
 * ``with_successes``: the same plus every step of that shift's successful episodes (negatives);
-* ``episode`` (episode level, as SAFE reports): one row per episode of that shift, failed or
-  successful, scored by the maximum of its step scores over its kept steps (for a failed
-  episode the steps up to τ, never after: the protocol's no-leak rule), labelled 1 iff the
-  episode failed; its AUROC is the episode-level ROC-AUC, its AUPRC the episode-level average
-  precision.
+* ``episode``: one row per episode of that shift, failed or successful, scored by the maximum
+  of its step scores over its kept steps (for a failed episode the steps before τ, never after),
+  labelled 1 iff the episode failed. Biased by length: a failed episode is cut at τ, a
+  successful one runs whole;
+* ``tm0.10`` … ``tm1.00`` (**time-matched**, as SAFE reports on LIBERO): every episode of that
+  shift, failed or successful, scored by the running maximum of its step scores up to
+  ``t_q = round((T_min − 1)·q)``, T_min its task's shortest successful episode in the fitting
+  collection (the split's ``tmin``; the score table's ``t_min``), labelled 1 iff it failed; every
+  step up to t_q counts, the failure's steps included (nothing here looks at τ). Failed and
+  successful episodes are compared at the same time, so a clock cannot separate them;
+* ``early`` (ActProbe's early-detection ROC-AUC): the same at q = 0.25 (the first quarter of
+  T_min).
 
 Score columns: ``{kind}_L{layer}`` for a layer monitor, ``{kind}`` for an observation monitor
 (``source`` ``state``/``image``, layer -1), ``disagreement`` from the trace. A monitor with
@@ -37,6 +44,12 @@ log = logging.getLogger(__name__)
 VARIANTS = ("failed", "with_successes")
 #: the episode-level variant (rows = episodes, score = max over the kept steps)
 EPISODE = "episode"
+#: the time-matched variants (rows = episodes, score = running max up to t_q): {variant: q}
+QUANTILES = tuple(round(0.1 * i, 1) for i in range(1, 11))
+EARLY = "early"
+TIME_VARIANTS = {**{f"tm{q:.2f}": q for q in QUANTILES}, EARLY: 0.25}
+#: every variant, in table order
+ALL_VARIANTS = VARIANTS + (EPISODE,) + tuple(TIME_VARIANTS)
 #: scores read from the trace itself (not fitted), with their display names; layer -1
 TRACE_SCORES = {"disagreement": "Action disagreement"}
 META_COLS = ["fold", "partition", "episode_id", "shard", "row", "shift", "task_id", "seed",
@@ -64,6 +77,38 @@ def episode_rows(rows: pd.DataFrame, cols: Sequence[str]) -> pd.DataFrame:
         out[c] = mx.where(~bad)
     out["y"] = (~out["success"].astype(bool)).astype(np.int8)
     return out.reset_index()
+
+
+def time_matched_rows(rows: pd.DataFrame, cols: Sequence[str], q: float) -> pd.DataFrame:
+    """One row per (fold, episode) of step rows ``rows`` (every step, the failure's included):
+    each column of ``cols`` = the maximum of the step scores at t ≤ t_q = round((t_min − 1)·q)
+    (NaN if one of them is NaN), ``t_q``, ``y`` = 1 iff the episode failed, its ``task_id``,
+    ``seed``, ``episode_id``."""
+    keys = ["fold", "episode_id"] if "fold" in rows.columns else ["episode_id"]
+    tq = np.round((rows["t_min"].to_numpy(np.float64) - 1.0) * float(q))
+    w = rows[rows["t"].to_numpy(np.float64) <= tq].assign(t_q=tq[rows["t"].to_numpy(np.float64) <= tq])
+    g = w.groupby(keys, sort=True)
+    out = g[["task_id", "seed", "success", "t_q"]].first()
+    for c in cols:
+        v = w[c].astype(float)
+        mx = v.groupby([w[k] for k in keys], sort=True).max()
+        bad = v.isna().groupby([w[k] for k in keys], sort=True).any()
+        out[c] = mx.where(~bad)
+    out["y"] = (~out["success"].astype(bool)).astype(np.int8)
+    return out.reset_index()
+
+
+def variant_rows(rows: pd.DataFrame, variant: str, cols: Sequence[str]) -> pd.DataFrame:
+    """The rows a metric of ``variant`` (module docstring) is computed on, from the score rows
+    of one shift: labelled steps (``failed``, ``with_successes``) or one row per episode
+    (``episode``, the time-matched ones)."""
+    if variant in VARIANTS:
+        return eval_rows(rows, with_successes=(variant == "with_successes"))
+    if variant == EPISODE:
+        return episode_rows(eval_rows(rows, with_successes=True), cols)
+    if variant in TIME_VARIANTS:
+        return time_matched_rows(rows, cols, TIME_VARIANTS[variant])
+    raise ValueError(f"evaluate: variant {variant!r} is not known (allowed: {', '.join(ALL_VARIANTS)})")
 
 
 def _running_max(df: pd.DataFrame, col: str) -> pd.Series:
@@ -108,9 +153,12 @@ def score_rows(traces, layer: int, grows: np.ndarray, monitors: Sequence[Monitor
 
 def score_split(traces, labels: pd.DataFrame, split: Mapping, monitors: Sequence[Monitor],
                 layers: Iterable[int], progress: bool = False) -> pd.DataFrame:
-    """The score table of one protocol: one row per (fold, partition, kept step), the label
-    columns, one column per monitor (``direction_L08``, ``logistic_L08``, ...) and
-    ``disagreement`` (NaN when the traces have none).
+    """The score table of one protocol: one row per (fold, partition, step), the label columns
+    (``keep`` false from the failure on: every step-level metric, the warning replay and the
+    conformal band leave those rows out; the time-matched metrics, which never look at τ,
+    score every step up to their time), ``t_min`` (the task's shortest successful fitting
+    episode, the split's ``tmin``), one column per monitor (``direction_L08``, ``logistic_L08``,
+    ...) and ``disagreement`` (NaN when the traces have none).
 
     ``labels`` holds the label rows of every episode of the calibrate/evaluate partitions with
     ``shard`` = shard path (as in :attr:`traces.paths`).
@@ -119,12 +167,14 @@ def score_split(traces, labels: pd.DataFrame, split: Mapping, monitors: Sequence
     frames = []
     for fold in split["folds"]:
         for part in ("calibrate", "evaluate"):
-            lab = labels[labels["episode_id"].isin(set(fold[part])) & labels["keep"]]
+            lab = labels[labels["episode_id"].isin(set(fold[part])) & (labels["role"] != "censored")]
             f = lab.copy()
             f.insert(0, "partition", part)
             f.insert(0, "fold", fold["name"])
             frames.append(f)
     df = pd.concat(frames, ignore_index=True)
+    tmin = {int(k): int(v) for k, v in (split.get("tmin") or {}).items()}
+    df["t_min"] = df["task_id"].astype(int).map(tmin).fillna(int(split.get("tmin_fallback") or 0)).astype(np.int64)
     sidx = df["shard"].map(index)
     if sidx.isna().any():
         raise ValueError(f"evaluate: label rows of shard {df['shard'][sidx.isna()].iloc[0]!r} not in traces")
@@ -204,12 +254,13 @@ def metrics_table(scores: pd.DataFrame, protocol: str = "") -> pd.DataFrame:
     if len(folds) > 1:
         groups.append(("pooled", ev))
     cols = monitor_columns(scores)
+    names = [c for _, _, c in cols]
     rows = []
     for fold, part in groups:
         for shift in sorted(set(part["shift"])):
             sub = part[part["shift"] == shift]
-            for variant in VARIANTS:
-                r = eval_rows(sub, with_successes=(variant == "with_successes"))
+            for variant in ALL_VARIANTS:
+                r = variant_rows(sub, variant, names)
                 n_eps = r["episode_id"].nunique()
                 n_failed = r.loc[~r["success"].astype(bool), "episode_id"].nunique()
                 for kind, layer, col in cols:
@@ -217,10 +268,4 @@ def metrics_table(scores: pd.DataFrame, protocol: str = "") -> pd.DataFrame:
                     rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
                                  "shift": shift, "variant": variant, "n_episodes": n_eps,
                                  "n_failed": n_failed, **m})
-            er = episode_rows(eval_rows(sub, with_successes=True), [c for _, _, c in cols])
-            for kind, layer, col in cols:
-                m = binary_metrics(er["y"].to_numpy(), er[col].to_numpy())
-                rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
-                             "shift": shift, "variant": EPISODE, "n_episodes": len(er),
-                             "n_failed": int(er["y"].sum()), **m})
     return pd.DataFrame(rows)

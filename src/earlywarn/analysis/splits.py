@@ -14,6 +14,11 @@ Partitions of one fold:
   the study);
 * ``calibrate`` — clean episodes of the calibration collection;
 * ``evaluate`` — every episode (all shifts) of the evaluation collection.
+
+The split also records ``tmin``: per task, the length of its shortest successful episode in
+the fitting collection (any shift), the time scale of the time-matched metrics
+(:mod:`earlywarn.analysis.evaluate`); a task without a successful episode there gets
+``tmin_fallback``, the shortest over every task (or the longest episode when nothing succeeded).
 """
 from __future__ import annotations
 
@@ -41,14 +46,15 @@ def make_split(protocol: str, spec: Mapping[str, str], episodes: Mapping[str, pd
     ----------
     protocol : ``matched_reset`` | ``heldout`` | ``task_holdout``.
     spec : ``{"fit": collection, "calibrate": collection, "evaluate": collection}``.
-    episodes : {collection: episodes table (episode_id, shift, task_id, seed, reset_id, success)}.
+    episodes : {collection: episodes table (episode_id, shift, task_id, seed, reset_id, success,
+        n_steps)}.
     fit_shift : the shift the monitors are fitted on.
     clean_successes : add the fitting collection's clean successful episodes to ``fit``.
 
     Returns
     -------
-    ``{"protocol", "spec", "folds": [{"name", "heldout_task", "fit", "calibrate", "evaluate"}]}``
-    with sorted episode-id lists.
+    ``{"protocol", "spec", "folds": [{"name", "heldout_task", "fit", "calibrate", "evaluate"}],
+    "tmin", "tmin_fallback"}`` with sorted episode-id lists.
     """
     fe = episodes[spec["fit"]]
     fit_mask = fe["shift"] == fit_shift
@@ -75,8 +81,19 @@ def make_split(protocol: str, spec: Mapping[str, str], episodes: Mapping[str, pd
     else:
         folds.append({"name": "all", "heldout_task": None, "fit": ids(fit),
                       "calibrate": ids(cal), "evaluate": ids(ev)})
+    tmin, fallback = shortest_successes(fe)
     return {"protocol": protocol, "spec": dict(spec), "fit_shift": fit_shift,
-            "clean_successes": bool(clean_successes), "folds": folds}
+            "clean_successes": bool(clean_successes), "folds": folds, "tmin": tmin, "tmin_fallback": fallback}
+
+
+def shortest_successes(episodes: pd.DataFrame) -> tuple[dict, int]:
+    """({task (str): shortest successful episode's n_steps}, fallback) of an episodes table."""
+    if "n_steps" not in episodes.columns or not len(episodes):
+        return {}, 0
+    ok = episodes[episodes["success"].astype(bool)]
+    tmin = {str(int(t)): int(g["n_steps"].min()) for t, g in ok.groupby("task_id")}
+    fallback = min(tmin.values()) if tmin else int(episodes["n_steps"].max())
+    return tmin, int(fallback)
 
 
 def check_disjoint(split: Mapping, episodes: pd.DataFrame) -> None:
