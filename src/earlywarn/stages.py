@@ -374,7 +374,8 @@ def conformal(input, output, params, log_files):
         w, b = c["warnings"], c["conformal"]
         common = dict(alphas=b["alphas"], percentile=w["percentile"], consecutive=w["consecutive"],
                       active_steps=w["active_steps"], cooldown=w["cooldown"], fit_fraction=b["fit_fraction"],
-                      seed=b["seed"], smooth=b["smooth"], min_episodes=b["min_episodes"])
+                      seed=b["seed"], smooth=b["smooth"], min_episodes=b["min_episodes"],
+                      sigma_floor=b["sigma_floor"])
         tab = conformal_table(sc, cols, c["labels"]["horizon_k"], window_factor=w["window_factor"], **common)
         tr = example_traces(sc, cols, c["fit"]["shift"], b["examples"], **common)
         _write_parquet(tab, output.conformal)

@@ -47,7 +47,8 @@ def _study(root, signal=NULL, post_signal=0.0, image_signal=0.0, state_signal=0.
         "name": "all", "heldout_task": None,
         "fit": sorted(eps.loc[eps["seed"] == 7, "episode_id"]),
         "calibrate": sorted(eps.loc[eps["seed"] == 9, "episode_id"]),
-        "evaluate": sorted(eps.loc[eps["seed"] == 8, "episode_id"])}]}
+        "evaluate": sorted(eps.loc[eps["seed"] == 8, "episode_id"])}],
+        "tmin": {"0": int(eps.loc[(eps["seed"] == 7) & eps["success"], "n_steps"].min())}, "tmin_fallback": 40}
     cfg = load_config(tiny_config(labels={"horizon_k": 5}, baselines={"mlp": {"epochs": 150},
                                                                       "contrast": {"epochs": 150}}))
     return ts, lab, split, cfg
@@ -246,9 +247,9 @@ def test_tab_baselines_through_the_paper_stage(image_study, tmp_path):
                  "Outcome-only contrastive & layer 1", "Robot state + time (logistic)", "Input image (logistic)",
                  "Action disagreement"):
         assert name in text, name
-    assert "Episode ROC-AUC" in text and "\\label{tab:baselines}" in text and " nan" not in text.lower()
+    assert "Early ROC-AUC" in text and "\\label{tab:baselines}" in text and " nan" not in text.lower()
     line = next(x for x in text.splitlines() if x.strip().startswith("Input image"))
-    assert line.count("[") == 3                               # three metrics, each with its interval
+    assert line.count("[") == 4                               # four metrics, each with its interval
     prov = json.loads((tmp_path / "tab_baselines.tex.prov.json").read_text())
     assert prov["config"]["baselines"]["layers"] == "deepest" and prov["row_shards"]["all rows"]
 

@@ -209,3 +209,21 @@ def test_example_traces_pick_failed_and_successful_episodes_with_band_and_onsets
         _, on = replay(e["score"].to_numpy(), float(e["p95"].iloc[0]))
         assert (on == e["p95_onset"].to_numpy()).all()
     assert cf.pick_examples(cf._episodes(sc[sc.partition == "evaluate"]), 0) == []
+
+
+def test_the_sigma_floor_keeps_the_band_on_the_scores_scale():
+    """Probe-like scores in [0, 1] whose fit episodes all sit at 0 for the first steps (sigma = 0
+    there): one calibration episode a little above 0 early then made c_alpha explode (the band
+    ran at 5-25 over a [0, 1] score); with the floor the band stays near the scores' range, and
+    without it the test's premise holds (c is huge)."""
+    rng = np.random.default_rng(0)
+    n, T = 20, 60
+    S = np.clip(0.3 + 0.1 * rng.standard_normal((n, T)), 0, 1)
+    S[:, :10] = 0.0
+    cal = np.random.default_rng(1).permutation(n)[n // 2:]   # fit_band's own split (seed 1): the calibration half
+    S[cal[:3], 3] = 0.05                                # three of them barely above 0 early on
+    band = cf.fit_band(S, [0.1], fit_fraction=0.5, seed=1, smooth=1, min_episodes=3, sigma_floor=0.25)
+    top = band.threshold(0.1, T)
+    assert np.isfinite(top).all() and top.max() < 1.5, top.max()
+    tiny = cf.fit_band(S, [0.1], fit_fraction=0.5, seed=1, smooth=1, min_episodes=3, sigma_floor=1e-6)
+    assert tiny.c[0.1] > 100 * band.c[0.1]

@@ -90,30 +90,36 @@ def test_tab_conformal_through_the_paper_stage(study, tmp_path):
     (f,) = _paper("tab_conformal", {"conformal": [out.conformal], "labels": [str(study["labels"])]}, tmp_path, cfg)
     text = open(f).read()
     assert text.startswith("\\begin{table}[H]") and "\\bottomrule" in text and not re.search(r"\bnan\b", text)
-    assert "\\label{tab:conformal}" in text and "layer 1," in text          # deepest shown layer
-    assert "P95 controller" in text and "Band $\\alpha=0.05$" in text and "Band $\\alpha=0.2$" in text
-    assert "Logistic probe &" in text and "Mean direction &" in text
+    assert "\\label{tab:conformal}" in text
+    assert "P95 controller" in text and "Band $\\alpha=0.1$" in text          # conformal.figure_alpha
+    # every monitor and baseline, the deepest shown layer's activation monitors first
+    for name in ("Logistic probe (L1) &", "Mean direction (L1) &", "Step index $t$ &", "Task $\\times$ time prior &",
+                 "Robot motion (logistic) &", "Policy action (logistic) &"):
+        assert name in text, name
     tab = pd.read_parquet(out.conformal)
     r = tab[(tab.monitor == "logistic") & (tab.layer == 1) & (tab["shift"] == "occlusion")
             & (tab.method == "conformal") & (tab.alpha == 0.1)].iloc[0]
     cells = f"{r.tpr:.2f} & {r.tnr:.2f} & {r.bal_acc:.2f}"
     assert cells in text
-    assert f"{int(r.n_failed)} failed, {int(r.n_success)} successful" in text
+    assert f"({int(r.n_failed)} failed, {int(r.n_success)} successful" in text
     prov = json.loads(open(f + ".prov.json").read())
     assert prov["config"]["conformal"]["alphas"] == [0.05, 0.1, 0.2] and prov["row_shards"]["calibration rows"]
 
 
-def test_tab_conformal_prints_infinity_for_a_too_small_calibration_set():
+def test_tab_conformal_says_too_few_for_a_too_small_calibration_set():
     base = {"fold": "all", "monitor": "logistic", "layer": 3, "shift": "occlusion", "window": 15.0,
             "n_calibration": 4, "n_fit": 2, "n_cal": 2, "n_episodes": 10, "n_failed": 5, "n_success": 5,
             "early": 0.0, "det_time": np.nan, "lead_mean": np.nan, "percentile": np.nan, "threshold": np.nan}
     rows = [{**base, "method": "percentile", "alpha": np.nan, "percentile": 95.0, "threshold": 0.7, "c": np.nan,
              "tpr": 0.8, "tnr": 0.4, "bal_acc": 0.6, "det_time": 0.5},
             {**base, "method": "conformal", "alpha": 0.1, "c": np.inf, "tpr": 0.0, "tnr": 1.0, "bal_acc": 0.5}]
-    text = tables.tab_conformal(pd.DataFrame(rows), 3, "occlusion", 5, SPEC, {"occlusion": "Occlusion"})
-    assert "Band $\\alpha=0.1$ & $\\infty$ & 0.00 & 1.00 & 0.50 & -- & 0.00" in text
-    assert "P95 controller & -- & 0.80 & 0.40 & 0.60 & 0.50 & 0.00" in text
-    assert "Occlusion: 5 failed, 5 successful" in text and "$n=2$" in text
+    text = tables.tab_conformal(pd.DataFrame(rows), 3, "occlusion", 5, SPEC, 0.1, {"occlusion": "Occlusion"})
+    # the controller's TPR TNR bACC Det., then the band's c (too few: 2 < 9 for alpha 0.1) and its four
+    assert "Logistic probe (L3) & 0.80 & 0.40 & 0.60 & 0.50 & too few (2$<$9) & 0.00 & 1.00 & 0.50 & -- &" in text
+    assert "occlusion episodes (5 failed, 5 successful" in text and "$n=2$" in text and "infty" not in text
+    from earlywarn.analysis.conformal import conformal_rank, min_calibration
+    assert min_calibration(0.1) == 9 and min_calibration(0.05) == 19
+    assert conformal_rank(9, 0.1) == 9 and conformal_rank(8, 0.1) == 9
 
 
 def test_fig_score_traces_through_the_paper_stage(study, tmp_path):
@@ -141,7 +147,7 @@ def test_score_traces_figure_marks_tau_window_threshold_band_and_onsets(study, t
     out = _conformal_stage(study, tmp_path)
     tr = pd.read_parquet(out.traces)
     entries = dict(score_traces_figure(tr, "logistic", 1, 0.2, 5, [str(tmp_path / "f.png")], "occlusion"))
-    for label in ("Logistic probe score (L1)", "P95 threshold", "Failure step τ", "Label window [τ−5, τ]"):
+    for label in ("Logistic probe score (L1)", "P95 threshold", "Failure step τ", "Label window [τ−5, τ)"):
         assert label in entries, entries
     assert ("Conformal band (α=0.2)" in entries) == bool(np.isfinite(tr[tr.alpha == 0.2]["band"]).any())
     if tr[(tr.monitor == "logistic") & (tr.layer == 1)]["p95_onset"].any():

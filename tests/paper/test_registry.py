@@ -78,7 +78,8 @@ def test_a_registered_monitor_reaches_the_layer_table_and_the_figure(toy_monitor
     t = tables.tab_layer_performance(m, [0, 1], "occlusion", 5, "heldout")
     assert "Toy norm & AUROC" in t and "Logistic probe & AUROC" in t
     tr = tables.tab_transfer(m, 1, "occlusion", [], 5)
-    assert "\\multicolumn{2}{c}{Toy}" in tr and "\\cmidrule(l){7-8}" in tr
+    assert "\\multicolumn{2}{c}{Toy}" in tr and "\\cmidrule(lr){7-8}" in tr      # then the clocks' groups
+    assert "\\multicolumn{2}{c}{Task x time}" in tr
     entries = layer_figure(m, [0, 1], "occlusion", 5, [str(tmp_path / "f.png")])
     assert ("Toy norm", "^") in entries and ("Logistic probe", "s") in entries
     assert (tmp_path / "f.png").stat().st_size > 1000

@@ -191,10 +191,10 @@ def test_success_rates_round_half_up():
     assert latex.rate(0, 0) == "--"
 
 
-def _boot_rows(kind, layer, auroc, episode_auroc, variant_rows=("failed", "episode")):
+def _boot_rows(kind, layer, auroc, episode_auroc, variant_rows=("failed", "early", "tm1.00")):
     out = []
     for variant in variant_rows:
-        a = auroc if variant == "failed" else episode_auroc
+        a = auroc if variant == "failed" else (episode_auroc if variant == "tm1.00" else 0.5)
         out.append({"protocol": "heldout", "monitor": kind, "layer": layer, "shift": "occlusion", "variant": variant,
                     "group": "episodes", "group_value": "all", "n_episodes": 12 if variant == "failed" else 20,
                     "auroc": a, "auroc_lo": a - 0.05, "auroc_hi": min(a + 0.05, 1.0), "auprc": 0.3, "auprc_lo": 0.2,
@@ -216,7 +216,9 @@ def test_tab_baselines_lists_every_monitor_with_intervals_and_dashes():
         "Mean direction", "Logistic probe", "SAFE-style MLP", "Outcome-only contrastive",
         "Robot state + time (logistic)", "Input image (logistic)", "Action disagreement"]
     assert all(" & layer 2 & " in b for b in body[:4]) and "layer 1" not in t      # only baselines.layers
-    assert body[1].endswith("0.700 [0.650, 0.750] & 0.300 [0.200, 0.400] & 0.800 [0.750, 0.850] \\\\")
-    assert body[4].endswith("& -- \\\\")                       # undefined episode AUROC
+    # step AUROC, AUPRC, early and time-matched (q = 1) ROC-AUC
+    assert body[1].endswith("0.700 [0.650, 0.750] & 0.300 [0.200, 0.400] & 0.500 [0.450, 0.550] & "
+                            "0.800 [0.750, 0.850] \\\\")
+    assert body[4].endswith("& -- \\\\")                       # undefined time-matched AUROC
     assert "$\\tau$ window" in body[1] and "outcome only" in body[3] and "outcome (to $\\tau$)" in body[2]
     assert "12 failed episodes" in t and "all 20 episodes" in t and "SAFE-style MLP is scored max-so-far" in t

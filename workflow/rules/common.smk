@@ -113,7 +113,7 @@ FIT_KEYS = fit_config_keys()
 WARNING_KEYS = [f"warnings.{k}" for k in ("percentile", "consecutive", "active_steps", "cooldown", "window_factor")]
 # config keys that reach the conformal stage (the figure-only conformal.monitor/figure_alpha do not)
 CONFORMAL_KEYS = ["labels.horizon_k", "fit.shift"] + WARNING_KEYS + [
-    f"conformal.{k}" for k in ("alphas", "fit_fraction", "seed", "smooth", "min_episodes", "examples")]
+    f"conformal.{k}" for k in ("alphas", "fit_fraction", "seed", "smooth", "min_episodes", "sigma_floor", "examples")]
 
 
 # ---- shards and collections ----------------------------------------------------------------

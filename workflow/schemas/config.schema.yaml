@@ -825,6 +825,13 @@ properties:
         type: integer
         minimum: 1
         default: 5
+      sigma_floor:
+        description: >-
+          sigma(t) is floored at this times the standard deviation of every fit-part score (a step
+          where the few fit episodes agree cannot make the standardised score explode)
+        type: number
+        exclusiveMinimum: 0
+        default: 0.25
       examples:
         description: failed and successful held-out episodes (each) drawn in fig_score_traces
         type: integer

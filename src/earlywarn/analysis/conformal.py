@@ -12,11 +12,14 @@ J. Multivariate Anal. 189), in the one-sided form used for robot failure detecti
 2. on the fit part: the mean μ(t) and standard deviation σ(t) (the modulation function) of the
    per-step score at each step t, over the episodes still running at t; optionally smoothed by
    a centred moving average of ``smooth`` steps; where fewer than ``min_episodes`` fit episodes
-   run (past the longest ones) μ and σ hold their last defined value; σ is floored at a small
-   positive value;
+   run (past the longest ones) μ and σ hold their last defined value; σ(t) is floored at
+   ``sigma_floor`` times the spread (standard deviation) of all the fit part's scores, so that a
+   step where the few fit episodes happen to agree cannot blow the standardised score up (with
+   no floor the band ran at 5–25 over a probe score in [0, 1]);
 3. on the calibration part (n episodes): the nonconformity of episode i is
    R_i = max_t (s_i(t) − μ(t)) / σ(t) over its kept steps, and for each α
-   c_α = the ⌈(n + 1)(1 − α)⌉-th smallest R_i (+∞ when that rank exceeds n);
+   c_α = the ⌈(n + 1)(1 − α)⌉-th smallest R_i (+∞ when that rank exceeds n: fewer than
+   :func:`min_calibration` episodes cannot calibrate that α, and the tables say so);
 4. the band is b_α(t) = μ(t) + c_α σ(t); an episode is *flagged* at the first step whose score
    is > b_α(t) (strictly; NaN never crosses).
 
@@ -69,6 +72,14 @@ def conformal_rank(n: int, alpha: float) -> int:
         raise ValueError(f"conformal: alpha = {alpha} must lie in (0, 1)")
     a = Fraction(str(float(alpha)))
     return int(math.ceil((int(n) + 1) * (1 - a)))
+
+
+def min_calibration(alpha: float) -> int:
+    """The fewest calibration episodes n for which c_α is finite (⌈(n + 1)(1 − α)⌉ ≤ n)."""
+    n = 1
+    while conformal_rank(n, alpha) > n:
+        n += 1
+    return n
 
 
 def conformal_quantile(scores: np.ndarray, alpha: float) -> float:
@@ -182,7 +193,7 @@ class Band:
 
 
 def fit_band(S: np.ndarray, alphas: Iterable[float], fit_fraction: float = 0.5, seed: int = 0,
-             smooth: int = 9, min_episodes: int = 5) -> Band:
+             smooth: int = 9, min_episodes: int = 5, sigma_floor: float = 0.25) -> Band:
     """Fit the band on successful calibration episodes.
 
     Parameters
@@ -194,6 +205,7 @@ def fit_band(S: np.ndarray, alphas: Iterable[float], fit_fraction: float = 0.5, 
     smooth : window (steps) of the centred moving average applied to μ and σ (1: none).
     min_episodes : μ(t), σ(t) need this many fit episodes running at t (capped at the fit
         part's size); elsewhere they hold their last value.
+    sigma_floor : σ(t) ≥ this × the standard deviation of every score of the fit part.
 
     Returns
     -------
@@ -215,8 +227,8 @@ def fit_band(S: np.ndarray, alphas: Iterable[float], fit_fraction: float = 0.5, 
         sd = np.where(alive >= need, np.nanstd(F, axis=0), np.nan)
     mu, sd = _moving_average(mu, smooth), _moving_average(sd, smooth)
     mu, sd = _hold_last(mu), _hold_last(sd)
-    pos = sd[np.isfinite(sd) & (sd > 0)]
-    floor = 1e-3 * float(np.median(pos)) if len(pos) else 1.0
+    spread = float(np.nanstd(F)) if np.isfinite(F).any() else 0.0
+    floor = float(sigma_floor) * spread if spread > 0 else 1.0
     sd = np.where(np.isfinite(sd), np.maximum(sd, floor), np.nan)
     band = Band(mu, sd, {}, n_fit, n - n_fit)
     R = band.nonconformity(C)
@@ -273,11 +285,11 @@ def p95_first_onsets(S: np.ndarray, threshold: float, consecutive: int = 2, acti
     return first, acts, ons
 
 
-def _fold_bands(fs: pd.DataFrame, col: str, alphas, fit_fraction, seed, smooth, min_episodes):
+def _fold_bands(fs: pd.DataFrame, col: str, alphas, fit_fraction, seed, smooth, min_episodes, sigma_floor):
     cal = fs[(fs["partition"] == "calibrate") & (fs["shift"] == "clean")]
     succ = cal[cal["success"].astype(bool)]
     _, S = episode_matrix(succ, col)
-    return cal, fit_band(S, alphas, fit_fraction, seed, smooth, min_episodes)
+    return cal, fit_band(S, alphas, fit_fraction, seed, smooth, min_episodes, sigma_floor)
 
 
 def check_disjoint(fs: pd.DataFrame, fold: str) -> None:
@@ -293,7 +305,7 @@ def conformal_table(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]
                     alphas: Sequence[float] = (0.05, 0.1, 0.2), percentile: float = 95,
                     consecutive: int = 2, active_steps: int = 3, cooldown: int = 5,
                     window_factor: float = 3, fit_fraction: float = 0.5, seed: int = 0,
-                    smooth: int = 9, min_episodes: int = 5) -> pd.DataFrame:
+                    smooth: int = 9, min_episodes: int = 5, sigma_floor: float = 0.25) -> pd.DataFrame:
     """The conformal band and the percentile controller side by side, on every evaluate shift.
 
     For each fold and monitor column: the band (:func:`fit_band`) from the fold's successful
@@ -315,7 +327,7 @@ def conformal_table(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]
         check_disjoint(fs, fold)
         ev = fs[fs["partition"] == "evaluate"]
         for kind, layer, col in columns:
-            cal, band = _fold_bands(fs, col, alphas, fit_fraction, seed, smooth, min_episodes)
+            cal, band = _fold_bands(fs, col, alphas, fit_fraction, seed, smooth, min_episodes, sigma_floor)
             theta = calibrate_threshold(cal[col].to_numpy(), percentile)
             n_calib = int(cal.loc[cal["success"].astype(bool), "episode_id"].nunique())
             for shift in sorted(set(ev["shift"])):
@@ -359,7 +371,7 @@ def example_traces(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]]
                    alphas: Sequence[float] = (0.05, 0.1, 0.2), percentile: float = 95,
                    consecutive: int = 2, active_steps: int = 3, cooldown: int = 5,
                    fit_fraction: float = 0.5, seed: int = 0, smooth: int = 9,
-                   min_episodes: int = 5) -> pd.DataFrame:
+                   min_episodes: int = 5, sigma_floor: float = 0.25) -> pd.DataFrame:
     """Per-step scores of a few evaluate episodes of ``shift`` (:func:`pick_examples`, per
     fold) with the percentile threshold, its replayed warning state and onsets, and the band
     and first flag at every α: one row per (fold, episode, t, monitor column, α), columns
@@ -376,7 +388,7 @@ def example_traces(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]]
         eps = eps.set_index("episode_id").loc[ids].reset_index()
         sub = ev[ev["episode_id"].astype(str).isin(ids)]
         for kind, layer, col in columns:
-            cal, band = _fold_bands(fs, col, alphas, fit_fraction, seed, smooth, min_episodes)
+            cal, band = _fold_bands(fs, col, alphas, fit_fraction, seed, smooth, min_episodes, sigma_floor)
             theta = calibrate_threshold(cal[col].to_numpy(), percentile)
             _, S = episode_matrix(sub, col, ids)
             if np.isfinite(theta):

@@ -8,7 +8,12 @@ Dashed line: action disagreement (drawn only when defined); dotted: chance (0.5 
 positive prevalence for AUPRC). Undefined points are left out. One shared legend sits below the
 panels. Uses the pooled fold when there are several folds. With a held-out bootstrap table the
 held-out estimates sit beside each layer's points (open markers, right of the filled ones) with
-their bootstrap interval as a vertical bar.
+their bootstrap interval as a vertical bar, and the held-out task × time prior (a clock that reads
+no observation) is a grey reference band: its estimate (line) and interval (shaded).
+
+Time-matched figure (:func:`time_matched_figure`): held-out ROC-AUC against the time quantile q
+(every episode scored by its running maximum up to t_q), one line per monitor with its bootstrap
+interval shaded, chance at 0.5.
 
 Score-trace figure (:func:`score_traces_figure`): small multiples of the per-step score of a few
 failed (top row) and successful (bottom row) held-out episodes, with the percentile threshold,
@@ -118,6 +123,16 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
                     ax.plot(np.r_[xs, xs], np.r_[lo[both], hi[both]], "_", ms=5, mew=1.0, color=cls.color, zorder=2)
                 ax.plot(x[ok] + dx, v[ok], cls.marker, ms=5.5, color=cls.color, mfc="white", mew=1.3, zorder=3)
                 bounds += [lo, hi, v]
+        if b is not None:
+            clock = b[(b["monitor"] == "taskclock") & (b["layer"] == -1)]
+            if len(clock) and np.isfinite(clock[metric].iloc[0]):
+                v, lo, hi = (float(clock[c].iloc[0]) for c in (metric, f"{metric}_lo", f"{metric}_hi"))
+                if np.isfinite(lo) and np.isfinite(hi):
+                    ax.axhspan(lo, hi, color="#9e9e9e", alpha=0.18, lw=0, zorder=0)
+                    bounds += [np.array([lo, hi])]
+                clock_name = MONITORS["taskclock"].name.replace("$\\times$", "x")
+                ax.axhline(v, color="#7a7a7a", lw=1.1, zorder=1, label=f"{clock_name}, {_proto(boot_protocol)}")
+                bounds += [np.array([v])]
         allv = np.concatenate(bounds)
         if len(dis) and np.isfinite(dis[metric].iloc[0]):
             v = float(dis[metric].iloc[0])
@@ -188,7 +203,9 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
     episodes in the top row, successful ones below (first fold). Each panel: the score, the
     P``percentile`` threshold (dashed) and its warning onsets (triangles), the band at ``alpha``
     (dash-dot; a legend note when it is infinite) and its first crossing (star), τ (vertical line) and
-    the label window [τ − K, τ] (shaded). Returns the legend's (label, marker) entries."""
+    the label window [τ − K, τ) (shaded). The y-axis is the score's own range (the threshold
+    included): a band above it runs along the top edge, with a legend note. Returns the
+    legend's (label, marker) entries."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -216,6 +233,12 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
         if label not in handles:
             handles[label] = h
 
+    ys = np.r_[tr["score"].to_numpy(float), tr["p95"].to_numpy(float)] if len(tr) else np.zeros(0)
+    ys = ys[np.isfinite(ys)]
+    span = (float(ys.min()), float(ys.max())) if len(ys) else (0.0, 1.0)
+    pad = 0.08 * (span[1] - span[0] or 1.0)
+    ylim = (span[0] - pad, span[1] + 2 * pad)
+
     for r, success in enumerate(rows):
         for c in range(ncol):
             ax = axes[r, c]
@@ -226,7 +249,7 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
             t, s = g["t"].to_numpy(float), g["score"].to_numpy(float)
             tau = float(g["tau"].iloc[0])
             if not success and np.isfinite(tau):
-                keep(ax.axvspan(tau - K, tau, color=TAU_COLOR, alpha=0.10, lw=0, zorder=0), f"Label window [τ−{K}, τ]")
+                keep(ax.axvspan(tau - K, tau, color=TAU_COLOR, alpha=0.10, lw=0, zorder=0), f"Label window [τ−{K}, τ)")
                 keep(ax.axvline(tau, color=TAU_COLOR, lw=1.2, zorder=1), "Failure step τ")
             keep(ax.plot(t, s, color=color, lw=1.1, zorder=3)[0], f"{name} score (L{layer})")
             theta = float(g["p95"].iloc[0])
@@ -235,7 +258,13 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
                      f"P{percentile:g} threshold")
             band = g["band"].to_numpy(float)
             if np.isfinite(band).any():
-                keep(ax.plot(t, band, color=BAND_COLOR, ls="-.", lw=1.2, zorder=2)[0], f"Conformal band (α={alpha:g})")
+                keep(ax.plot(t, np.minimum(band, ylim[1]), color=BAND_COLOR, ls="-.", lw=1.2, zorder=2)[0],
+                     f"Conformal band (α={alpha:g})")
+                if np.nanmax(band) > ylim[1]:
+                    from matplotlib.lines import Line2D
+
+                    keep(Line2D([], [], color=BAND_COLOR, ls="-.", lw=1.2, alpha=0.5),
+                         "Band above the scores' range where it runs along the top edge")
             elif np.isinf(band).any():                 # too few calibration episodes: a legend note
                 from matplotlib.lines import Line2D
 
@@ -258,6 +287,7 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
                 ax.set_ylabel("Score", fontsize=8)
             ax.grid(axis="y", color="#eeeeee", lw=0.6, zorder=0)
             ax.set_axisbelow(True)
+            ax.set_ylim(*ylim)
     labels = list(handles)
     if labels:
         fig.legend([handles[k] for k in labels], labels, loc="outside lower center", ncol=min(len(labels), 3),
@@ -274,3 +304,52 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
         return str(h.get_marker()) if hasattr(h, "get_marker") else "None"
 
     return [(k, marker(handles[k])) for k in labels]
+
+
+@_styled(**{"font.size": 8})
+def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], shift: str,
+                        outputs: Sequence[str]) -> None:
+    """ROC-AUC against the time quantile q (``tm0.10`` … ``tm1.00`` of the bootstrap table) of
+    every (monitor, layer) in ``kinds``: a line per monitor, its interval shaded; chance dotted;
+    the early-detection point (q = 0.25) marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from earlywarn.analysis.evaluate import QUANTILES
+
+    src = boot[(boot["group"] == "episodes") & (boot["shift"] == shift)]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
+    qs = np.asarray(QUANTILES)
+    for kind, layer in kinds:
+        cls = MONITORS.get(kind)
+        color = cls.color if cls is not None else DISAGREEMENT_COLOR
+        name = (cls.name if cls is not None else TRACE_SCORES.get(kind, kind)).replace("$\\times$", "x").replace("$t$", "t")
+        r = src[(src["monitor"] == kind) & (src["layer"] == layer)].set_index("variant")
+        v = np.array([float(r.loc[f"tm{q:.2f}", "auroc"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
+        lo = np.array([float(r.loc[f"tm{q:.2f}", "auroc_lo"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
+        hi = np.array([float(r.loc[f"tm{q:.2f}", "auroc_hi"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
+        if not np.isfinite(v).any():
+            continue
+        ls = "--" if cls is not None and cls.role in ("clock", "observation") else "-"
+        ax.plot(qs, v, ls, marker=cls.marker if cls is not None else ".", ms=4, lw=1.3, color=color,
+                label=name + (f" (L{layer})" if layer >= 0 else ""))
+        ok = np.isfinite(lo) & np.isfinite(hi)
+        if ok.any():
+            ax.fill_between(qs[ok], lo[ok], hi[ok], color=color, alpha=0.10, lw=0)
+        if "early" in r.index and np.isfinite(r.loc["early", "auroc"]):
+            ax.plot([0.25], [float(r.loc["early", "auroc"])], "o", ms=4, mfc="white", color=color)
+    ax.axhline(0.5, ls=":", lw=1.0, color="#888888", label="Chance")
+    ax.axvline(0.25, ls=":", lw=0.8, color="#bbbbbb")
+    ax.annotate("early (q = 0.25)", (0.25, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -10),
+                textcoords="offset points", fontsize=7, color="#777777")
+    ax.set_xlim(0.05, 1.02)
+    ax.set_ylim(0.0, 1.0)
+    ax.set_xlabel("time quantile q  (scores up to round((T_min - 1) q))", fontsize=8)
+    ax.set_ylabel("ROC-AUC, failed vs successful episodes", fontsize=8)
+    ax.grid(axis="y", color="#e6e6e6", lw=0.8)
+    ax.set_title(f"Time-matched ROC-AUC, held-out {shift} episodes", fontsize=9)
+    ax.legend(fontsize=6.5, ncol=2, loc="lower right", frameon=False)
+    _save(fig, outputs)
+    plt.close(fig)

@@ -237,9 +237,11 @@ def _layer_performance_heldout(ctx: Context) -> str:
 def _transfer(ctx: Context) -> str:
     m, labels = ctx.frame("metrics"), ctx.frame("labels")
     others = list(ctx.cfg["evaluate"]["transfer_shifts"])
+    spec = ctx.spec("sweep")
     for s in [ctx.fit_shift] + others:
-        ctx.sources[tables.shift_label(ctx.shifts, s)] = tables.shards_of(labels, ctx.spec()["evaluate"], [s])
-    return tables.tab_transfer(m, ctx.transfer_layer(ctx.layers(m)), ctx.fit_shift, others, ctx.K, ctx.shifts)
+        ctx.sources[tables.shift_label(ctx.shifts, s)] = tables.shards_of(labels, spec["evaluate"], [s])
+    return tables.tab_transfer(m, ctx.transfer_layer(ctx.layers(m)), ctx.fit_shift, others, ctx.K, ctx.shifts,
+                               evaluate=f"{spec['evaluate']} ({ctx.protocol('sweep').replace('_', '-')})")
 
 
 def _clean_warning(ctx: Context) -> str:
@@ -287,6 +289,41 @@ def _baselines(ctx: Context) -> str:
                                 running_max=running)
 
 
+def _paired(ctx: Context) -> str:
+    p, labels = ctx.frame("paired"), ctx.frame("labels")
+    spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
+    ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
+    return tables.tab_paired(p, ctx.fit_shift, ctx.K, spec, b["level"], b["draws"], b["resample"], ctx.shifts)
+
+
+def _time_matched(ctx: Context) -> str:
+    boot, labels = ctx.frame("bootstrap"), ctx.frame("labels")
+    spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
+    ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
+    layer = ctx.transfer_layer(ctx.layers(boot))
+    return tables.tab_time_matched(boot, layer, ctx.fit_shift, spec, b["level"], b["draws"], ctx.shifts)
+
+
+def _time_matched_figure(ctx: Context) -> None:
+    from earlywarn.paper.figures import time_matched_figure
+
+    boot, labels = ctx.frame("bootstrap"), ctx.frame("labels")
+    ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec("heldout")["evaluate"], [ctx.fit_shift])
+    layer = ctx.transfer_layer(ctx.layers(boot))
+    time_matched_figure(boot, tables.time_matched_kinds(boot, layer), tables.shift_label(ctx.shifts, ctx.fit_shift).lower(),
+                        ctx.outputs)
+
+
+def _task_holdout(ctx: Context) -> str:
+    m, labels = ctx.frame("metrics"), ctx.frame("labels")
+    conf = ctx.frame("conformal") if ctx.inputs.get("conformal") else None
+    spec = ctx.spec("task_holdout")
+    ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
+    layer = ctx.transfer_layer(ctx.layers(m))
+    return tables.tab_task_holdout(m, conf, layer, ctx.fit_shift, spec, float(ctx.cfg["conformal"]["figure_alpha"]),
+                                   ctx.shifts)
+
+
 def _layer_figure(ctx: Context) -> None:
     m = ctx.frame("metrics")
     boot = None
@@ -304,7 +341,8 @@ def _conformal(ctx: Context) -> str:
     ctx.sources["evaluation rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift, "clean"])
     ctx.sources["calibration rows"] = tables.shards_of(labels, spec["calibrate"], ["clean"])
     layer = ctx.transfer_layer(ctx.layers(conf))
-    return tables.tab_conformal(conf, layer, ctx.fit_shift, ctx.K, spec, ctx.shifts)
+    return tables.tab_conformal(conf, layer, ctx.fit_shift, ctx.K, spec, float(ctx.cfg["conformal"]["figure_alpha"]),
+                                ctx.shifts)
 
 
 def _score_traces(ctx: Context) -> None:
@@ -334,7 +372,7 @@ register_output("tab_detectors", _detectors, EVENTS_ALL, keys=DETECTOR_KEYS)
 register_output("episodes", _episodes, EVENTS_ALL, keys=DETECTOR_KEYS, exts=("csv",))
 register_output("tab_layer_performance", _layer_performance,
                 {"metrics": METRICS, "labels": PAPER_LABELS, "monitors": Input("monitors")})
-register_output("tab_transfer", _transfer, {"metrics": METRICS, "labels": PAPER_LABELS},
+register_output("tab_transfer", _transfer, {"metrics": Input("metrics", "sweep"), "labels": Input("labels", "sweep")},
                 keys=("paper.transfer_layer", "evaluate.transfer_shifts"))
 register_output("tab_clean_warning", _clean_warning,
                 {"metrics": METRICS, "warnings": Input("warnings"), "labels": PAPER_LABELS,
@@ -349,6 +387,21 @@ register_output("tab_k_sweep", _k_sweep,
 register_output("tab_baselines", _baselines,
                 {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout")},
                 keys=("bootstrap", "baselines.layers"), when=lambda cfg: "heldout" in cfg["protocols"])
+register_output("tab_paired", _paired,
+                {"paired": Input("paired", "heldout"), "labels": Input("labels", "heldout")},
+                keys=("bootstrap",), when=lambda cfg: "heldout" in cfg["protocols"])
+register_output("tab_time_matched", _time_matched,
+                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout")},
+                keys=("bootstrap", "paper.transfer_layer"), when=lambda cfg: "heldout" in cfg["protocols"])
+register_output("fig_time_matched", _time_matched_figure,
+                {"bootstrap": Input("bootstrap", "heldout"), "labels": Input("labels", "heldout")},
+                keys=("bootstrap", "paper.transfer_layer"), exts=("pdf", "png"),
+                when=lambda cfg: "heldout" in cfg["protocols"])
+register_output("tab_task_holdout", _task_holdout,
+                {"metrics": Input("metrics", "task_holdout"), "labels": Input("labels", "task_holdout"),
+                 "conformal": Input("conformal", "task_holdout")},
+                keys=("paper.transfer_layer", "conformal.figure_alpha"),
+                when=lambda cfg: "task_holdout" in cfg["protocols"])
 register_output("fig_layer_performance", _layer_figure,
                 {"metrics": METRICS, "labels": PAPER_LABELS,
                  "bootstrap": Input("bootstrap", "heldout", optional=True),
@@ -359,7 +412,8 @@ HELDOUT = lambda cfg: "heldout" in cfg["protocols"]      # noqa: E731
 # writers read (conformal.monitor and figure_alpha reach only the figure, not the stage)
 register_output("tab_conformal", _conformal,
                 {"conformal": Input("conformal", "heldout"), "labels": Input("labels", "heldout")},
-                keys=("conformal.alphas", "warnings.percentile", "warnings.window_factor", "paper.transfer_layer"),
+                keys=("conformal.alphas", "conformal.figure_alpha", "warnings.percentile", "warnings.window_factor",
+                      "paper.transfer_layer"),
                 when=HELDOUT)
 register_output("fig_score_traces", _score_traces,
                 {"traces": Input("conformal_traces", "heldout"), "conformal": Input("conformal", "heldout"),

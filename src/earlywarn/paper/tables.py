@@ -45,6 +45,12 @@ def kinds_in(df: pd.DataFrame | None, sweep_only: bool = True) -> list[str]:
     return sweep_kinds(kinds) if sweep_only else kinds
 
 
+def clock_kinds(df: pd.DataFrame | None) -> list[str]:
+    """The clock baselines (role ``clock``: the step index, the task x time prior) with rows in
+    ``df``, in registry order: the reference every ranking table sets its monitors beside."""
+    return [k for k in kinds_in(df, sweep_only=False) if MONITORS[k].role == "clock"]
+
+
 def group_header(titles: Sequence[str], first: int, sub: Sequence[str], lead: str = "& ",
                  trail: str = "", open_last: bool = True) -> list[str]:
     """Two header lines: one ``\\multicolumn`` per title over ``len(sub)`` columns starting at
@@ -261,6 +267,7 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
     elif "fold" in src.columns:
         where["fold"] = main_fold(src)
     kinds = kinds_in(src)
+    clocks = clock_kinds(src)
 
     def cell(kind, layer, metric):
         r = row(src, monitor=kind, layer=layer, **where)
@@ -284,6 +291,9 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
         caption = (f"Ranking over steps from failed {shift_label(shifts, shift).lower()} episodes "
                    f"(protocol {protocol.replace('_', '-')}; one horizon $K={K}$ for fitting and evaluation; "
                    f"{n_fail if n_fail is not None else '--'} failed episodes). Prevalence is AUPRC's chance level.")
+    if clocks:
+        caption += (" The clocks (" + ", ".join(MONITORS[k].name for k in clocks) + ") read no observation: a "
+                    "monitor that does not beat them ranks by when failures happen, not by what it sees.")
     caption += offset_note(cosines, layers, shift, shifts)
     if len(layers) <= MAX_LAYER_COLUMNS:
         body = ["Monitor & Metric & " + " & ".join(f"Layer {l}" for l in layers) + " \\\\", "\\midrule"]
@@ -299,6 +309,10 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
         for metric in ("auroc", "auprc"):
             body.append(f"{TRACE_SCORES[DISAGREEMENT] if metric == 'auroc' else ''} & {metric.upper()} & "
                         f"\\multicolumn{{{len(layers)}}}{{c}}{{{dcell(metric)}}} \\\\")
+        for kind in clocks:
+            for metric in ("auroc", "auprc"):
+                body.append(f"{MONITORS[kind].name if metric == 'auroc' else ''} & {metric.upper()} & "
+                            f"\\multicolumn{{{len(layers)}}}{{c}}{{{cell(kind, -1, metric)}}} \\\\")
         colspec = "@{}ll" + "c" * len(layers) + "@{}"
     else:
         body = group_header([MONITORS[k].short for k in kinds], 2, ("AUROC", "AUPRC"), trail=" &",
@@ -310,30 +324,34 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
         body.append("\\midrule")
         half = " & ".join(f"\\multicolumn{{{len(kinds)}}}{{c}}{{{dcell(m)}}}" for m in ("auroc", "auprc"))
         body.append(f"Action disagr. & {half} & \\\\")
+        for kind in clocks:
+            half = " & ".join(f"\\multicolumn{{{len(kinds)}}}{{c}}{{{cell(kind, -1, m)}}}" for m in ("auroc", "auprc"))
+            body.append(f"{MONITORS[kind].short} & {half} & \\\\")
         colspec = "@{}l" + "c" * (2 * len(kinds) + 1) + "@{}"
     return table(caption, label, colspec, body, size="\\small" if boot is None else "\\scriptsize",
                  tabcolsep="3pt" if boot is not None else None)
 
 
 def tab_transfer(metrics: pd.DataFrame, layer: int, fit_shift: str, others: Sequence[str], K: int,
-                 shifts: Mapping[str, str] | None = None) -> str:
+                 shifts: Mapping[str, str] | None = None, evaluate: str | None = None) -> str:
     """Fit-shift and transfer-shift AUROC/AUPRC of the ``layer`` monitors, failed episodes
     (main) and with successful episodes added (second variant)."""
     fold = main_fold(metrics)
-    kinds = kinds_in(metrics)
+    kinds = [(k, layer) for k in kinds_in(metrics)] + [(k, -1) for k in clock_kinds(metrics)]
     ncol = 2 + 2 * len(kinds)
-    body = group_header([MONITORS[k].short for k in kinds], 3, ("AUROC", "AUPRC"), lead="& & ")
+    body = group_header([MONITORS[k].short for k, _ in kinds], 3, ("AUROC", "AUPRC"), lead="& & ")
     body.append("Shift & Prev. & " + " & ".join("AUROC & AUPRC" for _ in kinds) + " \\\\")
     for variant, title in (("failed", "Failed episodes"), ("with_successes", "Failed and successful episodes")):
         body += ["\\midrule", f"\\multicolumn{{{ncol}}}{{@{{}}l}}{{\\emph{{{title}}}}} \\\\"]
         for s in [fit_shift] + [x for x in others if x != fit_shift]:
             name = f"{shift_label(shifts, s)} fit" if s == fit_shift else shift_label(shifts, s)
-            rs = [row(metrics, fold=fold, monitor=k, layer=layer, shift=s, variant=variant) for k in kinds]
+            rs = [row(metrics, fold=fold, monitor=k, layer=lk, shift=s, variant=variant) for k, lk in kinds]
             prev = fmt(val(rs[-1], "prevalence")) if rs else "--"
             cells = " & ".join(f"{fmt(val(r, 'auroc'))} & {fmt(val(r, 'auprc'))}" for r in rs)
             body.append(f"{name} & {prev} & {cells} \\\\")
     cap = (f"Transfer of the layer-{layer} monitors fitted on {shift_label(shifts, fit_shift).lower()} "
-           f"to other shifts without refitting ($K={K}$). A dash marks an undefined metric "
+           f"to other shifts without refitting ($K={K}$){', evaluated on ' + evaluate if evaluate else ''}, beside "
+           "the clocks fitted on the same episodes. A dash marks an undefined metric "
            "(no failed episode, or only one class).")
     return table(cap, "tab:transfer", "@{}l" + "c" * (ncol - 1) + "@{}", body, size="\\footnotesize",
                  tabcolsep="2.6pt")
@@ -455,10 +473,10 @@ def tab_k_sweep(metrics_by_k: Mapping[int, pd.DataFrame], layer: int, shift: str
 def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int, spec: Mapping[str, str],
                   level: float, draws: int, shifts: Mapping[str, str] | None = None,
                   running_max: Sequence[str] = ()) -> str:
-    """Every monitor and baseline held out, on failed ``shift`` episodes: step-level AUROC and
-    AUPRC (labelled steps of failed episodes, the main variant) and the episode-level ROC-AUC
-    (failed vs successful episodes, each scored by its maximum step score up to τ), each with
-    its episode-bootstrap interval from ``boot`` (the bootstrap table, ``group = "episodes"``).
+    """Every monitor and baseline held out, on ``shift`` episodes: step-level AUROC and AUPRC
+    (labelled steps of failed episodes, the main variant) and the time-matched ROC-AUC at q = 0.25
+    (early) and q = 1 (failed and successful episodes scored at the same step), each with its
+    bootstrap interval from ``boot`` (the bootstrap table, ``group = "episodes"``).
 
     Rows: every registered layer monitor at each layer of ``layers`` (those of
     ``baselines.layers``), then the observation monitors, then the trace scores (action
@@ -470,12 +488,12 @@ def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int,
 
     def cells(kind, layer):
         out = []
-        for variant, metric in (("failed", "auroc"), ("failed", "auprc"), ("episode", "auroc")):
+        for variant, metric in (("failed", "auroc"), ("failed", "auprc"), ("early", "auroc"), ("tm1.00", "auroc")):
             r = row(src, monitor=kind, layer=layer, shift=shift, variant=variant)
             out.append(interval(val(r, metric), val(r, f"{metric}_lo"), val(r, f"{metric}_hi")))
         return " & ".join(out)
 
-    body = ["Monitor & Reads & Learns from & AUROC & AUPRC & Episode ROC-AUC \\\\", "\\midrule"]
+    body = ["Monitor & Reads & Learns from & AUROC & AUPRC & Early ROC-AUC & ROC-AUC $q{=}1$ \\\\", "\\midrule"]
     for j, l in enumerate(layers):
         if j:
             body.append("\\addlinespace")
@@ -493,84 +511,242 @@ def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int,
     if dis:
         body.append(f"{TRACE_SCORES[DISAGREEMENT]} & policy samples & none & {cells(DISAGREEMENT, -1)} \\\\")
     first = row(src, shift=shift, variant="failed")
-    ep = row(src, shift=shift, variant="episode")
+    ep = row(src, shift=shift, variant="tm1.00")
     n_fail, n_eps = val(first, "n_episodes"), val(ep, "n_episodes")
     cap = (f"Every monitor and baseline held out on {shift_label(shifts, shift).lower()} episodes: fit on collection "
            f"{spec['fit']}, evaluation on {spec['evaluate']} (disjoint resets and seeds; $K={K}$). AUROC and "
            f"AUPRC rank the labelled steps of the {n_fail if n_fail is not None else '--'} failed episodes; the "
-           f"episode-level ROC-AUC ranks all {n_eps if n_eps is not None else '--'} episodes (failed vs successful), "
-           "each scored by its highest step score up to $\\tau$ (never after it). ``Learns from'': the $\\tau$ "
-           "window (labelled steps), the episode outcome with steps up to $\\tau$, or the outcome only (every step, "
-           "no $\\tau$).")
+           f"time-matched ROC-AUC ranks all {n_eps if n_eps is not None else '--'} episodes (failed vs successful), "
+           "each scored by its running maximum up to $t_q = \\mathrm{round}((T_{\\min}-1)\\,q)$ (early: $q = 0.25$; "
+           "$T_{\\min}$: the task's shortest successful fitting episode), so that both outcomes are compared at the "
+           "same step. ``Learns from'': the $\\tau$ window (labelled steps), the episode outcome with steps up to "
+           "$\\tau$, the outcome only (every step, no $\\tau$), or the window's prior over task and time.")
     if running_max:
         cap += (f" {', '.join(running_max)} {'is' if len(running_max) == 1 else 'are'} scored max-so-far, which "
                 "can only rise within an episode and so favours late steps in step-level AUROC.")
     cap += (" Brackets: "
-           f"{100 * level:.0f}\\% episode-bootstrap intervals ({draws} draws); a dash marks an undefined value.")
-    return table(cap, "tab:baselines", "@{}lllccc@{}", body, size="\\scriptsize", tabcolsep="3pt")
+           f"{100 * level:.0f}\\% bootstrap intervals ({draws} draws, tasks then episodes); a dash marks an undefined value.")
+    return table(cap, "tab:baselines", "@{}lllcccc@{}", body, size="\\scriptsize", tabcolsep="2.5pt")
 
 
-def _c_cell(c) -> str:
-    """The band's multiplier c_α: ``$\\infty$`` when too few calibration episodes, ``--`` if undefined."""
+def _c_cell(c, n_cal=None, alpha=None) -> str:
+    """The band's multiplier c_α; where it is +∞ (too few calibration episodes for that α) the
+    cell says how many it has and needs; ``--`` if undefined."""
     try:
         if float(c) == float("inf"):
-            return "$\\infty$"
+            from earlywarn.analysis.conformal import min_calibration
+            need = min_calibration(float(alpha)) if alpha is not None else None
+            return f"too few ({int(n_cal)}$<${need})" if n_cal is not None and need else "too few"
     except (TypeError, ValueError):
         pass
     return fmt(c, 2)
 
 
 def tab_conformal(conformal: pd.DataFrame, layer: int, fit_shift: str, K: int, spec: Mapping[str, str],
-                  shifts: Mapping[str, str] | None = None) -> str:
-    """The functional conformal band (one row per α) beside the percentile controller, per
-    monitor of ``layer`` (and action disagreement when defined), on held-out evaluation episodes
-    of the fit shift and of clean (``conformal``: the conformal stage's table; first fold)."""
+                  alpha: float, shifts: Mapping[str, str] | None = None) -> str:
+    """Every monitor and baseline with the functional conformal band at ``alpha`` beside the
+    percentile controller, on held-out evaluation episodes of the fit shift (``conformal``: the
+    conformal stage's table; first fold): TPR, TNR, balanced accuracy and detection time of
+    each, the band's c_α (or why it has none), and the band's TNR on the clean evaluation
+    episodes (the guarantee's check: ≥ 1 − α for exchangeable successes)."""
     conf = conformal[conformal["fold"] == first_fold(conformal)]
-    kinds = kinds_in(conf)
-    mons = [(k, layer, MONITORS[k].name) for k in kinds]
-    dis = conf[(conf["monitor"] == DISAGREEMENT) & (conf["layer"] == -1)]
-    if len(dis) and dis["tpr"].notna().any():
-        mons.append((DISAGREEMENT, -1, TRACE_SCORES[DISAGREEMENT]))
-    alphas = sorted(set(conf.loc[conf["method"] == "conformal", "alpha"].dropna()))
-    pcts = conf.loc[conf["method"] == "percentile", "percentile"].dropna()
+    mons = time_matched_kinds(conf.assign(group="episodes"), layer)
+    pcts = conf.loc[conf["method"] == "percentile", "percentile"].dropna() if "percentile" in conf.columns else []
     p = float(pcts.iloc[0]) if len(pcts) else 95.0
-    present = list(dict.fromkeys(s for s in (fit_shift, "clean") if s in set(conf["shift"])))
-    ncol = 8
-    body = ["Monitor & Rule & $c_\\alpha$ & TPR & TNR & Bal.\\ acc. & Det.\\ time & Early \\\\"]
-    for shift in present:
-        r0 = row(conf, shift=shift)
-        body += ["\\midrule", f"\\multicolumn{{{ncol}}}{{@{{}}l}}{{\\emph{{{shift_label(shifts, shift)}: "
-                              f"{int(val(r0, 'n_failed') or 0)} failed, {int(val(r0, 'n_success') or 0)} successful "
-                              f"episodes}}}} \\\\"]
-        for j, (kind, l, name) in enumerate(mons):
-            if j:
-                body.append("\\addlinespace")
-            rules = [("percentile", None, f"P{p:g} controller")] + [("conformal", a, f"Band $\\alpha={a:g}$")
-                                                                     for a in alphas]
-            for i, (method, a, label) in enumerate(rules):
-                where = dict(monitor=kind, layer=l, shift=shift, method=method)
-                sub = conf
-                if a is not None:
-                    sub = conf[(conf["alpha"] - a).abs() < 1e-12]
-                r = row(sub, **where)
-                cval = "--" if method == "percentile" else _c_cell(val(r, "c"))
-                body.append(f"{name if i == 0 else ''} & {label} & {cval} & {fmt(val(r, 'tpr'), 2)} & "
-                            f"{fmt(val(r, 'tnr'), 2)} & {fmt(val(r, 'bal_acc'), 2)} & "
-                            f"{fmt(val(r, 'det_time'), 2)} & {fmt(val(r, 'early'), 2)} \\\\")
-    r0 = row(conf, method="conformal")
+    band = conf[(conf["method"] == "conformal") & ((conf["alpha"] - float(alpha)).abs() < 1e-12)]
+    ctl = conf[conf["method"] == "percentile"]
+    body = group_header([f"P{p:g} controller", f"Band $\\alpha={alpha:g}$"], 2, ("TPR", "TNR", "bACC", "Det."),
+                        lead="& ", trail=" & &", open_last=False)
+    body[0] = body[0].replace(" \\\\", " & \\multicolumn{1}{c}{Clean} \\\\")
+    body.append("Monitor & " + " & ".join(("TPR", "TNR", "bACC", "Det.")) + " & $c_\\alpha$ & "
+                + " & ".join(("TPR", "TNR", "bACC", "Det.")) + " & TNR \\\\")
+    body.append("\\midrule")
+    last_role = None
+    for kind, l in mons:
+        role = MONITORS[kind].role if kind in MONITORS else "trace"
+        if last_role is not None and role != last_role:
+            body.append("\\addlinespace")
+        last_role = role
+        c = row(ctl, monitor=kind, layer=l, shift=fit_shift)
+        bd = row(band, monitor=kind, layer=l, shift=fit_shift)
+        cl = row(band, monitor=kind, layer=l, shift="clean")
+
+        def four(r):
+            return " & ".join(fmt(val(r, k), 2) for k in ("tpr", "tnr", "bal_acc", "det_time"))
+        name = _name(kind) + (f" (L{l})" if l >= 0 else "")
+        body.append(f"{name} & {four(c)} & {_c_cell(val(bd, 'c'), val(bd, 'n_cal'), alpha)} & {four(bd)} & "
+                    f"{fmt(val(cl, 'tnr'), 2)} \\\\")
+    r0 = row(band, shift=fit_shift)
     n_calib, n_fit, n_cal = (int(val(r0, k) or 0) for k in ("n_calibration", "n_fit", "n_cal"))
-    W = val(r0, "window")
-    W = f"{float(W):g}" if finite(W) else "--"
-    cap = (f"Functional conformal warning band beside the P{p:g} controller (layer {layer}, $K={K}$; fit on "
-           f"collection {spec['fit']}, calibration on the clean episodes of {spec['calibrate']}, evaluation on "
-           f"{spec['evaluate']}: disjoint episodes, resets and seeds). Band $\\mu(t)+c_\\alpha\\sigma(t)$: $\\mu$, "
-           f"$\\sigma$ from {n_fit} of the {n_calib} successful calibration episodes, $c_\\alpha$ the "
-           f"$\\lceil (n+1)(1-\\alpha)\\rceil$-th smallest of the other $n={n_cal}$ episodes' largest standardised "
-           f"score (split functional conformal, as in SAFE and FAIL-Detect); $\\infty$: $n$ is too small for that "
-           f"$\\alpha$, the band never fires. The controller's threshold is the P{p:g} of all clean calibration "
-           f"steps. TPR: failed episodes flagged at a step $t\\le\\tau$ (the band: first crossing; the controller: "
-           f"first warning onset); TNR: successful episodes never flagged; Bal.\\ acc.: their mean; Det.\\ time: "
-           f"mean $t_1/\\tau$ over detected episodes; Early: failed episodes first flagged before $\\tau-{W}$ "
-           f"(false alarms in the warning tables). A new success exchangeable with the calibration ones is "
-           f"flagged with probability at most $\\alpha$; the clean rows check this.")
-    return table(cap, "tab:conformal", "@{}llcccccc@{}", body, size="\\scriptsize", tabcolsep="3pt")
+    nf, ns = (int(val(r0, k) or 0) for k in ("n_failed", "n_success"))
+    cap = (f"Functional conformal warning band ($\\alpha={alpha:g}$) beside the P{p:g} controller, every monitor and "
+           f"baseline, held out on {shift_label(shifts, fit_shift).lower()} episodes ({nf} failed, {ns} successful; "
+           f"fit on {spec['fit']}, calibration on the clean episodes of {spec['calibrate']}, evaluation on "
+           f"{spec['evaluate']}; $K={K}$). Band $\\mu(t)+c_\\alpha\\sigma(t)$: $\\mu$, $\\sigma$ from {n_fit} of the "
+           f"{n_calib} successful calibration episodes ($\\sigma(t)$ floored at a share of their scores' spread), "
+           f"$c_\\alpha$ the $\\lceil (n+1)(1-\\alpha)\\rceil$-th smallest of the other $n={n_cal}$ episodes' largest "
+           "standardised score (split functional conformal, as in SAFE and FAIL-Detect); ``too few'': $n$ cannot "
+           "calibrate that $\\alpha$. The controller's threshold is the P" + f"{p:g}" + " of all clean calibration "
+           "steps. TPR: failed episodes flagged at a step before the failure (band: first crossing; controller: "
+           "first warning onset); TNR: successful episodes never flagged; bACC: their mean; Det.: mean $t_1/\\tau$ "
+           "over detected episodes. Clean TNR: the band on the clean evaluation episodes, at least $1-\\alpha$ for "
+           "successes exchangeable with the calibration ones. Hide-and-Seek reports bACC 0.852 (seen) and 0.834 "
+           "(unseen tasks) for OpenVLA on LIBERO-10, another policy. Every $\\alpha$ of conformal.alphas is in "
+           "results/conformal/.")
+    return table(cap, "tab:conformal", "@{}l" + "c" * 10 + "@{}", body, size="\\scriptsize", tabcolsep="2.2pt")
+
+
+# ---------------------------------------------------------------------------------------------
+# a clock cannot win: paired differences, time-matched metrics, unseen tasks
+# ---------------------------------------------------------------------------------------------
+#: the variants the clock-controlled tables show: the step-level AUROC and the time-matched ones
+PAIRED_VARIANTS = (("failed", "Step AUROC"), ("early", "Early ROC-AUC"), ("tm0.50", "ROC-AUC $q{=}0.5$"),
+                   ("tm1.00", "ROC-AUC $q{=}1$"))
+
+
+def _name(kind: str) -> str:
+    return MONITORS[kind].name if kind in MONITORS else TRACE_SCORES.get(kind, kind)
+
+
+def delta_cell(r) -> str:
+    """``Δ [lo, hi] (p)`` of a paired-difference row, ``--`` when undefined; bold when the
+    interval excludes 0 on the monitor's side."""
+    if r is None or not finite(r.get("delta")):
+        return "--"
+    txt = f"{float(r['delta']):+.3f} [{fmt(r['delta_lo'])}, {fmt(r['delta_hi'])}]"
+    p = r.get("p_one_sided")
+    txt += f" ({'$<$0.001' if finite(p) and float(p) < 0.001 else fmt(p, 3)})"
+    return f"\\textbf{{{txt}}}" if finite(r.get("delta_lo")) and float(r["delta_lo"]) > 0 else txt
+
+
+def tab_paired(paired: pd.DataFrame, shift: str, K: int, spec: Mapping[str, str], level: float, draws: int,
+               resample: str, shifts: Mapping[str, str] | None = None) -> str:
+    """Paired differences (headline monitor − baseline) on the same bootstrap draws, held out on
+    ``shift``: one row per (monitor, baseline), one column per variant of
+    :data:`PAIRED_VARIANTS`; bold where the interval lies above 0 (the only case a table may call
+    a "beats")."""
+    p = paired[paired["shift"] == shift]
+    pairs = list(dict.fromkeys(zip(p["monitor"], p["layer"], p["baseline"])))
+    head = "Monitor & Baseline & " + " & ".join(t for _, t in PAIRED_VARIANTS) + " \\\\"
+    body = [head, "\\midrule"]
+    last = None
+    for kind, layer, base in pairs:
+        if last is not None and kind != last:
+            body.append("\\addlinespace")
+        cells = []
+        for variant, _ in PAIRED_VARIANTS:
+            r = p[(p["monitor"] == kind) & (p["layer"] == layer) & (p["baseline"] == base) & (p["variant"] == variant)]
+            cells.append(delta_cell(r.iloc[0].to_dict() if len(r) else None))
+        label = f"{_name(kind)} (L{layer})" if kind != last else ""
+        body.append(f"{label} & {_name(base)} & " + " & ".join(cells) + " \\\\")
+        last = kind
+    n = p.loc[p["variant"] == "failed", "n_episodes"]
+    nep = p.loc[p["variant"] == "tm1.00", "n_episodes"]
+    cap = (f"Does a monitor beat a baseline? Paired differences $\\Delta$ = monitor $-$ baseline of each metric, "
+           f"held out on {shift_label(shifts, shift).lower()} episodes (fit on {spec['fit']}, evaluation on "
+           f"{spec['evaluate']}; $K={K}$), with the {100 * level:.0f}\\% interval of $\\Delta$ over {draws} bootstrap "
+           f"draws shared by both ({'tasks, then episodes within them' if resample == 'tasks' else 'episodes'}) and "
+           f"the one-sided $p$ = P($\\Delta \\le 0$) over the draws. Step AUROC: the labelled steps of the "
+           f"{int(n.iloc[0]) if len(n) else '--'} failed episodes; early and time-matched ROC-AUC: all "
+           f"{int(nep.iloc[0]) if len(nep) else '--'} episodes, each scored by its running maximum up to "
+           "$t_q = \\mathrm{round}((T_{\\min} - 1)\\,q)$, $T_{\\min}$ its task's shortest successful fitting episode "
+           "(early: $q = 0.25$). Bold: the interval lies above 0, the monitor beats the baseline; otherwise the "
+           "data do not show it.")
+    return table(cap, "tab:paired", "@{}ll" + "c" * len(PAIRED_VARIANTS) + "@{}", body, size="\\scriptsize",
+                 tabcolsep="2.5pt")
+
+
+def time_matched_kinds(boot: pd.DataFrame, layer: int) -> list[tuple[str, int]]:
+    """(monitor, layer) of the time-matched tables and figure: every monitor of the policy's
+    internals at ``layer``, then every other monitor (observations, clocks), then the trace
+    scores."""
+    src = boot[boot["group"] == "episodes"] if "group" in boot.columns else boot
+    have = set(zip(src["monitor"], src["layer"]))
+    inner = [(k, layer) for k in MONITORS if MONITORS[k].source == "layer" and (k, layer) in have]
+    other = [(k, -1) for k in MONITORS if MONITORS[k].source != "layer" and (k, -1) in have]
+    return inner + other + [(k, -1) for k in TRACE_SCORES if (k, -1) in have]
+
+
+def tab_time_matched(boot: pd.DataFrame, layer: int, shift: str, spec: Mapping[str, str], level: float,
+                     draws: int, shifts: Mapping[str, str] | None = None) -> str:
+    """Time-matched, episode-level ROC-AUC of every monitor held out on ``shift``, with intervals:
+    early detection (q = 0.25) and q = 0.5, 0.75, 1 (``fig_time_matched`` draws every q)."""
+    src = boot[boot["group"] == "episodes"]
+    cols = (("early", "Early ($q{=}0.25$)"), ("tm0.50", "$q{=}0.5$"), ("tm0.80", "$q{=}0.8$"), ("tm1.00", "$q{=}1$"))
+    body = ["Monitor & Reads & " + " & ".join(t for _, t in cols) + " \\\\", "\\midrule"]
+    last_role = None
+    for kind, l in time_matched_kinds(boot, layer):
+        role = MONITORS[kind].role if kind in MONITORS else "trace"
+        if last_role is not None and role != last_role:
+            body.append("\\addlinespace")
+        last_role = role
+        cells = []
+        for variant, _ in cols:
+            r = row(src, monitor=kind, layer=l, shift=shift, variant=variant)
+            cells.append(interval(val(r, "auroc"), val(r, "auroc_lo"), val(r, "auroc_hi")))
+        reads = f"layer {l}" if l >= 0 else (MONITORS[kind].reads if kind in MONITORS else "policy samples")
+        body.append(f"{_name(kind)} & {reads} & " + " & ".join(cells) + " \\\\")
+    r = row(src, shift=shift, variant="tm1.00")
+    n, nf = val(r, "n_episodes"), val(r, "n_pos")
+    cap = (f"Time-matched ROC-AUC held out on {shift_label(shifts, shift).lower()} episodes (fit on {spec['fit']}, "
+           f"evaluation on {spec['evaluate']}): all {n if n is not None else '--'} episodes, failed "
+           f"({nf if nf is not None else '--'}) and successful, each scored by the running maximum of its score up to "
+           "$t_q = \\mathrm{round}((T_{\\min} - 1)\\,q)$, $T_{\\min}$ its task's shortest successful episode in the "
+           "fitting collection (SAFE's time quantiles; early: $q = 0.25$, ActProbe's early-detection ROC-AUC). Failed "
+           "and successful episodes are compared at the same step, so elapsed time alone scores 0.5. Brackets: "
+           f"{100 * level:.0f}\\% bootstrap intervals ({draws} draws, tasks then episodes).")
+    return table(cap, "tab:time_matched", "@{}ll" + "c" * len(cols) + "@{}", body, size="\\scriptsize",
+                 tabcolsep="3pt")
+
+
+def tab_task_holdout(metrics: pd.DataFrame, conformal: pd.DataFrame | None, layer: int, shift: str,
+                     spec: Mapping[str, str], alpha: float, shifts: Mapping[str, str] | None = None) -> str:
+    """Unseen tasks: one row per held-out task (fold ``task{j}``: fit and calibrate on the other
+    tasks, evaluate on task j's episodes) and their mean; per monitor the step AUROC, the early
+    ROC-AUC and the balanced accuracy of its conformal band at ``alpha`` (when the conformal
+    table is given)."""
+    folds = [f for f in dict.fromkeys(metrics["fold"]) if str(f).startswith("task")]
+    kinds = [(k, layer) for k in MONITORS if MONITORS[k].source == "layer" and MONITORS[k].role in ("activations", "learned")
+             and ((metrics["monitor"] == k) & (metrics["layer"] == layer)).any()]
+    kinds += [(k, -1) for k in MONITORS if MONITORS[k].role in ("observation", "clock")
+              and ((metrics["monitor"] == k) & (metrics["layer"] == -1)).any() and k in ("obsimage", "taskclock")]
+    sub = ("AUROC", "Early", "bACC") if conformal is not None and len(conformal) else ("AUROC", "Early")
+    body = group_header([MONITORS[k].short for k, _ in kinds], 3, sub, lead="& & ")
+    body.append("Held-out task & Ep. (F) & " + " & ".join(" & ".join(sub) for _ in kinds) + " \\\\")
+    body.append("\\midrule")
+    means = {c: [] for c in range(len(kinds) * len(sub))}
+
+    def cells(fold):
+        out = []
+        for k, lk in kinds:
+            r = row(metrics, fold=fold, monitor=k, layer=lk, shift=shift, variant="failed")
+            e = row(metrics, fold=fold, monitor=k, layer=lk, shift=shift, variant="early")
+            vals = [val(r, "auroc"), val(e, "auroc")]
+            if len(sub) == 3:
+                c = conformal[(conformal["fold"] == fold) & (conformal["monitor"] == k) & (conformal["layer"] == lk)
+                              & (conformal["shift"] == shift) & (conformal["method"] == "conformal")
+                              & np.isclose(conformal["alpha"].astype(float), alpha)]
+                vals.append(float(c["bacc"].iloc[0]) if len(c) else None)
+            out += vals
+        return out
+
+    for fold in folds:
+        vs = cells(fold)
+        for i, v in enumerate(vs):
+            if finite(v):
+                means[i].append(float(v))
+        e = row(metrics, fold=fold, shift=shift, variant="tm1.00")
+        r = row(metrics, fold=fold, shift=shift, variant="failed")
+        n = f"{val(e, 'n_episodes') if e is not None else '--'} ({val(r, 'n_episodes') if r is not None else '--'})"
+        body.append(f"{str(fold).replace('task', 'task ')} & {n} & " + " & ".join(fmt(v) for v in vs) + " \\\\")
+    body.append("\\midrule")
+    body.append("Mean & & " + " & ".join(fmt(np.mean(v)) if v else "--" for v in means.values()) + " \\\\")
+    cap = (f"Unseen tasks: leave one task out ({shift_label(shifts, shift).lower()} episodes). For each held-out task "
+           f"the monitors are fitted on the other tasks' episodes of {spec['fit']}, calibrated on the other tasks' "
+           f"clean episodes of {spec['calibrate']}, and evaluated on the held-out task's episodes of "
+           f"{spec['evaluate']} (as SAFE's unseen-task split). AUROC: labelled steps of failed episodes; Early: "
+           "the early-detection ROC-AUC over failed and successful episodes ($q = 0.25$ of $T_{\\min}$)"
+           + (f"; bACC: balanced accuracy of the functional conformal band at $\\alpha = {alpha:g}$" if len(sub) == 3 else "")
+           + ". Ep. (F): episodes (failed). The task x time prior here is the pooled prior of the other tasks.")
+    return table(cap, "tab:task_holdout", "@{}ll" + "c" * (len(kinds) * len(sub)) + "@{}", body,
+                 size="\\scriptsize", tabcolsep="2pt")
