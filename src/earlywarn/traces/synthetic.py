@@ -4,7 +4,11 @@ Every activation row is Gaussian noise; in a failed episode the rows before τ a
 carry ``signal[layer] · ramp(t) · v`` along a fixed unit vector ``v``, with
 ``ramp(t) = max(0, 1 − (τ − 1 − t) / ramp_steps)`` for t < τ (so the steps just before the
 failure's onset τ stand out, the last one most), and the post-failure rows (t ≥ τ) carry ``post_signal · v`` (so treating post-failure steps wrongly changes the
-metrics). A layer with ``signal = 0`` is a null layer (AUROC ≈ 0.5). Everything is drawn from
+metrics). A layer with ``signal = 0`` is a null layer (AUROC ≈ 0.5). Two more plants make the
+studies that a clock must not win (``tests/workflow/test_clock_studies.py``): ``clock`` adds
+``clock · (t / 50) · w`` plus a per-task offset to every row (the activations know the elapsed
+time and the task, nothing about failure), and ``doom`` adds ``doom · v`` to every row of a
+failed episode before τ (a pre-failure signal present from the first step, whatever the time). Everything is drawn from
 ``numpy.random.SeedSequence((seed, task, reset, shift index))``: same arguments, same bytes.
 
 The world state (``world.parquet``, trace version 3) is made so that the label stage's detectors
@@ -48,7 +52,7 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
                signal: Mapping[int, float] | None = None, post_signal: float = 2.0,
                success_p: float | None = None, steps_range: tuple[int, int] = (40, 70),
                ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35,
-               shift_offset: float = 0.0, state_signal: float = 0.0):
+               shift_offset: float = 0.0, state_signal: float = 0.0, clock: float = 0.0, doom: float = 0.0):
     """→ (episodes, steps, activations, world) DataFrames/arrays for one shard. ``shift_offset`` adds
     ``shift_offset · u`` to every row (a fixed unit vector ``u``: what the shift itself does to
     the activations, the same in failed and successful episodes); ``state_signal`` plants the
@@ -60,6 +64,10 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
     v /= np.linalg.norm(v)
     u = np.random.default_rng(54321).standard_normal(d)
     u /= np.linalg.norm(u)
+    w = np.random.default_rng(777).standard_normal(d)
+    w -= (w @ v) * v
+    w /= np.linalg.norm(w)
+    task_offset = np.random.default_rng([999, int(task)]).standard_normal(d)
     ep_rows, step_frames, world_frames, acts = [], [], [], {l: [] for l in layers}
     row0 = 0
     for reset in resets:
@@ -99,6 +107,10 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
             x = rng.standard_normal((n, d))
             x += signal.get(l, 0.0) * ramp[:, None] * v[None, :]
             x[post] += post_signal * v
+            if clock:
+                x += clock * (t[:, None] / 50.0) * w[None, :] + 0.5 * task_offset[None, :]
+            if doom and not success:
+                x[~post] += doom * v
             if shift_offset:
                 x += shift_offset * u
             acts[l].append(x.astype(np.float16))
