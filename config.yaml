@@ -40,14 +40,15 @@ demos:
   task_placements: {0: [1000, 1100]}
 
 # Rollout collections: each makes one shard per (shift, task) at its seed over init states
-# [resets[0], resets[1]). Action disagreement is computed only on the shards its tables read
+# [resets[0], resets[1]). The held-out test records every shift, so transfer is measured on scenes
+# the monitors were not fitted on. Action disagreement is computed only on the shards its tables read
 # (disagreement: auto = fit.shift of the collections a protocol evaluates; or a list of shifts).
 # Sized for <= 2 h of `make study` on 2 cores (docs/rollout.md, "Sizing"): 6 init states per task
 # and condition (30 per condition over the five tasks); config/reference.yaml has the reference
 # study's 20 per task.
 collections:
   main:  {seed: 7, resets: [0, 6],   shifts: [clean, occlusion, jitter, color]}
-  test:  {seed: 8, resets: [20, 26], shifts: [clean, occlusion]}
+  test:  {seed: 8, resets: [20, 26], shifts: [clean, occlusion, jitter, color]}
   calib: {seed: 9, resets: [40, 46], shifts: [clean]}
   # fresh placements (LIBERO's own sampler, env.seed(r) for r in resets; no demonstration and no
   # benchmark init state): the policy's clean success on scenes it never saw, beside main's
@@ -74,15 +75,19 @@ labels:
   horizon_k: 15
   band_factor: 3              # fitting negatives are > band_factor*K steps before tau
   negative_cap: 3.0           # at most this many negatives per positive when fitting
-  post_failure: exclude       # steps after tau: exclude (fit and eval alike)
+  post_failure: exclude       # steps from tau on (onset) / after tau (confirm): exclude (fit and eval alike)
+  tau: onset                  # onset (the failure began) | confirm (its detector fired: the reference study)
   k_sweep: [5, 10, 15, 20, 30]
   seed: 0
   audit_file: null            # CSV of label-audit verdicts (results/audit/... shows the sheets)
+  detectors:                  # thresholds of the failure detectors (the events stage; rest: schema defaults)
+    window: 25                # steps without progress that make a stall (the study's goal_drift window)
+    tol: 0.015                # m a goal term's distance must improve on its best to be progress
 
 protocols:
   matched_reset: {fit: main, calibrate: main, evaluate: main}
   heldout:       {fit: main, calibrate: calib, evaluate: test}
-  task_holdout:  {fit: main, calibrate: calib, evaluate: test}
+  task_holdout:  {fit: main, calibrate: calib, evaluate: test}   # leave one task out (tab_task_holdout)
 
 fit:
   shift: occlusion            # monitors are fitted on this shift's episodes (as the study did)
@@ -91,17 +96,20 @@ fit:
   max_iter: 1000
   clean_successes: false      # true: also fit on the fitting collection's clean successful episodes
 
-baselines:                    # earlywarn.analysis.baselines, reported in tab_baselines (held out)
+baselines:                    # earlywarn.analysis.monitors (one file each), reported in tab_baselines (held out)
   layers: deepest             # layers of the learned baselines (safemlp, taufree): deepest | all | list
   image: {size: 8, dark: 0.1} # obsimage: size x size x 3 downsample + grey mean/variance/dark fraction
   mlp: {hidden: 32, epochs: 300, lr: 0.01, weight_decay: 0.01, margin: 1.0, seed: 0, running: max}
   contrast: {epochs: 300, lr: 0.05, l2: 0.01, margin: 1.0, intra: 1.0, pairs: 64, seed: 0}
+  clock: {bandwidth: 5}       # taskclock: the smoothing (steps) of P(positive | task, t)
+  velocity: {lags: [1, 5, 10]}  # velocity: end-effector and finger motion over the last 1, 5, 10 steps
 
 evaluate:
   transfer_shifts: [jitter, color]
 
 bootstrap:
   draws: 2000
+  resample: tasks             # tasks, then episodes within them | episodes
   seed: 0
   level: 0.95
 
