@@ -164,11 +164,15 @@ class Monitor:
         raise MonitorError(f"monitor: {self.kind} reads layer activations, not observation features")
 
     def score(self, X) -> np.ndarray:
-        """Scores (n,) of rows ``X`` (n, d); NaN everywhere if the monitor is undefined."""
-        self._check_X(X)
+        """Scores (n,) of rows ``X`` (n, d); NaN everywhere if the monitor is undefined (not
+        fitted, or fitted without the rows it needs). Trace rows of another site, layer or
+        policy are refused either way."""
         out = np.full(X.shape[0], np.nan)
         if not self.defined_:
+            if hasattr(X, "iter_blocks"):
+                self.check_compatible(X.site, X.layer, X.d, X.policy)
             return out
+        self._check_X(X)
         for pos, block in _blocks(X):
             out[pos] = self._score_block(block)
         return out
