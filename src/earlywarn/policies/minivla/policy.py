@@ -391,13 +391,20 @@ class MiniVLA(Policy):
     norm : :class:`ActionNorm`.
     proprio_norm : :class:`ProprioNorm` (used iff ``model.cfg.proprio``).
     checkpoint : path it was loaded from (or None), ``sha256`` its digest.
+    decode : ``"lean"`` (default) or ``"transformers"`` (:data:`DECODES`): how the 7 passes run.
+        Both give the same action tokens and captured activations (bit-identical on every input
+        tested: ``tests/policies/test_lean_decode.py``); the lean one in a fraction of the time.
     """
 
     policy_id = "minivla"
+    #: the decode paths: ``lean`` (default: :class:`~earlywarn.policies.minivla.lean.LeanDecoder`,
+    #: the layers' own submodules with a static KV cache) or ``transformers``
+    #: (:meth:`MiniVLAModel.decode_prefix`, ``LlamaForCausalLM.forward`` per pass: the reference)
+    DECODES = ("lean", "transformers")
 
     def __init__(self, model: MiniVLAModel, tokenizer: ProjectTokenizer, norm: ActionNorm,
                  checkpoint: Optional[str] = None, sha256: Optional[str] = None, threads: int = 1,
-                 proprio_norm: Optional[ProprioNorm] = None):
+                 proprio_norm: Optional[ProprioNorm] = None, decode: str = "lean"):
         self.model = model.eval()
         self.tokenizer = tokenizer
         self.norm = norm
@@ -406,7 +413,9 @@ class MiniVLA(Policy):
         self.sha256 = sha256
         self.image_size = model.cfg.image_size
         self.threads = threads
+        self.decode = decode
         self._prompt_cache: dict = {}
+        self._lean = None
 
     # -- construction ------------------------------------------------------------------
     @classmethod
@@ -423,7 +432,7 @@ class MiniVLA(Policy):
         return cls(model, tokenizer, ActionNorm())
 
     @classmethod
-    def load(cls, path: str | Path) -> "MiniVLA":
+    def load(cls, path: str | Path, decode: str = "lean") -> "MiniVLA":
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"policy.minivla.checkpoint: {path} does not exist "
@@ -438,7 +447,7 @@ class MiniVLA(Policy):
         model.load_state_dict(ck["state_dict"])
         pn = ProprioNorm(**ck["proprio_norm"]) if "proprio_norm" in ck else None
         return cls(model, ProjectTokenizer.from_json(ck["tokenizer"]), ActionNorm(**ck["action_norm"]),
-                   checkpoint=str(path), sha256=hashlib.sha256(raw).hexdigest(), proprio_norm=pn)
+                   checkpoint=str(path), sha256=hashlib.sha256(raw).hexdigest(), proprio_norm=pn, decode=decode)
 
     def save(self, path: str | Path, extra: Optional[dict] = None) -> str:
         """Write the checkpoint (state dict + config + tokenizer JSON + action norm); returns sha256."""
@@ -482,20 +491,49 @@ class MiniVLA(Policy):
             x = np.repeat(x, batch, axis=0)
         return torch.from_numpy(x)
 
+    def _decode(self, x: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """(B, 7) action token ids after prefix embeddings ``x`` (``mask``: left padding), by
+        :attr:`decode`."""
+        if self.decode == "lean":
+            if self._lean is None:
+                from earlywarn.policies.minivla.lean import LeanDecoder
+                self._lean = LeanDecoder(self.model.language_model, N_BINS)
+            return self._lean.decode(x, mask)
+        if self.decode == "transformers":
+            return self.model.decode_prefix(x, mask)
+        raise ValueError(f"minivla: decode = {self.decode!r} is not allowed (allowed values: {', '.join(self.DECODES)})")
+
+    def _threads(self):
+        """Context: torch threads = ``self.threads`` inside (set only when they differ: a
+        rollout job runs with 1 thread already, and switching costs time)."""
+        import contextlib
+
+        prev = torch.get_num_threads()
+        if not self.threads or prev == self.threads:
+            return contextlib.nullcontext()
+
+        @contextlib.contextmanager
+        def switch():
+            torch.set_num_threads(self.threads)
+            try:
+                yield
+            finally:
+                torch.set_num_threads(prev)
+        return switch()
+
     def act_tokens(self, image: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
         """(S, S, 3) uint8 [+ (11,) state] → (7,) int64 action token ids."""
         if image.shape != (self.image_size, self.image_size, 3):
             raise ValueError(f"minivla: image must be ({self.image_size}, {self.image_size}, 3), got {image.shape}")
-        prev = torch.get_num_threads()
-        if self.threads:
-            torch.set_num_threads(self.threads)
-        try:
-            img = torch.from_numpy(np.ascontiguousarray(image))[None]
-            return self.model.generate_actions(img, self.prompt_tensor(instruction),
-                                               proprio=self._proprio_tensor(state, 1))[0].numpy()
-        finally:
-            if self.threads:
-                torch.set_num_threads(prev)
+        return self._tokens(np.ascontiguousarray(image)[None], self.prompt_tensor(instruction),
+                            self._proprio_tensor(state, 1))[0]
+
+    def _tokens(self, images: np.ndarray, prompt: torch.Tensor, proprio) -> np.ndarray:
+        """(B, S, S, 3) uint8, one prompt (1, L) → (B, 7) int64 token ids, one batched decode."""
+        with self._threads(), torch.inference_mode():
+            img = torch.from_numpy(images)
+            x = self.model.prefix_embeddings(img, prompt.expand(len(images), -1), proprio)
+            return self._decode(x).numpy()
 
     def act(self, image: np.ndarray, instruction: str, state: Optional[np.ndarray] = None) -> np.ndarray:
         ids = self.act_tokens(image, instruction, state)
@@ -509,17 +547,9 @@ class MiniVLA(Policy):
         if images.ndim != 4 or images.shape[1:] != (self.image_size, self.image_size, 3):
             raise ValueError(f"minivla: images must be (B, {self.image_size}, {self.image_size}, 3), "
                              f"got {images.shape}")
-        prev = torch.get_num_threads()
-        if self.threads:
-            torch.set_num_threads(self.threads)
-        try:
-            img = torch.from_numpy(np.ascontiguousarray(images))
-            prompt = self.prompt_tensor(instruction).expand(len(images), -1)
-            ids = self.model.generate_actions(img, prompt, proprio=self._proprio_tensor(state, len(images))).numpy()
-        finally:
-            if self.threads:
-                torch.set_num_threads(prev)
-        return np.stack([self.norm.unnormalize(self.tokenizer.token_ids_to_action(r)) for r in ids])
+        ids = self._tokens(np.ascontiguousarray(images), self.prompt_tensor(instruction),
+                           self._proprio_tensor(state, len(images)))
+        return self.norm.unnormalize(self.tokenizer.token_ids_to_action(ids))
 
     def act_envs(self, images, instructions, states=None, capture=None):
         """B environments' rows (own image, instruction, state) in ONE batched 7-pass decode:
@@ -541,22 +571,16 @@ class MiniVLA(Policy):
                                  "for every row (policy.state_from_obs(obs))")
             proprio = self._proprio_tensor(np.stack([np.asarray(s, dtype=np.float64).reshape(PROPRIO_DIM)
                                                      for s in states]), len(states))
-        prev = torch.get_num_threads()
-        if self.threads:
-            torch.set_num_threads(self.threads)
-        try:
+        with self._threads():
             img = torch.from_numpy(np.ascontiguousarray(images))
-            with torch.no_grad():
+            with torch.inference_mode():
                 rows = self.model.prefix_rows(img, [self.prompt_tensor(s) for s in instructions], proprio)
                 x, mask = left_pad(rows)
                 if capture is not None:
                     capture.reset()
-                ids = self.model.decode_prefix(x, mask).numpy()
+                ids = self._decode(x, mask).numpy()
             acts = capture.collect_rows() if capture is not None else None
-        finally:
-            if self.threads:
-                torch.set_num_threads(prev)
-        return np.stack([self.norm.unnormalize(self.tokenizer.token_ids_to_action(r)) for r in ids]), acts
+        return self.norm.unnormalize(self.tokenizer.token_ids_to_action(ids)), acts
 
     def frontend(self):
         """Picklable ``prepare`` / ``state_from_obs`` for env worker processes
@@ -589,5 +613,5 @@ class MiniVLA(Policy):
         return {"policy": self.policy_id, "checkpoint": self.checkpoint, "sha256": self.sha256,
                 "n_layers": self.n_layers, "d": self.mlp_dim, "hidden": c.hidden,
                 "image_size": c.image_size, "n_patches": c.n_patches, "vocab_size": c.vocab_size,
-                "proprio": bool(c.proprio), "keypoints": int(c.keypoints),
+                "proprio": bool(c.proprio), "keypoints": int(c.keypoints), "decode": self.decode,
                 "n_params": int(sum(p.numel() for p in self.model.parameters()))}
