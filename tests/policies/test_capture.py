@@ -25,7 +25,12 @@ def img(pol):
 
 def _reference(pol, img):
     """Inputs of every layer's down_proj during the last of the 7 decoding passes, recorded with
-    an independent forward hook on the MLP's act_fn product (what down_proj receives)."""
+    an independent forward hook on the MLP's act_fn product (what down_proj receives), in the
+    transformers decode (``LlamaMLP.forward`` runs there; the policy's own lean decode calls
+    the MLP's submodules itself)."""
+    from earlywarn.policies.minivla.policy import MiniVLA
+
+    pol = MiniVLA(pol.model, pol.tokenizer, pol.norm, proprio_norm=pol.proprio_norm, decode="transformers")
     seen = {}
     handles = []
     for i, layer in enumerate(pol.decoder_layers()):

@@ -19,6 +19,7 @@ Neither changes the simulation.
 """
 from __future__ import annotations
 
+import gc
 import os
 import sys
 from dataclasses import dataclass, field
@@ -113,6 +114,20 @@ def load_task(suite: str, task_id: int) -> tuple[Any, Any]:
     return bench, bench.get_task(task_id)
 
 
+def _fresh_python_state(inner) -> None:
+    """Before a reset that reuses the compiled model: give the Python objects that a hard reset
+    would have rebuilt (in ``_load_model``) and that keep state across episodes their freshly
+    built values. The only such state in robosuite 1.4 / LIBERO is a gripper's smoothed command
+    ``current_action`` (``GripperModel.__init__``: zeros); everything else is reset by
+    ``_reset_internal`` in both paths (robots and controllers, observables, placements, fixture
+    poses). ``tests/collect/test_env_reset.py`` compares every attribute of the env's robosuite and
+    LIBERO objects, the MuJoCo state and the observations after both kinds of reset."""
+    for robot in inner.robots:
+        grippers = robot.gripper.values() if isinstance(robot.gripper, dict) else [robot.gripper]
+        for g in grippers:
+            g.current_action = np.zeros(g.dof)
+
+
 class LiberoEnv:
     """One LIBERO task's ``OffScreenRenderEnv``, built from a validated config.
 
@@ -130,6 +145,13 @@ class LiberoEnv:
         ``"benchmark"``). benchmark: :meth:`reset` loads benchmark init state ``reset_id``; ``"fresh"``: ``reset_id`` is a
         placement seed and the scene is drawn by LIBERO's own sampler (``env.seed(reset_id);
         env.reset()``, no init state: :mod:`earlywarn.collect.placement`).
+    reuse_model : True (default): the first :meth:`reset` is robosuite's hard reset (the MJCF
+        model is generated and compiled, ``settings`` applied, the render context made); every
+        later one reuses that compiled model, its simplified meshes and its render context
+        (robosuite's ``hard_reset=False`` path: ``mj_resetData``, then the same
+        ``_reset_internal`` and placement draws), which gives the same simulator state, model
+        parameters and observations as a hard reset (``tests/collect/test_env_reset.py``).
+        False: every reset is a hard reset (the behaviour before 2026-12-21).
 
     Attributes
     ----------
@@ -137,10 +159,12 @@ class LiberoEnv:
         the visual-mesh triangle counts before and after simplification.
     placement_state : (1 + nq + nv,) float64 flattened MuJoCo state the last reset started from
         (before the warm-up steps): the benchmark init state, or the fresh draw.
+    hard_resets, soft_resets : how many resets of each kind this env has done.
     """
 
     def __init__(self, cfg: dict, task_id: int, camera_size: int | None = None, render: bool = True,
-                 settings: RenderSettings | None = None, observables=None, placement: str | None = None):
+                 settings: RenderSettings | None = None, observables=None, placement: str | None = None,
+                 reuse_model: bool = True):
         from earlywarn.collect.placement import PLACEMENTS
 
         ecfg = cfg["env"]
@@ -158,6 +182,12 @@ class LiberoEnv:
         self.settings = settings or RenderSettings.from_config(ecfg)
         self.observables = observables if observables is not None else ecfg.get("observables", list(STUDY_OBSERVABLES))
         self.render_info: dict = {}
+        self.reuse_model = bool(reuse_model)
+        self._compiled = False         # a model compiled through _hook_model is loaded (reusable)
+        self._ctx = None               # the render context the culler is installed on
+        self._culler = None
+        self.hard_resets = self.soft_resets = 0
+        self.release_old_context = True   # False only to reproduce the pre-2026-12-21 hard reset
         from libero.libero import get_libero_path
         from libero.libero.envs import OffScreenRenderEnv
 
@@ -214,6 +244,7 @@ class LiberoEnv:
         compare settings in one process (one GL context)."""
         if settings is not None:
             self.settings = settings
+            self._compiled = False      # the next reset recompiles (hard) to apply them
         if observables is not None:
             self.observables = observables
             self._apply_observables(self.inner)
@@ -224,6 +255,13 @@ class LiberoEnv:
         init = inner._initialize_sim
 
         def initialize_sim(*args, **kwargs):
+            # the previous sim (destroyed by the hard reset) and its render context form reference
+            # cycles; freed later by the cyclic GC, the context's __del__ would delete GL objects of,
+            # and release (eglReleaseThread), the NEW context made next: garbage frames from then
+            # on. Free them here, while the old GL context is still the current one.
+            self._culler = self._ctx = None
+            if self.release_old_context:
+                gc.collect()
             init(*args, **kwargs)
             st = self.settings
             m = inner.sim.model._model
@@ -232,6 +270,7 @@ class LiberoEnv:
             if st.mesh_cell > 0:
                 info.update(simplify_model_meshes(m, st.mesh_cell))
             self.render_info = info
+            self._compiled = True
         inner._initialize_sim = initialize_sim
 
     def _after_reset(self) -> None:
@@ -241,6 +280,9 @@ class LiberoEnv:
             return
         sim = inner.sim
         ctx = sim._render_context_offscreen
+        if ctx is self._ctx:
+            return                       # a reused model: its context and culler stay as they are
+        self._ctx = ctx
         why = cull_blockers(sim.model._model)
         if not self.settings.frustum_cull:
             self.render_info["culling"] = "off"
@@ -261,7 +303,11 @@ class LiberoEnv:
     def close(self) -> None:
         if self._env is not None:
             env, self._env = self._env, None
+            self._culler = self._ctx = None
             env.close()
+            del env
+            if self.release_old_context:
+                gc.collect()        # free the render context now (see _hook_model), not during a later env's life
         self._gt = None
 
     @property
@@ -289,7 +335,22 @@ class LiberoEnv:
         if not fresh and not 0 <= reset_id < len(self.init_states):
             raise EnvError(f"env: reset {reset_id} is out of range (task has {len(self.init_states)} init states)")
         self._env.seed(int(reset_id) if fresh else int(seed))
-        self._env.reset()           # hard reset: the sim is rebuilt, no state carries over
+        # hard reset: the model is generated and compiled, the sim and render context rebuilt;
+        # soft (a model of these settings is loaded): mj_resetData on it, then the same
+        # _reset_internal (robot, controller, placement draws, fixture poses) as a hard reset
+        soft = self.reuse_model and self._compiled
+        inner = self.inner
+        if soft:
+            _fresh_python_state(inner)
+        inner.hard_reset = not soft
+        try:
+            self._env.reset()       # no state of the previous episode carries over either way
+        finally:
+            inner.hard_reset = True
+        if soft:
+            self.soft_resets += 1
+        else:
+            self.hard_resets += 1
         self._after_reset()
         self._gt = None
         # a fresh scene is the reset's own draw; either way the first observation is made from
