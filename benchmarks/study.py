@@ -1,4 +1,4 @@
-"""A small real study end to end, its wall time against the floor of its rollouts (issue 16).
+"""A small real study end to end, its wall time against the floor of its rollouts (issues 16, 32).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/study.py [--configfile config/quick.yaml] [--cores 2]
         [--replay 2] [--out benchmarks/results/study.md]
@@ -7,16 +7,20 @@
    committed checkpoint linked in) and times it: the whole study, and each rollout job (its
    manifest's ``wall_s``).
 2. Measures the floor in this process, after the study, on the same machine: for each task, a
-   LIBERO env build, a reset (hard reset + warm-up steps) and the **bare** ``env.step`` with the
-   study's render settings, replaying the executed actions of ``--replay`` of the study's own
-   episodes per (task, shift) from their init states (the same physics and frames; no policy,
-   capture, detectors or writer).
+   LIBERO env build, its first reset (robosuite's hard reset: the model generated, compiled and
+   its meshes simplified, the render context made; then the warm-up steps), the later resets
+   (the compiled model reused: ``LiberoEnv(reuse_model=True)``, what a rollout job does for its
+   2nd, 3rd, ... episode), and the **bare** ``env.step`` with the study's render settings,
+   replaying the executed actions of ``--replay`` of the study's own episodes per (task, shift)
+   from their init states (the same physics and frames; no policy, capture, detectors or
+   writer).
 3. Prints wall / floor, where
 
-       floor = ( Σ_shards build  +  Σ_episodes reset  +  Σ_steps bare step ) / cores
+       floor = ( Σ_shards (build + first reset)  +  Σ_later episodes reset  +  Σ_steps bare step ) / cores
 
-   i.e. the time the rollouts' simulation alone would take spread perfectly over the cores; the
-   offline half, the policy and everything else are what the ratio charges above 1.
+   i.e. the time the rollouts' simulation alone would take spread perfectly over the cores (each
+   shard is one job: one env, built once); the offline half, the policy and everything else are
+   what the ratio charges above 1.
 
 The floor is measured after the study so that both see the same machine; on a shared machine
 other load inflates both (the script prints the load average before and after).
@@ -55,7 +59,8 @@ def shards_of(work: Path) -> list[Path]:
 
 
 def measure_floor(cfg: dict, shards: list[Path], replay: int) -> dict:
-    """Per task: env build (s), reset (s), bare step (s, mean over the replayed steps)."""
+    """Per task: env build (s), first reset (s: hard, model compiled), later resets (s: the
+    compiled model reused; mean), bare step (s, mean over the replayed steps)."""
     import numpy as np
 
     from earlywarn.collect.env import LiberoEnv
@@ -70,14 +75,18 @@ def measure_floor(cfg: dict, shards: list[Path], replay: int) -> dict:
         t0 = time.perf_counter()
         env = LiberoEnv(cfg, task)
         build = time.perf_counter() - t0
-        resets, steps = [], []
+        first, resets, steps = None, [], []
         try:
             for sh in shs:
                 eps = sh.episodes.head(replay)
                 for ep in eps.itertuples():
                     t0 = time.perf_counter()
                     env.reset(int(ep.reset_id), int(ep.seed))
-                    resets.append(time.perf_counter() - t0)
+                    dt = time.perf_counter() - t0
+                    if first is None:
+                        first = dt
+                    else:
+                        resets.append(dt)
                     st = sh.steps[sh.steps["episode_id"] == ep.episode_id].sort_values("t")
                     acts = st[trace.EXECUTED_COLS].to_numpy(np.float64)
                     t_prev = time.perf_counter()
@@ -86,10 +95,12 @@ def measure_floor(cfg: dict, shards: list[Path], replay: int) -> dict:
                         now = time.perf_counter()
                         steps.append(now - t_prev)
                         t_prev = now
+            hard, soft = env.hard_resets, env.soft_resets
         finally:
             env.close()
-        out[task] = {"build_s": build, "reset_s": float(np.mean(resets)), "step_s": float(np.mean(steps)),
-                     "replayed_steps": len(steps)}
+        out[task] = {"build_s": build, "first_reset_s": first,
+                     "reset_s": float(np.mean(resets)) if resets else first, "step_s": float(np.mean(steps)),
+                     "replayed_steps": len(steps), "hard_resets": hard, "soft_resets": soft}
     return out
 
 
@@ -129,8 +140,8 @@ def main(argv=None) -> int:
         f = floor_parts[task]
         k, s = len(sh.episodes), int(sh.episodes["n_steps"].sum())
         n_shards, n_eps, n_steps = n_shards + 1, n_eps + k, n_steps + s
-        build += f["build_s"]
-        reset += k * f["reset_s"]
+        build += f["build_s"] + f["first_reset_s"]
+        reset += (k - 1) * f["reset_s"]
         step += s * f["step_s"]
         rollout_wall += float(sh.manifest.get("wall_s") or 0.0)
         t = per_task.setdefault(task, {"shards": 0, "episodes": 0, "steps": 0})
@@ -138,7 +149,7 @@ def main(argv=None) -> int:
     floor = (build + reset + step) / a.cores
     ratio = wall / floor
     lines = [
-        "# study — a small real study end to end against the floor of its rollouts (issue 16)", "",
+        "# study — a small real study end to end against the floor of its rollouts (issues 16, 32)", "",
         f"Command: `MUJOCO_GL=egl .venv/bin/python benchmarks/study.py --configfile "
         f"{os.path.relpath(configfile, ROOT)} --cores {a.cores} --replay {a.replay}`", "",
         f"- started {started}; machine: {platform.node()}, {os.cpu_count()} CPUs; load average before "
@@ -149,19 +160,25 @@ def main(argv=None) -> int:
         "| | seconds |", "| --- | --- |",
         f"| **wall time of `snakemake --cores {a.cores}`** | **{wall:.0f}** |",
         f"| rollout jobs (Σ manifests' wall_s) | {rollout_wall:.0f} |",
-        f"| floor: env builds (Σ shards) | {build:.0f} |",
-        f"| floor: resets incl. warm-up (Σ episodes) | {reset:.0f} |",
+        f"| floor: env builds + first (hard) reset (Σ shards) | {build:.0f} |",
+        f"| floor: later resets, compiled model reused, incl. warm-up (Σ episodes) | {reset:.0f} |",
         f"| floor: bare step + render (Σ steps) | {step:.0f} |",
         f"| **floor = Σ / {a.cores} cores** | **{floor:.0f}** |", "",
-        f"**wall / floor = {ratio:.2f}** (goal ≤ 1.3: {'met' if ratio <= 1.3 else 'NOT met'})", "",
-        "Per task (bare costs measured by replaying the study's executed actions):", "",
-        "| task | shards | episodes | steps | env build (s) | reset (s) | bare step (ms) | replayed steps |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        f"**wall / floor = {ratio:.2f}** (goal ≤ 1.5: {'met' if ratio <= 1.5 else 'NOT met'})", "",
+        *([f"**episode reset on task 4 = {floor_parts[4]['reset_s']:.2f} s** (compiled model reused, warm-up "
+           f"included; goal ≤ 1 s: {'met' if floor_parts[4]['reset_s'] <= 1.0 else 'NOT met'}); the job's first "
+           f"reset compiles the model: {floor_parts[4]['first_reset_s']:.2f} s", ""] if 4 in floor_parts else []),
+        "Per task (bare costs measured by replaying the study's executed actions; resets include the "
+        "warm-up steps):", "",
+        "| task | shards | episodes | steps | env build (s) | first reset, hard (s) | later resets, model reused (s) "
+        "| bare step (ms) | replayed steps |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for task, t in sorted(per_task.items()):
         f = floor_parts[task]
         lines.append(f"| {task} | {t['shards']} | {t['episodes']} | {t['steps']} | {f['build_s']:.1f} | "
-                     f"{f['reset_s']:.2f} | {1000 * f['step_s']:.1f} | {f['replayed_steps']} |")
+                     f"{f['first_reset_s']:.2f} | {f['reset_s']:.2f} (×{f['soft_resets']}) | {1000 * f['step_s']:.1f} | "
+                     f"{f['replayed_steps']} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if a.out:

@@ -104,7 +104,7 @@ def test_frustum_culling_is_exact_and_physics_untouched():
                     return out
                 env.step = step
             runs[name] = _drive(env)
-            env.reset(1, 7)                      # a second hard reset: the settings hold
+            env.reset(1, 7)                      # a second reset (the compiled model reused): the settings hold
             second = _drive(env, n_up=6)
             runs[name] = tuple(a + b for a, b in zip(runs[name], second))
             keys = set(env.inner._get_observations())

@@ -41,6 +41,7 @@ head's matrix product has 1 row instead of the prefix's L; ``tests/policies/test
 """
 from __future__ import annotations
 
+import gc
 import math
 from typing import Optional
 
@@ -89,40 +90,79 @@ class LeanDecoder:
         self.scale = torch.tensor(math.sqrt(self.head_dim), dtype=dtype)  # divides like the Python float
         self._key = None
         self._packed = None
+        self._ws: dict = {}
 
     # ------------------------------------------------------------------------------------
     def _params(self):
         for layer in self.lm.model.layers:
             a, m = layer.self_attn, layer.mlp
             yield from (a.q_proj.weight, a.k_proj.weight, a.v_proj.weight, a.o_proj.weight,
-                        m.gate_proj.weight, m.up_proj.weight, layer.input_layernorm.weight,
+                        m.gate_proj.weight, m.up_proj.weight, m.down_proj.weight, layer.input_layernorm.weight,
                         layer.post_attention_layernorm.weight)
+            yield from (b for b in (a.q_proj.bias, a.k_proj.bias, a.v_proj.bias, a.o_proj.bias,
+                                    m.gate_proj.bias, m.up_proj.bias) if b is not None)
         yield from (self.lm.model.norm.weight, self.lm.lm_head.weight, self.lm.model.embed_tokens.weight)
 
     def packed(self) -> list:
-        """Per layer ``(w_qkv, b_qkv, w_o, b_o, w_gate_up, b_gate_up, input_norm, post_norm)``:
-        the stacked weight copies, rebuilt when any weight's storage or version changed."""
+        """Per layer ``(w6, b6, w_o, b_o, w_gu, b_gu, w_in, eps_in, w_post, eps_post, down_proj)``:
+        ``w6`` the q, k, v weights stacked, then the same rows permuted within each head so that
+        the product gives ``roll(q), roll(k), roll(v)`` (the rotary ``rotate_half`` up to sign);
+        ``w_gu`` gate and up stacked. Rebuilt when any weight's storage or version changed."""
         key = tuple((p.data_ptr(), p._version) for p in self._params())
         if key != self._key:
-            def bias(*mods):
-                bs = [m.bias for m in mods]
-                if all(b is None for b in bs):
+            hd, nh = self.head_dim, self.heads
+            roll = (torch.arange(3 * nh)[:, None] * hd + torch.arange(hd).roll(self.half)[None]).reshape(-1)
+
+            def stack(*ts):
+                if all(t is None for t in ts):
                     return None
-                if any(b is None for b in bs):
+                if any(t is None for t in ts):
                     raise ValueError("minivla: the lean decode needs all or none of q/k/v (gate/up) to have a bias")
-                return torch.cat([b.detach() for b in bs])
+                return torch.cat([t.detach() for t in ts])
 
             out = []
             with torch.no_grad():
                 for layer in self.lm.model.layers:
                     a, m = layer.self_attn, layer.mlp
-                    out.append((torch.cat([a.q_proj.weight, a.k_proj.weight, a.v_proj.weight]).detach(),
-                                bias(a.q_proj, a.k_proj, a.v_proj),
+                    w = stack(a.q_proj.weight, a.k_proj.weight, a.v_proj.weight)
+                    b = stack(a.q_proj.bias, a.k_proj.bias, a.v_proj.bias)
+                    n_in, n_post = layer.input_layernorm, layer.post_attention_layernorm
+                    out.append((torch.cat([w, w[roll]]), None if b is None else torch.cat([b, b[roll]]),
                                 a.o_proj.weight.detach(), None if a.o_proj.bias is None else a.o_proj.bias.detach(),
-                                torch.cat([m.gate_proj.weight, m.up_proj.weight]).detach(),
-                                bias(m.gate_proj, m.up_proj), layer.input_layernorm, layer.post_attention_layernorm))
+                                stack(m.gate_proj.weight, m.up_proj.weight), stack(m.gate_proj.bias, m.up_proj.bias),
+                                n_in.weight.detach(), float(n_in.variance_epsilon),
+                                n_post.weight.detach(), float(n_post.variance_epsilon), m.down_proj))
             self._packed, self._key = out, key
+            self._ws.clear()
         return self._packed
+
+    def _workspace(self, B: int, L: int, dtype, device):
+        """The static KV cache of a (B, L) prefix and, per pass, its views: per layer the slice
+        written (``(2, B, heads, q_len, head_dim)``: k and v), the keys so far transposed and the
+        values so far; the rotary cos/sin rows of the pass's positions; the prefix's causal mask.
+        Kept across calls (a rollout decodes the same shapes every step; every read position is
+        written first in each call)."""
+        key = (B, L, dtype, device)
+        ws = self._ws.get(key)
+        if ws is None:
+            if len(self._ws) >= 8:
+                self._ws.clear()
+            nl, nh, hd = len(self.lm.model.layers), self.heads, self.head_dim
+            T = L + N_ACTION - 1
+            kv = torch.empty((nl, 2, B, nh, T, hd), dtype=dtype, device=device)
+            cos3, sin3 = self.cos3.to(device=device, dtype=dtype), self.sin3.to(device=device, dtype=dtype)
+            passes, p = [], 0
+            for step in range(N_ACTION):
+                q_len = L if step == 0 else 1
+                n = p + q_len
+                views = [(kv[li, :, :, :, p:n], kv[li, 0, :, :, :n].transpose(2, 3), kv[li, 1, :, :, :n])
+                         for li in range(nl)]
+                passes.append((q_len, n, views, cos3[:, None, None, p:n], sin3[:, None, None, p:n]))
+                p = n
+            min_val = torch.finfo(dtype).min
+            mask = torch.triu(torch.full((L, L), min_val, dtype=dtype, device=device), diagonal=1)[None, None]
+            ws = self._ws[key] = (passes, mask, cos3, sin3)
+        return ws
 
     def decode(self, x: torch.Tensor, attention_mask: Optional[torch.Tensor] = None,
                return_logits: bool = False):
@@ -130,13 +170,19 @@ class LeanDecoder:
         contract as :meth:`MiniVLAModel.decode_prefix
         <earlywarn.policies.minivla.policy.MiniVLAModel.decode_prefix>` (``attention_mask``
         (B, L) 0/1 for left-padded rows, None when every position is real). Returns (B, 7)
-        int64 ids [, (B, 7, V) float32 logits of the last position of each pass]."""
-        with torch.inference_mode():
-            return self._decode(x, attention_mask, return_logits)
+        int64 ids [, (B, 7, V) float32 logits of the last position of each pass]. Python's
+        cyclic garbage collector is paused meanwhile (the decode makes only acyclic objects)."""
+        was = gc.isenabled()
+        gc.disable()
+        try:
+            with torch.inference_mode():
+                return self._decode(x, attention_mask, return_logits)
+        finally:
+            if was:
+                gc.enable()
 
     def _decode(self, x, attention_mask, return_logits):
         lm = self.lm
-        layers = lm.model.layers
         packed = self.packed()
         emb = lm.model.embed_tokens.weight
         head, head_b = lm.lm_head.weight, lm.lm_head.bias
@@ -149,49 +195,42 @@ class LeanDecoder:
                              f"max_position_embeddings {self.max_positions}")
         lo = head.shape[0] - self.n_bins
         dtype, dev = x.dtype, x.device
-        min_val = torch.finfo(dtype).min
-        # the prefix pass's additive mask: causal, plus the padding columns of left-padded rows
-        mask = torch.triu(torch.full((L, L), min_val, dtype=dtype, device=dev), diagonal=1)[None, None]
+        passes, mask, cos3, sin3 = self._workspace(B, L, dtype, dev)
         pad_row = pos = None
         if attention_mask is not None:
+            min_val = torch.finfo(dtype).min
             am = attention_mask.to(device=dev).long()
             pos = (am.cumsum(-1) - 1).clamp(min=0)                          # (B, L): batching.positions
             pad = am.eq(0)
-            mask = mask.expand(B, 1, L, L).clone()
+            mask = mask.expand(B, 1, L, L).clone()                          # + the padding columns
             mask.masked_fill_(mask.eq(0.0) & pad[:, None, None, :], min_val)
             pad_row = torch.zeros((B, 1, 1, T), dtype=dtype, device=dev)    # later passes: padding columns
             pad_row[:, 0, 0, :L].masked_fill_(pad, min_val)
-        kv = x.new_empty((len(layers), 2, B, nh, T, hd))
-        caches = list(kv.unbind(0))                                         # per layer (2, B, nh, T, hd)
-        h, p = x, 0
+        scale = self.scale
+        h = x
         toks, logits = [], []
-        for step in range(N_ACTION):
-            q_len = h.shape[1]
-            n = p + q_len
-            if pos is None:                                                  # every row at positions p..n-1
-                cos, sin = self.cos3[:, None, None, p:n], self.sin3[:, None, None, p:n]
-            else:                                                            # (3, B, 1, q_len, hd)
-                cos, sin = self.cos3[:, pos].unsqueeze(2), self.sin3[:, pos].unsqueeze(2)
+        for step, (q_len, n, views, cos, sin) in enumerate(passes):
+            if pos is not None:                                              # (3, B, 1, q_len, hd)
+                cos, sin = cos3[:, pos].unsqueeze(2), sin3[:, pos].unsqueeze(2)
             amask = mask if step == 0 else (None if pad_row is None else pad_row[..., :n])
-            for li, layer in enumerate(layers):
-                w_qkv, b_qkv, w_o, b_o, w_gu, b_gu, n_in, n_post = packed[li]
-                cache = caches[li]
-                hs = F.rms_norm(h, (H,), n_in.weight, n_in.variance_epsilon)
-                qkv = F.linear(hs, w_qkv, b_qkv).view(B, q_len, 3, nh, hd).permute(2, 0, 3, 1, 4)
-                qkv = qkv * cos + qkv.roll(self.half, -1) * sin              # q, k: q*cos + rotate_half(q)*sin
-                cache[:, :, :, p:n] = qkv[1:]                                # k and v into the static cache
-                w = torch.matmul(qkv[0], cache[0, :, :, :n].transpose(2, 3)).div_(self.scale)
+            for (w6, b6, w_o, b_o, w_gu, b_gu, w_in, eps_in, w_post, eps_post, down), (kv_new, k_t, v) in zip(packed, views):
+                hs = F.rms_norm(h, (H,), w_in, eps_in)
+                # (2, 3, B, heads, q_len, hd): [q, k, v] and [roll(q), roll(k), roll(v)]
+                qkv, rolled = F.linear(hs, w6, b6).view(B, q_len, 2, 3, nh, hd).permute(2, 3, 0, 4, 1, 5).unbind(0)
+                qkv = qkv * cos + rolled * sin                               # q*cos + rotate_half(q)*sin; v*1 + 0
+                kv_new.copy_(qkv[1:])                                        # k and v into the static cache
+                w = torch.matmul(qkv[0], k_t).div_(scale)
                 if amask is not None:
                     w = w + amask
                 w = F.softmax(w, dim=-1, dtype=torch.float32)
                 if w.dtype != dtype:
                     w = w.to(dtype)
-                o = torch.matmul(w, cache[1, :, :, :n])                     # (B, nh, q_len, hd)
+                o = torch.matmul(w, v)                                       # (B, heads, q_len, hd)
                 o = (o if q_len == 1 else o.transpose(1, 2)).reshape(B, q_len, H)
                 h = h + F.linear(o, w_o, b_o)
-                hs = F.rms_norm(h, (H,), n_post.weight, n_post.variance_epsilon)
+                hs = F.rms_norm(h, (H,), w_post, eps_post)
                 g, u = F.linear(hs, w_gu, b_gu).chunk(2, dim=-1)
-                h = h + layer.mlp.down_proj(F.silu(g) * u)                   # capture hooks fire here
+                h = h + down(F.silu(g) * u)                                  # capture hooks fire here
             lg = F.linear(F.rms_norm(h[:, -1], (H,), final.weight, final.variance_epsilon), head, head_b)
             if lg.dtype != torch.float32:
                 lg = lg.float()
@@ -200,7 +239,6 @@ class LeanDecoder:
             if return_logits:
                 logits.append(lg)
             h = F.embedding(nxt[:, None], emb)
-            p = n
             if pos is not None:
                 pos = pos[:, -1:] + 1
         ids = torch.stack(toks, 1)
