@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -156,12 +155,9 @@ def test_kill_mid_episode_then_resume_gives_the_same_bytes(work, sm_shard, tmp_p
             assert proc.poll() is None, proc.stdout.read().decode()[-3000:]
             assert time.time() < deadline, "first episode did not finish"
             time.sleep(0.05)
-        # the second episode is as long as the first (both run max_steps): kill half way
-        t_ep = None
-        while t_ep is None and time.time() < deadline:
-            m = re.search(r"reset 0: .*\(([0-9.]+)s\)", logf.read_text())
-            t_ep = float(m.group(1)) if m else time.sleep(0.02)
-        time.sleep(0.5 * t_ep)
+        # the second episode (a reset that reuses the compiled model, then max_steps steps: over a
+        # second; the first one's time also holds the model's compilation) is under way: kill it
+        time.sleep(0.2)
         assert proc.poll() is None, "the run ended before it could be killed"
         os.killpg(proc.pid, signal.SIGKILL)
     finally:
