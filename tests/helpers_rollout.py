@@ -37,6 +37,7 @@ def tiny_config(checkpoint: str | Path = "resources/minivla/policy.pt", tasks=(0
                 max_steps: int = 12, seed: int = 7, over: dict | None = None) -> dict:
     """Validated config: 1 task, resets [0, 2), 64 px camera, 2 warm-up steps, short episodes."""
     from earlywarn.config import deep_merge, load_config
+    from earlywarn.registries import names
     cfg = {
         "policy": {"backend": "minivla", "minivla": {"checkpoint": str(checkpoint)}},
         "env": {"tasks": list(tasks), "camera_size": 64, "max_steps": max_steps, "num_steps_wait": 2},
@@ -45,7 +46,7 @@ def tiny_config(checkpoint: str | Path = "resources/minivla/policy.pt", tasks=(0
         "evaluate": {"transfer_shifts": ["occlusion"]},
         "disagreement": {"enabled": True, "samples": 2, "sigma": 5.1},
     }
-    return load_config(deep_merge(cfg, over or {}))
+    return load_config(deep_merge(cfg, over or {}), names=names())     # as the workflow validates
 
 
 class Scripted:

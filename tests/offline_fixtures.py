@@ -39,8 +39,9 @@ def tiny_config(**over) -> dict:
 
 def validated(cfg: dict) -> dict:
     from earlywarn.config import load_config
+    from earlywarn.registries import names
 
-    return load_config(cfg)
+    return load_config(cfg, names=names())        # as the workflow validates (registry names checked)
 
 
 def write_shards(workdir: Path, cfg: dict, layers=LAYERS, d: int = D, **kw) -> list[Path]:
