@@ -726,7 +726,7 @@ def tab_task_holdout(metrics: pd.DataFrame, conformal: pd.DataFrame | None, laye
                 c = conformal[(conformal["fold"] == fold) & (conformal["monitor"] == k) & (conformal["layer"] == lk)
                               & (conformal["shift"] == shift) & (conformal["method"] == "conformal")
                               & np.isclose(conformal["alpha"].astype(float), alpha)]
-                vals.append(float(c["bacc"].iloc[0]) if len(c) else None)
+                vals.append(float(c["bal_acc"].iloc[0]) if len(c) else None)
             out += vals
         return out
 
