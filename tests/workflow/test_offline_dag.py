@@ -78,7 +78,7 @@ def test_every_paper_target_with_provenance(work):
     for name in ("SAFE-style MLP & layer 2", "Outcome-only contrastive & layer 2", "Robot state + time",
                  "Input image (logistic)"):
         line = next(x for x in base.splitlines() if x.strip().startswith(name))
-        assert line.count("[") == 3, line
+        assert line.count("[") == 4, line
     # the conformal outputs read the held-out protocol's conformal stage; the layer figure reads
     # the held-out bootstrap beside the matched-reset metrics
     conf = "results/conformal/minivla/K5/heldout.parquet"
@@ -176,8 +176,10 @@ def test_table_only_setting_reruns_only_that_table(work):
 
 
 @pytest.mark.parametrize("setting, expected", [
-    ("conformal={figure_alpha: 0.2}", {"paper": 2, "all": 1}),                       # the figure only
-    ("conformal={alphas: [0.1, 0.2]}", {"conformal": 1, "paper": 3, "all": 1}),      # stage, table, figure
+    # the figure and the two tables that show the band at figure_alpha (tab_conformal, tab_task_holdout)
+    ("conformal={figure_alpha: 0.2}", {"paper": 4, "all": 1}),
+    # the stage of both protocols that read it (heldout, task_holdout), those tables and the figure
+    ("conformal={alphas: [0.1, 0.2]}", {"conformal": 2, "paper": 4, "all": 1}),
 ])
 def test_conformal_settings_rerun_what_they_reach(work, setting, expected):
     res = snakemake(work, "-n", "--config", setting, configfile=_BUILT["config"])
