@@ -27,7 +27,7 @@ import pandas as pd
 
 #: the DAG's stages in the order a study runs them (others follow, sorted)
 STAGE_ORDER = ("demos", "train_bc", "dagger_rollouts", "train_dagger", "train_policy", "rollout",
-               "events", "label", "audit", "split", "fit", "score", "metrics", "bootstrap", "warnings",
+               "events", "label", "audit", "split", "fit", "score", "metrics", "bootstrap", "refit", "warnings",
                "conformal", "rollout_live", "online", "paper")
 #: rules whose jobs write one trace shard each, at ``results/rollouts/<job>``
 ROLLOUT_RULES = ("rollout", "rollout_live")

@@ -341,6 +341,32 @@ def bootstrap(input, output, params, log_files):
         _prov(output.paired, input, params, "bootstrap")
 
 
+def refit(input, output, params, log_files):
+    """Split + labels + fit/evaluate shards → the held-out headline monitors' intervals with the
+    fit set resampled and the monitor refitted in every draw (``bootstrap.refit`` draws)."""
+    with logging_to(log_files[0]):
+        import pandas as pd
+
+        from earlywarn.analysis.bootstrap import refit_bootstrap
+        from earlywarn.analysis.monitors import MONITORS
+        from earlywarn.analysis.splits import load_split
+        from earlywarn.config import resolve_layers
+
+        cfg = _cfg(params)
+        b = cfg["bootstrap"]
+        ts = _traces(input.shards)
+        layer = max(resolve_layers(cfg, ts.layers, "capture"))
+        _verify_layers(ts, [layer])
+        lab = pd.concat([pd.read_parquet(p) for p in input.labels], ignore_index=True).drop_duplicates(["episode_id", "t"])
+        kinds = [k for k, c in MONITORS.items() if c.warning_table]
+        tab = refit_bootstrap(ts, lab, load_split(input.split), layer, cfg, kinds, b["refit"], b["level"], b["seed"],
+                              b["resample"])
+        _write_parquet(tab, output.refit)
+        log.info("refit intervals at layer %d: %s", layer, tab[["monitor", "auroc", "refit_lo", "refit_hi",
+                                                               "seconds_per_draw"]].to_dict("records"))
+        _prov(output.refit, input, params, "refit", {"layer": layer})
+
+
 def warnings(input, output, params, log_files):
     """Score table → offline replay of the warning controller (every monitor column)."""
     with logging_to(log_files[0]):

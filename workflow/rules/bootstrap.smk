@@ -25,3 +25,30 @@ rule bootstrap:
         runtime=30,
     run:
         stages.bootstrap(input, output, params, log)
+
+
+# the held-out headline monitors with the fit set resampled too (bootstrap.refit draws, each
+# refitting the monitor on the drawn fitting episodes before scoring the drawn evaluation ones);
+# built only when bootstrap.refit > 0 (tab_refit reads it)
+rule refit:
+    input:
+        split=SPLIT,
+        labels=lambda wc: labels_of(wc.protocol, wc.k, ("fit", "evaluate")),
+        shards=lambda wc: list(dict.fromkeys(collection_shards(role(wc.protocol, "fit"), fit_shifts())
+                                             + collection_shards(role(wc.protocol, "evaluate"), [EW["fit"]["shift"]]))),
+        code=stage_code("refit"),
+    output:
+        refit=REFIT,
+    params:
+        protocol=lambda wc: wc.protocol,
+        cfg=lambda wc: with_k(subset(EW, FIT_KEYS + ["bootstrap"]), wc.k),
+    log:
+        f"{OFFLINE_LOGS}/refit_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/refit/{POLICY}/K{{k}}/{{protocol}}.tsv",
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=120,
+    run:
+        stages.refit(input, output, params, log)

@@ -632,6 +632,14 @@ properties:
         type: string
         enum: [tasks, episodes]
         default: tasks
+      refit:
+        description: >-
+          draws that also resample the fitting episodes and refit the held-out headline monitors
+          (logistic, direction; deepest layer) before scoring (fit-set variability; tab_refit);
+          0 = off. Cost: about a tenth of a second a draw per monitor on the default study
+        type: integer
+        minimum: 0
+        default: 0
   warnings:
     description: the warning controller, its offline replay, and rollouts that run it live
     type: object

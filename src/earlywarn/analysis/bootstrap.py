@@ -203,3 +203,76 @@ def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95
                                   "valid": int(ok.sum()), "n_episodes": r["episode_id"].nunique(),
                                   "level": level, "draws": draws, "resample": resample})
     return pd.DataFrame(rows), pd.DataFrame(pairs)
+
+
+def refit_bootstrap(traces, labels: pd.DataFrame, split, layer: int, cfg, kinds=("logistic", "direction"),
+                    draws: int = 200, level: float = 0.95, seed: int = 0, resample: str = "tasks") -> pd.DataFrame:
+    """Intervals that also carry the fit set's variability, for the held-out headline rows:
+    each draw resamples the *fitting* episodes (tasks, then episodes within them), refits the
+    monitor ``kind`` at ``layer`` on them as the fit stage does (a repeated episode counts as
+    often as it is drawn), scores the evaluation rows, and resamples those too; the AUROC of the
+    labelled steps of the evaluation partition's failed ``fit.shift`` episodes goes into the
+    interval. Fold ``all`` only (the heldout protocol).
+
+    Returns one row per kind: ``auroc`` (the monitor fitted on every fitting episode), the
+    interval over the refit draws (``refit_lo``, ``refit_hi``), the draws where it was defined,
+    and the seconds a draw took.
+    """
+    import time
+
+    from earlywarn.analysis.labels import fit_subset
+    from earlywarn.analysis.monitors import MONITORS, MonitorMeta
+
+    fold = split["folds"][0]
+    shift = cfg["fit"]["shift"]
+    index = {str(p): i for i, p in enumerate(traces.paths)}
+    lab = labels[labels["keep"].astype(bool) & labels["shard"].isin(set(index))]
+    fit = lab[lab["episode_id"].isin(set(fold["fit"]))].sort_values(["episode_id", "t"], kind="stable")
+    ev = lab[lab["episode_id"].isin(set(fold["evaluate"])) & (lab["shift"] == shift) & ~lab["success"].astype(bool)]
+
+    def grows(r):
+        return traces.offsets[r["shard"].map(index).to_numpy(int)] + r["row"].to_numpy(np.int64)
+    Xf = traces.gather(layer, grows(fit))
+    Xe = traces.gather(layer, grows(ev))
+    ye = ev["y"].to_numpy()
+    f_eps = fit.drop_duplicates("episode_id")[["episode_id", "task_id"]]
+    e_eps = ev.drop_duplicates("episode_id")[["episode_id", "task_id"]]
+    f_code = fit["episode_id"].map({e: i for i, e in enumerate(f_eps["episode_id"])}).to_numpy(np.int64)
+    e_code = ev["episode_id"].map({e: i for i, e in enumerate(e_eps["episode_id"])}).to_numpy(np.int64)
+    rng = np.random.default_rng([seed, 17])
+    fcounts = design_counts(f_eps["task_id"].to_numpy(), draws, rng, resample)
+    ecounts = design_counts(e_eps["task_id"].to_numpy(), draws, rng, resample)
+    rows = []
+    for kind in kinds:
+        cls = MONITORS[kind]
+
+        def fitted(rows_idx, replicate):
+            eids = np.char.add(fit["episode_id"].to_numpy().astype(str)[rows_idx], np.asarray(replicate, str))
+            r = fit.iloc[rows_idx].assign(episode_id=eids)
+            meta = MonitorMeta(policy=traces.policy, site=traces.site, layer=int(layer), d=traces.d,
+                               K=int(cfg["labels"]["horizon_k"]))
+            m = cls.from_config(meta, cfg)
+            if cls.fit_rows == "labelled":
+                r = r.reset_index(drop=True).assign(_pos=np.arange(len(r)))
+                sub = fit_subset(r, None, cfg["labels"]["negative_cap"], cfg["labels"]["seed"])
+                return m.fit(Xf[rows_idx[sub["_pos"].to_numpy()]], sub["y"].to_numpy(), sub["episode_id"].to_numpy())
+            return m.fit(Xf[rows_idx], (~r["success"].to_numpy(bool)).astype(np.int8), r["episode_id"].to_numpy())
+
+        full = fitted(np.arange(len(fit)), np.full(len(fit), ""))
+        point = binary_metrics(ye, full.score(Xe))["auroc"] if full.defined_ else np.nan
+        au = np.full(draws, np.nan)
+        t0 = time.perf_counter()
+        for b in range(draws):
+            reps = fcounts[b][f_code]                      # how often each fitting row's episode was drawn
+            idx = np.repeat(np.arange(len(fit)), reps)
+            rep = np.concatenate([np.arange(k) for k in reps]) if len(reps) else np.zeros(0, np.int64)
+            m = fitted(idx, np.char.add("#", rep.astype(str)))
+            if not m.defined_:
+                continue
+            au[b] = weighted_auroc_ap(ye, m.score(Xe), ecounts[b][e_code][None])[0][0]
+        per = (time.perf_counter() - t0) / max(draws, 1)
+        lo, hi = percentile_interval(au, level)
+        rows.append({"monitor": kind, "layer": int(layer), "shift": shift, "variant": "failed", "auroc": point,
+                     "refit_lo": lo, "refit_hi": hi, "valid": int(np.isfinite(au).sum()), "draws": draws,
+                     "level": level, "resample": resample, "seconds_per_draw": per})
+    return pd.DataFrame(rows)

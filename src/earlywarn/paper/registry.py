@@ -324,6 +324,13 @@ def _task_holdout(ctx: Context) -> str:
                                    ctx.shifts)
 
 
+def _refit(ctx: Context) -> str:
+    spec = ctx.spec("heldout")
+    ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), spec["evaluate"], [ctx.fit_shift])
+    return tables.tab_refit(ctx.frame("refit"), ctx.frame("bootstrap"), ctx.fit_shift, spec,
+                            ctx.cfg["bootstrap"]["level"], ctx.shifts)
+
+
 def _layer_figure(ctx: Context) -> None:
     m = ctx.frame("metrics")
     boot = None
@@ -402,6 +409,10 @@ register_output("tab_task_holdout", _task_holdout,
                  "conformal": Input("conformal", "task_holdout")},
                 keys=("paper.transfer_layer", "conformal.figure_alpha"),
                 when=lambda cfg: "task_holdout" in cfg["protocols"])
+register_output("tab_refit", _refit,
+                {"refit": Input("refit", "heldout"), "bootstrap": Input("bootstrap", "heldout"),
+                 "labels": Input("labels", "heldout")},
+                keys=("bootstrap",), when=lambda cfg: "heldout" in cfg["protocols"] and cfg["bootstrap"]["refit"] > 0)
 register_output("fig_layer_performance", _layer_figure,
                 {"metrics": METRICS, "labels": PAPER_LABELS,
                  "bootstrap": Input("bootstrap", "heldout", optional=True),

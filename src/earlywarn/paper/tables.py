@@ -750,3 +750,22 @@ def tab_task_holdout(metrics: pd.DataFrame, conformal: pd.DataFrame | None, laye
            + ". Ep. (F): episodes (failed). The task x time prior here is the pooled prior of the other tasks.")
     return table(cap, "tab:task_holdout", "@{}ll" + "c" * (len(kinds) * len(sub)) + "@{}", body,
                  size="\\scriptsize", tabcolsep="2pt")
+
+
+def tab_refit(refit: pd.DataFrame, boot: pd.DataFrame, shift: str, spec: Mapping[str, str], level: float,
+              shifts: Mapping[str, str] | None = None) -> str:
+    """The held-out headline monitors' AUROC with two intervals: the evaluation episodes
+    resampled (the fitted monitor fixed, as every other table) and the fitting episodes
+    resampled too, the monitor refitted in each draw (``refit``: the refit stage's table)."""
+    src = boot[boot["group"] == "episodes"]
+    body = ["Monitor & AUROC & Evaluation resampled & Fit and evaluation resampled & Draws & s/draw \\\\", "\\midrule"]
+    for r in refit.itertuples():
+        b = row(src, monitor=r.monitor, layer=r.layer, shift=shift, variant="failed")
+        ev = f"[{fmt(val(b, 'auroc_lo'))}, {fmt(val(b, 'auroc_hi'))}]"
+        body.append(f"{_name(r.monitor)} (L{r.layer}) & {fmt(r.auroc)} & {ev} & [{fmt(r.refit_lo)}, {fmt(r.refit_hi)}] & "
+                    f"{r.valid}/{r.draws} & {fmt(r.seconds_per_draw, 2)} \\\\")
+    cap = (f"Fit-set variability, held out on {shift_label(shifts, shift).lower()} episodes (fit on {spec['fit']}, "
+           f"evaluation on {spec['evaluate']}): the step AUROC of the failed episodes with its {100 * level:.0f}\\% "
+           "interval when only the evaluation episodes are resampled (the monitor fixed) and when every draw also "
+           "resamples the fitting episodes (tasks, then episodes) and refits the monitor on them.")
+    return table(cap, "tab:refit", "@{}lccccc@{}", body, size="\\scriptsize")
