@@ -17,8 +17,8 @@ With strength ``s``:
 
 ``resample="step"`` (the study) redraws every step; ``"episode"`` draws once per episode
 (step fixed to 0). A new shift is one function decorated with :func:`register_shift` (name and
-display label): collections may record it (the config schema's shift enum equals
-:data:`SHIFTS`, checked by a test) and ``tab_success`` shows it under its label.
+display label): collections may record it (the config schema's shift keys take their names
+from :data:`SHIFTS`: :mod:`earlywarn.registries`) and ``tab_success`` shows it under its label.
 """
 from __future__ import annotations
 
