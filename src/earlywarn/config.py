@@ -231,6 +231,17 @@ def check_semantics(cfg: dict) -> None:
             raise ConfigError(
                 f"config: evaluate.transfer_shifts has {shift!r}, which no collection records "
                 f"(allowed values: {', '.join(sorted({s for c in cols.values() for s in c['shifts']}))})")
+    sw = cfg.get("strength_sweep") or {}
+    for name in sw.get("collections", []):
+        if name not in cols:
+            raise ConfigError(f"config: strength_sweep.collections has {name!r}, which is not a collection "
+                              f"(allowed values: {', '.join(cols)})")
+        if sw["shift"] not in cols[name]["shifts"]:
+            raise ConfigError(f"config: strength_sweep.collections has {name!r}, which does not record "
+                              f"strength_sweep.shift {sw['shift']!r} (it records {', '.join(cols[name]['shifts'])})")
+    if sw.get("collections") and sw["protocol"] not in cfg["protocols"]:
+        raise ConfigError(f"config: strength_sweep.protocol = {sw['protocol']!r} is not a configured protocol "
+                          f"(allowed values: {', '.join(cfg['protocols'])})")
     conf = cfg["conformal"]
     mons = cfg["fit"]["monitors"]
     if mons != "all" and conf["monitor"] not in mons:

@@ -367,6 +367,29 @@ def refit(input, output, params, log_files):
         _prov(output.refit, input, params, "refit", {"layer": layer})
 
 
+def strength(input, output, params, log_files):
+    """Monitors + the strength sweep's shards + the calibration collection's clean shards → per
+    strength, the success rate and every monitor's score on successful episodes
+    (:mod:`earlywarn.analysis.strength`)."""
+    with logging_to(log_files[0]):
+        from earlywarn.analysis.monitors import load_monitors
+        from earlywarn.analysis.strength import episode_means, strength_table
+
+        c = _cfg(params)
+        mons = load_monitors(input.monitors)
+        layer = max(int(m.meta.layer) for m in mons if m.source == "layer")
+        sweep, ref = _traces(input.sweep), _traces(input.reference)
+        _verify_layers(sweep, [layer])
+        _verify_layers(ref, [layer])
+        b = c["bootstrap"]
+        tab = strength_table(episode_means(sweep, mons, layer), episode_means(ref, mons, layer), b["draws"], b["level"],
+                             b["seed"])
+        _write_parquet(tab, output.strength)
+        log.info("strength sweep at layer %d: %s", layer,
+                 tab.drop_duplicates("strength")[["strength", "n_episodes", "success_rate"]].to_dict("records"))
+        _prov(output.strength, input, params, "strength", {"layer": layer})
+
+
 def warnings(input, output, params, log_files):
     """Score table → offline replay of the warning controller (every monitor column)."""
     with logging_to(log_files[0]):

@@ -57,6 +57,7 @@ METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
 BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
 PAIRED = f"{OFFLINE['bootstrap']}/{{protocol}}_paired.parquet"
 REFIT = f"{OFFLINE['bootstrap']}/{{protocol}}_refit.parquet"
+STRENGTH = f"{RESULTS}/strength/{POLICY}/K{{k}}/{{protocol}}.parquet"
 WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
 CONFORMAL = f"{OFFLINE['conformal']}/{{protocol}}.parquet"
@@ -83,7 +84,7 @@ PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
 # `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
 BENCHMARKS = f"{LOGS}/benchmark"
 STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
-               "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "online": ONLINE, "conformal": CONFORMAL,
+               "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "strength": STRENGTH, "online": ONLINE, "conformal": CONFORMAL,
                "conformal_traces": CONFORMAL_TRACES}
 
 

@@ -114,3 +114,30 @@ rule online:
         runtime=10,
     run:
         stages.online(input, output, params, log)
+
+
+# the strength sweep (strength_sweep.collections: one shift at several strengths, on held-out
+# scenes): the protocol's monitors (fold all) score them without refitting; per strength the
+# success rate and every monitor's score on successful episodes (fig_strength, tab_strength)
+rule strength:
+    input:
+        monitors=MONITORS,
+        sweep=lambda wc: [p for c in EW["strength_sweep"]["collections"]
+                          for p in collection_shards(c, [EW["strength_sweep"]["shift"]])],
+        reference=lambda wc: collection_shards(role(wc.protocol, "calibrate"), ["clean"]),
+        code=stage_code("strength"),
+    output:
+        strength=STRENGTH,
+    params:
+        protocol=lambda wc: wc.protocol,
+        cfg=lambda wc: with_k(subset(EW, ["labels.horizon_k", "bootstrap", "strength_sweep"]), wc.k),
+    log:
+        f"{OFFLINE_LOGS}/strength_{{protocol}}.log",
+    benchmark:
+        f"{BENCHMARKS}/strength/{POLICY}/K{{k}}/{{protocol}}.tsv",
+    threads: 1
+    resources:
+        mem_mb=3000,
+        runtime=30,
+    run:
+        stages.strength(input, output, params, log)

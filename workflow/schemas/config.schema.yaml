@@ -205,6 +205,12 @@ properties:
             - {type: string, enum: [auto]}
             - {type: array, items: {type: string, x-registry: shifts}, uniqueItems: true}
           default: auto
+        strength:
+          description: >-
+            this collection's shift strength, instead of shift.strength (the strength sweep's
+            collections; a shard's config and so its fingerprint carry it)
+          type: number
+          exclusiveMinimum: 0
   shift:
     description: the visual shifts' common settings
     type: object
@@ -794,6 +800,31 @@ properties:
               minItems: 1
               uniqueItems: true
               items: {type: string, x-registry: shifts}
+  strength_sweep:
+    description: >-
+      one shift at several strengths on held-out scenes (fig_strength, tab_strength): collections
+      that record the shift with their own strength, scored by the protocol's fitted monitors
+      without refitting; per strength the success rate and every monitor's score on the successful
+      episodes. Does a monitor track failure, or the shift itself? An empty list turns it off
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      shift:
+        description: the shift swept
+        type: string
+        x-registry: shifted
+        default: occlusion
+      collections:
+        description: collections of the sweep (each records the shift; a collection's strength or shift.strength)
+        type: array
+        items: {type: string}
+        uniqueItems: true
+        default: []
+      protocol:
+        description: protocol whose monitors (fold all) score the sweep and whose calibration collection's clean successes standardise the scores
+        type: string
+        default: heldout
   conformal:
     description: >-
       functional conformal warning band (earlywarn.analysis.conformal): a time-varying threshold

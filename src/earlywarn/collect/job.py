@@ -73,7 +73,8 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
     shard (:func:`disagreement_shifts` of the collection with that seed), so only the shards
     whose answer changes rerun when a collection's ``disagreement`` or ``fit.shift`` changes;
     a collection with ``placement: fresh`` sets ``env.placement: fresh`` (its resets are then
-    placement seeds, :class:`~earlywarn.collect.env.LiberoEnv` reads the key)."""
+    placement seeds, :class:`~earlywarn.collect.env.LiberoEnv` reads the key); a collection with
+    its own ``strength`` sets ``shift.strength``."""
     from earlywarn.collect.vector import n_envs
     from earlywarn.config import subset
 
@@ -85,6 +86,8 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
             out["disagreement"]["enabled"] = bool(names) and shift in disagreement_shifts(cfg, names[0])
         if names and cfg["collections"][names[0]].get("placement", "benchmark") == "fresh":
             out["env"]["placement"] = "fresh"   # read by LiberoEnv; absent = benchmark (older shards' bytes)
+        if names and "strength" in cfg["collections"][names[0]] and "shift" in out:
+            out["shift"]["strength"] = float(cfg["collections"][names[0]]["strength"])   # the strength sweep
     return out
 
 

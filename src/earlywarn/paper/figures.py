@@ -353,3 +353,47 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
     ax.legend(fontsize=6.5, ncol=2, loc="lower right", frameon=False)
     _save(fig, outputs)
     plt.close(fig)
+
+
+@_styled(**{"font.size": 8})
+def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, outputs: Sequence[str]) -> None:
+    """Two panels against the shift's strength: the success rate (with its interval), and each
+    score column's standardised score on successful episodes (with its interval; 0 = as on clean
+    calibration successes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(8.4, 3.3), constrained_layout=True)
+    first = strength.drop_duplicates("strength").sort_values("strength")
+    s = first["strength"].to_numpy(float)
+    a.errorbar(s, first["success_rate"], yerr=[first["success_rate"] - first["success_lo"],
+                                               first["success_hi"] - first["success_rate"]],
+               marker="o", color="#333333", capsize=3, lw=1.3)
+    a.set_ylim(0, 1)
+    a.set_xlabel(f"{shift} strength s", fontsize=8)
+    a.set_ylabel("success rate", fontsize=8)
+    a.set_title("Success", fontsize=9)
+    a.grid(axis="y", color="#e6e6e6", lw=0.8)
+    for c in columns:
+        kind, _, layer = c.partition("_L")
+        cls = MONITORS.get(kind)
+        g = strength[strength["column"] == c].sort_values("strength")
+        if not np.isfinite(g["z"]).any():
+            continue
+        color = cls.color if cls is not None else DISAGREEMENT_COLOR
+        name = (cls.name if cls is not None else TRACE_SCORES.get(c, c)).replace("$\\times$", "x").replace("$t$", "t")
+        ls = "--" if cls is not None and cls.role in ("clock", "observation") else "-"
+        b.plot(g["strength"], g["z"], ls, marker=cls.marker if cls is not None else ".", ms=4, color=color,
+               label=name + (f" (L{layer})" if layer else ""))
+        ok = np.isfinite(g["z_lo"]) & np.isfinite(g["z_hi"])
+        b.fill_between(g["strength"][ok], g["z_lo"][ok], g["z_hi"][ok], color=color, alpha=0.10, lw=0)
+    b.axhline(0, ls=":", lw=1.0, color="#888888")
+    b.set_xlabel(f"{shift} strength s", fontsize=8)
+    b.set_ylabel("score on successful episodes (z vs clean)", fontsize=8)
+    b.set_title("Monitor scores where nothing failed", fontsize=9)
+    b.grid(axis="y", color="#e6e6e6", lw=0.8)
+    b.legend(fontsize=6, ncol=2, frameon=False)
+    _save(fig, outputs)
+    plt.close(fig)

@@ -97,6 +97,8 @@ def resolve_protocol(sel: str, cfg: Mapping) -> str:
         return cfg["paper"]["protocol"]
     if sel == "sweep":
         return "heldout" if "heldout" in cfg["protocols"] else cfg["paper"]["protocol"]
+    if sel == "strength":        # the strength sweep's protocol
+        return (cfg.get("strength_sweep") or {}).get("protocol", cfg["paper"]["protocol"])
     if sel == "responses":       # the online-response rollouts' own protocol (when they run)
         r = cfg.get("responses") or {}
         return r["protocol"] if r.get("collections") else cfg["paper"]["protocol"]
@@ -331,6 +333,32 @@ def _refit(ctx: Context) -> str:
                             ctx.cfg["bootstrap"]["level"], ctx.shifts)
 
 
+def _sweep_shards(ctx: Context) -> list[str]:
+    shards = set()
+    for p in ctx.inputs.get("strength", []):
+        side = Path(str(p) + ".prov.json")
+        if side.is_file():
+            import json
+            shards.update(json.loads(side.read_text()).get("shards", []))
+    return sorted(shards)
+
+
+def _strength(ctx: Context) -> str:
+    ctx.sources["all rows"] = _sweep_shards(ctx)
+    sw = ctx.cfg["strength_sweep"]
+    return tables.tab_strength(ctx.frame("strength"), sw["shift"], sw["protocol"], ctx.cfg["bootstrap"]["level"],
+                               ctx.shifts)
+
+
+def _strength_figure(ctx: Context) -> None:
+    from earlywarn.paper.figures import strength_figure
+
+    st = ctx.frame("strength")
+    ctx.sources["all rows"] = _sweep_shards(ctx)
+    strength_figure(st, tables.strength_columns(st), tables.shift_label(ctx.shifts, ctx.cfg["strength_sweep"]["shift"]).lower(),
+                    ctx.outputs)
+
+
 def _layer_figure(ctx: Context) -> None:
     m = ctx.frame("metrics")
     boot = None
@@ -413,6 +441,11 @@ register_output("tab_refit", _refit,
                 {"refit": Input("refit", "heldout"), "bootstrap": Input("bootstrap", "heldout"),
                  "labels": Input("labels", "heldout")},
                 keys=("bootstrap",), when=lambda cfg: "heldout" in cfg["protocols"] and cfg["bootstrap"]["refit"] > 0)
+SWEEP = lambda cfg: bool((cfg.get("strength_sweep") or {}).get("collections"))      # noqa: E731
+register_output("tab_strength", _strength, {"strength": Input("strength", "strength")},
+                keys=("strength_sweep", "bootstrap"), when=SWEEP)
+register_output("fig_strength", _strength_figure, {"strength": Input("strength", "strength")},
+                keys=("strength_sweep", "bootstrap"), exts=("pdf", "png"), when=SWEEP)
 register_output("fig_layer_performance", _layer_figure,
                 {"metrics": METRICS, "labels": PAPER_LABELS,
                  "bootstrap": Input("bootstrap", "heldout", optional=True),

@@ -769,3 +769,54 @@ def tab_refit(refit: pd.DataFrame, boot: pd.DataFrame, shift: str, spec: Mapping
            "interval when only the evaluation episodes are resampled (the monitor fixed) and when every draw also "
            "resamples the fitting episodes (tasks, then episodes) and refits the monitor on them.")
     return table(cap, "tab:refit", "@{}lccccc@{}", body, size="\\scriptsize")
+
+
+def column_monitor(col: str) -> tuple[str, int]:
+    """(monitor kind, layer) of a score column name (``logistic_L03`` → ("logistic", 3); an
+    observation monitor's or a trace score's column is its kind, layer -1)."""
+    kind, _, layer = col.partition("_L")
+    return (kind, int(layer)) if layer.isdigit() else (col, -1)
+
+
+def strength_columns(strength: pd.DataFrame) -> list[str]:
+    """The sweep's score columns in table order: the monitors of the policy's internals, then the
+    observation and clock baselines, then the trace scores."""
+    cols = list(dict.fromkeys(strength["column"]))
+    rank = {k: i for i, k in enumerate(MONITORS)}
+    order = {"activations": 0, "learned": 1, "observation": 2, "clock": 3}
+
+    def key(c):
+        k, _ = column_monitor(c)
+        if k in MONITORS:
+            return (order[MONITORS[k].role], rank[k])
+        return (4, 0)
+    return sorted(cols, key=key)
+
+
+def tab_strength(strength: pd.DataFrame, shift: str, protocol: str, level: float,
+                 shifts: Mapping[str, str] | None = None) -> str:
+    """Success rate per strength and every monitor's standardised score on the successful
+    episodes (z against the clean successful calibration episodes), with intervals."""
+    levels = sorted(set(strength["strength"]))
+    body = ["Monitor & " + " & ".join(f"$s={s:g}$" for s in levels) + " \\\\", "\\midrule"]
+    first = strength.drop_duplicates("strength").set_index("strength")
+    body.append("Success rate & " + " & ".join(
+        f"{fmt(first.loc[s, 'success_rate'], 2)} [{fmt(first.loc[s, 'success_lo'], 2)}, {fmt(first.loc[s, 'success_hi'], 2)}]"
+        for s in levels) + " \\\\")
+    body.append("Episodes (successes) & " + " & ".join(
+        f"{int(first.loc[s, 'n_episodes'])} ({int(first.loc[s, 'n_success'])})" for s in levels) + " \\\\")
+    body.append("\\midrule")
+    for c in strength_columns(strength):
+        k, l = column_monitor(c)
+        g = strength[strength["column"] == c].set_index("strength")
+        name = _name(k) + (f" (L{l})" if l >= 0 else "")
+        body.append(f"{name} & " + " & ".join(interval(g.loc[s, "z"], g.loc[s, "z_lo"], g.loc[s, "z_hi"], 2)
+                                             if s in g.index else "--" for s in levels) + " \\\\")
+    n_ref = int(strength["n_reference"].iloc[0]) if len(strength) else 0
+    cap = (f"Does a monitor track failure, or the shift? {shift_label(shifts, shift)} at several strengths $s$ on "
+           f"held-out scenes, scored by the {protocol.replace('_', '-')} monitors without refitting: the success rate, "
+           "and each monitor's mean score on the \\emph{successful} episodes, standardised against the "
+           f"{n_ref} clean successful calibration episodes ($z$ = (mean $-$ their mean) / their standard deviation). "
+           "A monitor of failure should not drift with $s$ on episodes that succeed. Brackets: "
+           f"{100 * level:.0f}\\% bootstrap intervals over episodes.")
+    return table(cap, "tab:strength", "@{}l" + "c" * len(levels) + "@{}", body, size="\\scriptsize", tabcolsep="3pt")

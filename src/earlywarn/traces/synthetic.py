@@ -231,7 +231,8 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                 path = shard_dir(root, policy, shift, task, col["seed"])
                 if (path / "manifest.json").is_file() and path in out:
                     continue
-                e, s, a, w = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw)
+                kw_ = {"strength": float(col.get("strength", cfg.get("shift", {}).get("strength", 0.35))), **kw}
+                e, s, a, w = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw_)
                 manifest = {"policy": policy, "site": cfg["capture"]["site"], "checkpoint_sha256": "synthetic",
                             "synthetic": True, "created": "1970-01-01T00:00:00+00:00", "world": WORLD_SPEC}
                 frames = (synthetic_frames(s, episodes=e, image_signal=image_signal, seed=col["seed"])
