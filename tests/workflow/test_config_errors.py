@@ -141,3 +141,23 @@ def test_the_reference_config_has_the_reference_scale(work):
     assert res.returncode == 0, out[-2000:]
     live = set(re.findall(r"results/rollouts/minivla/(\w+)/task(\d)/seed(\d+)_(noop|hold_last|abort)_(\w+)_Ldeepest", out))
     assert len(live) == 5 * 4 * 2                    # (noop x 2 shifts, hold_last, abort) x 5 tasks x 2 monitors
+
+
+def test_a_shard_whose_layers_differ_is_named(tmp_path):
+    """capture.layers a list, and one shard records fewer layers than the others: the one-line
+    error names that shard (it named the first shard before) beside the first one."""
+    import json
+
+    w = tmp_path / "w"
+    paths = write_shards(w, tiny_config())
+    odd = paths[3]
+    m = json.loads((odd / "manifest.json").read_text())
+    m["layers"] = [0, 1]
+    (odd / "manifest.json").write_text(json.dumps(m))
+    cfg = write_config(w, tiny_config(capture={"layers": [0, 1, 2]}), "layers.yaml")
+    res = snakemake(w, "-n", configfile=cfg, timeout=120)
+    lines = _config_lines(res)
+    assert res.returncode != 0 and len(lines) == 1, lines
+    assert "capture.layers = [0, 1, 2] has layer 2" in lines[0]
+    rel = str(odd.relative_to(w))
+    assert f"shard {rel} records layers [0, 1]" in lines[0] and f"unlike {paths[0].relative_to(w)}" in lines[0], lines[0]
