@@ -125,4 +125,6 @@ def test_sheet_steps_around_the_onset_and_the_confirmation():
     assert sheet_steps({"tau_onset": 40, "tau_confirm": 65}, 100) == [20, 30, 40, 50, 65, 99]
     assert sheet_steps({"tau_onset": 3, "tau_confirm": 28}, 30) == [0, 3, 13, 28, 29]     # clipped, unique
     ok = sheet_steps({"tau_onset": None, "events": json.dumps([{"kind": "pause", "t_onset": 33}])}, 101)
-    assert 33 in ok and ok[0] == 0 and ok[-1] <= 100 and len(ok) == 6
+    assert ok == [0, 25, 33, 50, 75, 100]              # the last step (the success) is shown
+    two = json.dumps([{"kind": "pause", "t_onset": 10}, {"kind": "pause", "t_onset": 60}, {"kind": "pause", "t_onset": 80}])
+    assert sheet_steps({"tau_onset": None, "events": two}, 31) == [0, 10, 20, 30]   # two pauses, clipped, unique

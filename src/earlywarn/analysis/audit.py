@@ -147,15 +147,15 @@ def audit_figures(events: pd.DataFrame) -> dict:
 def sheet_steps(e: Mapping, n_steps: int, n_frames: int = N_FRAMES) -> list[int]:
     """The steps a sheet's frames show: for a failed episode 20 and 10 steps before the onset,
     the onset, 10 after, the confirmation and the last step; for a successful one, evenly over
-    the episode (with the onset of each pause). Clipped to the episode, sorted, unique."""
+    the episode, the last step included (with the onsets of its first two pauses). Clipped to the episode, sorted, unique."""
     last = int(n_steps) - 1
     if not pd.isna(e.get("tau_onset")):
         on, conf = int(e["tau_onset"]), int(e["tau_confirm"])
         want = [on - 20, on - 10, on, on + 10, conf, last]
     else:
         pauses = [int(ev["t_onset"]) for ev in json.loads(e.get("events") or "[]") if ev["kind"] == "pause"]
-        want = sorted(set(np.linspace(0, last, n_frames).round().astype(int).tolist()[:n_frames - len(pauses[:2])]
-                          + pauses[:2]))
+        even = np.linspace(0, last, n_frames - len(pauses[:2])).round().astype(int).tolist()
+        want = even + pauses[:2]
     return sorted({min(max(int(t), 0), last) for t in want})
 
 
