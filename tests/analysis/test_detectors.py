@@ -113,7 +113,19 @@ def test_still_improving_at_the_step_limit_is_a_timeout():
     n = 60
     res = detect(world(spec(), n, dist=[np.linspace(1.2, 0.2, n)]))
     assert res["failure"] == {"kind": "timeout", "t_onset": n - 1, "t_confirm": n - 1}
-    assert earliest_tau("timeout", "onset", P) is None
+    assert earliest_tau("timeout", "confirm", P) is None and earliest_tau("timeout", "onset", P) == 0
+
+
+def test_a_timeout_began_at_its_longest_pause():
+    # progress, a short pause, progress, a long hover, a re-approach just before the step limit
+    d = np.r_[np.linspace(1.0, 0.8, 10), np.full(30, 0.8), np.linspace(0.8, 0.6, 10), np.full(120, 0.6),
+              np.linspace(0.6, 0.5, 10)]
+    n = len(d)
+    res = detect(world(spec(), n, dist=[d]))
+    pauses = sorted((e["t_end"] - e["t_onset"], e["t_onset"]) for e in res["events"] if e["kind"] == "pause")
+    assert len(pauses) == 2 and pauses[-1][0] > 100
+    assert res["failure"] == {"kind": "timeout", "t_onset": pauses[-1][1], "t_confirm": n - 1}
+    assert 48 <= res["failure"]["t_onset"] <= 50
 
 
 def test_hinge_terms_use_the_radian_tolerance():

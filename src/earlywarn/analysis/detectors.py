@@ -31,7 +31,10 @@ detector watching the episode could know it), and ``recovered``:
   led to the grasp, ``t_confirm`` = the grasp. Recovered when it is let go and progress improves
   afterwards;
 - ``timeout``: a failed episode with no unrecovered event (it was still improving when the step
-  limit came): ``t_onset = t_confirm`` = its last step.
+  limit came): ``t_confirm`` = its last step (only then is the failure known); ``t_onset`` = the
+  onset of its longest pause, where the episode lost the time it lacked (a policy that hovers
+  for 400 steps and re-approaches just before the limit failed when it began to hover; the
+  audit's first timeouts were all such), or its last step when it never paused.
 
 τ (:func:`detect_episode`): of a failed episode's unrecovered ``wrong_object`` and ``drop``
 events, the one with the earliest onset is *the* failure (its kind is the episode's
@@ -112,11 +115,11 @@ class DetectorParams:
 
 def earliest_tau(kind: str, tau: str, params: DetectorParams) -> int | None:
     """The earliest step a failure of ``kind`` can have as τ under ``labels.tau = tau`` (None
-    for a timeout, whose τ is always the last step): a stall's onset can be step 0 and its
-    confirmation ``window``; a drop needs a release after a grasp (onset ≥ 1, confirmation ≥ 2);
-    a wrong grasp can start at once."""
+    for a timeout's confirmation, always the last step): a stall's onset (a timeout's: its longest
+    pause's) can be step 0 and its confirmation ``window``; a drop needs a release after a grasp
+    (onset ≥ 1, confirmation ≥ 2); a wrong grasp can start at once."""
     if kind == TIMEOUT:
-        return None
+        return 0 if tau == "onset" else None
     if kind == "goal_drift":
         return 0 if tau == "onset" else int(params.window)
     if kind == "drop":
@@ -300,8 +303,11 @@ def detect_episode(ew: EpisodeWorld, success: bool, aborted: bool, params: Detec
             first = min(cands, key=lambda e: (e["t_onset"], _PRIORITY[e["kind"]], e["t_confirm"]))
             failure = {"kind": first["kind"], "t_onset": int(first["t_onset"]), "t_confirm": int(first["t_confirm"])}
         elif not aborted:
-            failure = {"kind": TIMEOUT, "t_onset": ew.n - 1, "t_confirm": ew.n - 1}
-            events.append({"kind": TIMEOUT, "t_onset": ew.n - 1, "t_confirm": ew.n - 1, "recovered": False})
+            pauses = [e for e in events if e["kind"] == PAUSE]
+            longest = max(pauses, key=lambda e: (e["t_end"] - e["t_onset"], -e["t_onset"])) if pauses else None
+            onset = int(longest["t_onset"]) if longest else ew.n - 1
+            failure = {"kind": TIMEOUT, "t_onset": onset, "t_confirm": ew.n - 1}
+            events.append({"kind": TIMEOUT, "t_onset": onset, "t_confirm": ew.n - 1, "recovered": False})
     return {"events": events, "failure": failure, "improved": improved}
 
 

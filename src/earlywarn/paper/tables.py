@@ -149,8 +149,8 @@ def _per_episode(events: pd.DataFrame, kind: str, recovered_only: bool = False) 
 def detector_rows(events: pd.DataFrame, params, tau: str) -> pd.DataFrame:
     """One row per group of ``events`` (the caller groups): episodes, failures, events per
     successful / failed episode by kind, the failure kinds, τ's distribution, the share of
-    (non-timeout) failures whose τ is within 5 steps of the earliest step its detector can
-    fire, and the audit's figures."""
+    failures whose τ is within 5 steps of the earliest step its detector can
+    fire (a timeout's confirmation, always the last step, aside), and the audit's figures."""
     from earlywarn.analysis.audit import audit_figures
     from earlywarn.analysis.detectors import EVENT_KINDS, TIMEOUT, earliest_tau
 
@@ -168,9 +168,8 @@ def detector_rows(events: pd.DataFrame, params, tau: str) -> pd.DataFrame:
     out["tau_median"] = float(tau_.median()) if len(tau_) else float("nan")
     out["tau_q1"] = float(tau_.quantile(0.25)) if len(tau_) else float("nan")
     out["tau_q3"] = float(tau_.quantile(0.75)) if len(tau_) else float("nan")
-    ev = f[f["failure_kind"] != TIMEOUT]
-    early = [float(t) <= earliest_tau(k, tau, params) + 5 for k, t in zip(ev["failure_kind"], ev["failure_t"])
-             if not pd.isna(t)]
+    early = [float(t) <= earliest_tau(k, tau, params) + 5 for k, t in zip(f["failure_kind"], f["failure_t"])
+             if not pd.isna(t) and earliest_tau(k, tau, params) is not None]
     out["early_share"] = float(np.mean(early)) if early else float("nan")
     out.update(audit_figures(events))
     return out
