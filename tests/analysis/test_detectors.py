@@ -179,6 +179,32 @@ def test_a_drop_that_lands_in_the_goal_or_is_picked_up_again_is_no_failure():
     assert res["failure"] is None or res["failure"]["kind"] != "drop"
 
 
+def test_an_object_flung_off_the_table_is_a_drop_held_or_not():
+    # the gripper closes on an edge of o0 at 28-30 (never "held") and launches it: it flies off
+    # the table from step 31 and lies on the floor from 36 (the cream cheese of task 1)
+    sp = spec()
+    n, t = 80, np.arange(80)
+    k = np.clip(t - 30, 0, 5)
+    pos = np.stack([0.5 + 0.4 * k, np.full(n, 0.5), 0.9 - 0.18 * k], axis=1)
+    res = detect(world(sp, n, pos={"o0": pos}, touch=np.where((t >= 28) & (t <= 30), "o0", "")))
+    drops = [e for e in res["events"] if e["kind"] == "drop"]
+    assert len(drops) == 1 and drops[0]["off_table"] and not drops[0]["recovered"]
+    assert drops[0]["t_onset"] == 30 and drops[0]["t_seen"] == 31 and drops[0]["t_confirm"] == 36
+    assert res["failure"] == {"kind": "drop", "t_onset": 30, "t_confirm": 36}
+    # a held object let go that falls off the table is one drop (its release), not two
+    held = t < 30
+    res = detect(world(sp, n, pos={"o0": pos}, grasp=np.where(held, "o0", ""), finger=np.where(held, 0.02, 0.04),
+                       eef=np.tile([0.5, 0.5, 0.95], (n, 1))))
+    drops = [e for e in res["events"] if e["kind"] == "drop"]
+    assert len(drops) == 1 and "off_table" not in drops[0] and drops[0]["t_onset"] == 30
+    # 10 cm lower (onto a shelf below) is no drop off the table; one that lands in its goal is recovered
+    low = pos.copy()
+    low[:, 2] = np.where(t > 30, 0.8, 0.9)
+    assert not [e for e in detect(world(sp, n, pos={"o0": low}))["events"] if e["kind"] == "drop"]
+    res = detect(world(sp, n, pos={"o0": pos}, sat=[t >= 36]))              # it landed in its goal
+    assert all(e["recovered"] for e in res["events"] if e["kind"] == "drop") and res["failure"]["kind"] != "drop"
+
+
 def test_a_fall_close_to_the_hand_is_no_drop():
     sp = spec()
     n, t = 40, np.arange(40)

@@ -397,6 +397,11 @@ properties:
             type: integer
             minimum: 1
             default: 15
+          off_table_fall:
+            description: an object this far (m) below its starting height has left the table, a drop whether it was held or not
+            type: number
+            exclusiveMinimum: 0
+            default: 0.15
           control_dt:
             description: seconds per control step (LIBERO runs at 20 Hz)
             type: number

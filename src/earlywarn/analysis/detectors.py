@@ -25,7 +25,11 @@ detector watching the episode could know it), and ``recovered``:
   ``drop_fall`` below its height in the hand and lies more than ``drop_dist`` from the end
   effector, is not in its goal, and has come to rest (``t_confirm``: slower than
   ``settle_speed``, or ``settle_steps`` after the fall was seen). Recovered when the object is
-  held again or its goal holds later;
+  held again or its goal holds later. An object knocked or flung off the table (more than
+  ``off_table_fall`` below its starting height, not in its goal: a gripper closing on an edge of
+  the cream cheese can launch it metres away) is a drop too, held or not: ``t_onset`` = the start
+  of the motion that took it there (back from the step it was seen low, while it moved faster
+  than ``settle_speed``), ``t_confirm`` = at rest or ``settle_steps`` later;
 - ``wrong_object``: the gripper holds (both pads on it, fingers closed below ``grasp_width``) a
   movable object the goal does not place: ``t_onset`` = the first step of the finger contact that
   led to the grasp, ``t_confirm`` = the grasp. Recovered when it is let go and progress improves
@@ -87,6 +91,8 @@ class DetectorParams:
     drop_track_steps : steps after a release the object is watched for a fall.
     settle_speed, settle_steps : a fallen object is at rest below this speed (m/s), or this many
         steps after the fall was seen.
+    off_table_fall : an object this far (m) below its starting height has left the table (a drop,
+        held or not).
     control_dt : seconds per control step (LIBERO: 20 Hz).
     """
 
@@ -99,6 +105,7 @@ class DetectorParams:
     drop_track_steps: int = 40
     settle_speed: float = 0.02
     settle_steps: int = 15
+    off_table_fall: float = 0.15
     control_dt: float = 0.05
 
     @classmethod
@@ -262,6 +269,23 @@ def drop_events(ew: EpisodeWorld, params: DetectorParams) -> list[dict]:
                 released = None
         if falling is not None:                       # still settling when the episode ended
             out.append({**falling, "t_confirm": n - 1})
+    for obj in ew.objects:                            # knocked or flung off the table, held or not
+        pos, placed = ew.pos[obj], ew.placed(obj)
+        low = np.flatnonzero((pos[:, 2] < pos[0, 2] - params.off_table_fall) & ~placed)
+        if not len(low):
+            continue
+        seen = int(low[0])
+        speed = np.r_[0.0, np.linalg.norm(np.diff(pos, axis=0), axis=1)] / params.control_dt
+        t0 = seen
+        while t0 > 0 and speed[t0] > params.settle_speed:
+            t0 -= 1
+        if any(e["object"] == obj and e["t_onset"] <= seen <= e["t_confirm"] + params.drop_track_steps for e in out):
+            continue                                  # the release of a held object already says it
+        rest = next((t for t in range(seen + 1, n) if speed[t] < params.settle_speed
+                     or t - seen >= params.settle_steps), n - 1)
+        out.append({"kind": "drop", "object": obj, "t_onset": t0, "t_seen": seen, "off_table": True,
+                    "fall": round(float(pos[0, 2] - pos[seen, 2]), 4),
+                    "dist": round(float(np.linalg.norm(pos[seen] - ew.eef[seen])), 4), "t_confirm": int(rest)})
     for ev in out:
         later = slice(ev["t_confirm"] + 1, n)
         ev["recovered"] = bool(ew.held(ev["object"], params)[later].any() or ew.placed(ev["object"])[later].any())
