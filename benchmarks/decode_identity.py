@@ -14,7 +14,8 @@ decode), before the lean call, so the step's capture is the lean one's. Per step
 the 7 action tokens of the executed row and of every disagreement row, and the captured
 ``mlp.down_proj`` activations of all layers (fp16) of the two paths. The episode continues with
 the lean path's action, as a rollout does. Prints the share of steps whose tokens are identical
-(and every step that is not), and writes per-step records with ``--json``.
+(and every step that is not), and writes the summary, one record per episode and every
+differing step with ``--json``.
 """
 from __future__ import annotations
 
@@ -119,7 +120,11 @@ def main(argv=None) -> int:
                     for t, s in enumerate(two.steps):
                         records.append({"task": task, "shift": shift, "reset": r, "t": t, **s})
                     episodes.append({"task": task, "shift": shift, "reset": r, "steps": len(two.steps),
-                                     "success": bool(res.row["success"])})
+                                     "success": bool(res.row["success"]),
+                                     "tokens_identical": sum(s["identical"] for s in two.steps),
+                                     "acts_bit_identical": sum(s["acts_identical"] for s in two.steps),
+                                     "worst_acts_rel_diff": max((s["acts_max_abs_diff"] / max(s["acts_scale"], 1e-12)
+                                                                 for s in two.steps), default=0.0)})
                     same = sum(s["identical"] for s in two.steps)
                     print(f"task {task} {shift} reset {r}: {len(two.steps)} steps, tokens identical on {same}, "
                           f"success {res.row['success']} ({time.time() - t_start:.0f} s)", flush=True)
@@ -142,8 +147,7 @@ def main(argv=None) -> int:
             "commit": commit, "dirty": dirty, "checkpoint_sha256": lean.sha256, "steps": n,
             "tokens_identical": same, "executed_identical": exe, "acts_bit_identical": acts_same,
             "worst_acts_rel_diff": worst, "wall_s": round(time.time() - t_start, 1), "episodes": episodes,
-            "differing": [s for s in records if not s["identical"]],
-            "records": [{k: v for k, v in s.items() if not k.startswith("tokens_")} for s in records]}, indent=1) + "\n")
+            "differing": [s for s in records if not s["identical"]]}, indent=1) + "\n")
     return 0
 
 

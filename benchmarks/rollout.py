@@ -16,7 +16,15 @@ settings, the next hard reset applies them), so that load from other processes h
 * **bare**: ``env.step`` alone with the study's render settings, replaying the executed
   actions of the full + dis episode from the same init state;
 * **bare LIBERO**: the same replay with LIBERO's own rendering (multisample 4, no culling,
-  original meshes, robosuite's full observable set) -- what "today's default" rendered.
+  original meshes, robosuite's full observable set) -- what "today's default" rendered;
+* with ``--compare-decode`` also **full + dis** and **full** with the mini-VLA's transformers
+  decode (``decode="transformers"``: ``LlamaForCausalLM.forward`` per pass, the path before the
+  lean decode of issue 32; the same weights).
+
+Every ``LiberoEnv.reset`` is timed too (warm-up included): the first of each settings switch is
+a hard reset (model compiled), the others reuse the compiled model; their medians are printed.
+The goals printed at the end are issue 16's (render) and issue 32's (policy step <= 10 ms, the
+disagreement samples <= 6 ms more, full loop + disagreement <= 1.5x the bare step, on task 4).
 
 Component times are measured by wrapping the calls the loop makes (``env.step``, the camera
 render inside it, ``policy.prepare``/``act``/``act_with_samples``, ``capture.collect``,
@@ -88,15 +96,31 @@ class Timer:
         self.undo.clear()
 
 
+RESETS: list = []      # (kind, wall s, CPU s) of every reset the benchmark times
+
+
+def timed_reset(env, *a, **k):
+    """``env.reset`` timed (warm-up included), recorded in :data:`RESETS` as a ``hard`` (model
+    compiled) or ``reused`` (compiled model reused) reset."""
+    n0, t0 = env.hard_resets, clocks()
+    out = env.reset(*a, **k)
+    w, c = clocks() - t0
+    RESETS.append(("hard" if env.hard_resets > n0 else "reused", float(w), float(c)))
+    return out
+
+
 def _time_render_on_reset(env, timer):
     """After every reset of ``env``, time the new sim's camera render (sim.render)."""
     reset = env.reset
 
-    def timed_reset(*a, **k):
+    def timed(*a, **k):
+        n0, t0 = env.hard_resets, clocks()
         out = reset(*a, **k)
+        w, c = clocks() - t0
+        RESETS.append(("hard" if env.hard_resets > n0 else "reused", float(w), float(c)))
         timer.wrap(env.inner.sim, "render", "render")
         return out
-    env.reset = timed_reset
+    env.reset = timed
 
 
 def full_episode(env, policy, shift, writer, steps, reset_id, seed, dis):
@@ -149,7 +173,7 @@ def full_episode(env, policy, shift, writer, steps, reset_id, seed, dis):
 
 def bare_episode(env, actions, reset_id, seed):
     """Replay ``actions``: (wall s/step, cpu s/step, frames)."""
-    env.reset(reset_id, seed)
+    timed_reset(env, reset_id, seed)
     stamps, frames = [], []
     for a in actions:
         obs, *_ = env.step(a)
@@ -282,6 +306,9 @@ def main(argv=None) -> int:
                     help="only: where one frame's time goes (flags, size, geometry) on the first task")
     ap.add_argument("--sweep", action="store_true",
                     help="also: bare step and pixel change of each render setting on its own")
+    ap.add_argument("--compare-decode", action="store_true",
+                    help="also: the full loop with the mini-VLA's transformers decode (decode='transformers', "
+                         "the path before the lean decode; same weights) in the same rounds")
     a = ap.parse_args(argv)
     if a.tasks is None:
         from earlywarn.config import load_config
@@ -300,6 +327,8 @@ def main(argv=None) -> int:
     committed = REPO_ROOT / "resources" / "minivla" / "policy.pt"
     pol = MiniVLA.load(committed) if committed.exists() else tiny_policy(0)
     pname = f"mini-VLA {pol.sha256[:8]}" if committed.exists() else "tiny test policy"
+    ref = MiniVLA(pol.model, pol.tokenizer, pol.norm, checkpoint=pol.checkpoint, sha256=pol.sha256,
+                  proprio_norm=pol.proprio_norm, decode="transformers") if a.compare_decode else None
     dis = {"enabled": True, "samples": a.samples, "sigma": 5.1}
     study = None
     out = []
@@ -316,12 +345,16 @@ def main(argv=None) -> int:
                 env.configure(settings=study, observables=obs_study)
                 fd, executed = full_episode(env, pol, shift, writer, a.steps, r, 7, dis)
                 fn, _ = full_episode(env, pol, shift, writer, a.steps, r, 7, None)
+                extra = {}
+                if ref is not None:
+                    extra["ref_dis"], _ = full_episode(env, ref, shift, writer, a.steps, r, 7, dis)
+                    extra["ref"], _ = full_episode(env, ref, shift, writer, a.steps, r, 7, None)
                 bw, bc, frames = bare_episode(env, executed, r, 7)
                 info = dict(env.render_info)
                 env.configure(settings=RenderSettings(**UPSTREAM), observables="all")
                 uw, uc, uframes = bare_episode(env, executed, r, 7)
                 d = np.stack([np.abs(x.astype(np.int16) - y.astype(np.int16)) for x, y in zip(frames, uframes)])
-                rounds.append({"full_dis": fd, "full": fn, "bare": bw, "bare_cpu": bc, "lib": uw, "lib_cpu": uc,
+                rounds.append({"full_dis": fd, "full": fn, **extra, "bare": bw, "bare_cpu": bc, "lib": uw, "lib_cpu": uc,
                                "pix_mean": float(d.mean()), "pix_changed": float((d.max(-1) > 0).mean()),
                                "faces": (info.get("faces_before"), info.get("faces_after")),
                                "culling": info.get("culling")})
@@ -332,7 +365,13 @@ def main(argv=None) -> int:
                  "disagreement": fd["policy+dis"] - fn["policy"], "capture": fd["capture"],
                  "detectors": fd["detectors"], "writer": fd["writer"]}
         parts["other"] = fd["step"] - sum(parts.values())
-        out.append({"task": task, "parts": parts, "step_dis": fd["step"], "step": fn["step"],
+        ref_parts = None
+        if ref is not None:
+            rd = {k: med(lambda x, k=k: x["ref_dis"][k]) for k in rounds[0]["ref_dis"]}
+            rn = {k: med(lambda x, k=k: x["ref"][k]) for k in rounds[0]["ref"]}
+            ref_parts = {"policy": rn["policy"], "disagreement": rd["policy+dis"] - rn["policy"],
+                         "step": rn["step"], "step_dis": rd["step"]}
+        out.append({"task": task, "parts": parts, "step_dis": fd["step"], "step": fn["step"], "ref": ref_parts,
                     "bare": med(lambda x: x["bare"]), "bare_cpu": med(lambda x: x["bare_cpu"]),
                     "lib": med(lambda x: x["lib"]), "lib_cpu": med(lambda x: x["lib_cpu"]),
                     "pix_mean": med(lambda x: x["pix_mean"]), "pix_changed": med(lambda x: x["pix_changed"]),
@@ -362,6 +401,18 @@ def main(argv=None) -> int:
                          f"{num[1] / den[1]:.2f}x [{num[0] / den[0]:.2f}x]")
         print(f"task {o['task']}: " + " | ".join(cells) + f" | {o['pix_changed'] * 100:4.1f}% ({o['pix_mean']:.2f}) | "
               f"{o['faces'][1]}/{o['faces'][0]} | {o['culling']}")
+    if ref is not None:
+        print("\nmini-VLA decode, lean (default) vs transformers (decode='transformers', the path before), same rounds; "
+              "ms/step CPU [wall]: policy (prepare + shift + act) | disagreement (extra) | full step | full + dis step")
+        for o in out:
+            f = lambda x: f"{x[1] * 1e3:6.1f} [{x[0] * 1e3:.1f}]"  # noqa: E731
+            p, q = o["parts"], o["ref"]
+            print(f"task {o['task']}: lean {f(p['policy'])} | {f(p['disagreement'])} | {f(o['step'])} | {f(o['step_dis'])}"
+                  f"   transformers {f(q['policy'])} | {f(q['disagreement'])} | {f(q['step'])} | {f(q['step_dis'])}")
+    if RESETS:
+        print("\nresets (LiberoEnv.reset, warm-up steps included), s wall [CPU], median (n): " + "; ".join(
+            f"{kind} {np.median([w for k, w, c in RESETS if k == kind]):.2f} [{np.median([c for k, w, c in RESETS if k == kind]):.2f}]"
+            f" ({sum(k == kind for k, _, _ in RESETS)})" for kind in ("hard", "reused") if any(k == kind for k, _, _ in RESETS)))
     if a.sweep:
         sweep(a, pol)
     t4 = [o for o in out if o["task"] == 4]
@@ -375,6 +426,12 @@ def main(argv=None) -> int:
             print(f"{clock}: goal 2 (task 4): full loop + disagreement <= 1.3x bare study step: {g2:.2f}x "
                   f"({'met' if g2 <= 1.3 else 'NOT met'}); without disagreement {g3:.2f}x; "
                   f"full + disagreement / bare LIBERO step {o['step_dis'][ci] / lib:.2f}x")
+            pol_ms = (o["parts"]["policy"][ci] + o["parts"]["capture"][ci]) * 1e3
+            dis_ms = o["parts"]["disagreement"][ci] * 1e3
+            print(f"{clock}: issue 32 (task 4): full loop + disagreement <= 1.5x bare study step: {g2:.2f}x "
+                  f"({'met' if g2 <= 1.5 else 'NOT met'}); policy step (prepare, shift, act, capture) <= 10 ms: "
+                  f"{pol_ms:.1f} ms ({'met' if pol_ms <= 10 else 'NOT met'}); disagreement samples <= 6 ms more: "
+                  f"{dis_ms:.1f} ms ({'met' if dis_ms <= 6 else 'NOT met'})")
     return 0
 
 
