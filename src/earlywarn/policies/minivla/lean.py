@@ -11,7 +11,7 @@ the operations:
 
 * the arithmetic of ``LlamaDecoderLayer`` / ``LlamaAttention`` (eager) / ``LlamaMLP`` /
   ``LlamaRMSNorm`` of transformers 4.40 (the pinned version), in the same order: RMSNorm in
-  float32 (``F.rms_norm``, whose CPU kernel is that same composite), rotary embedding of q and
+  float32 (``torch.rms_norm``, whose CPU kernel is that same composite), rotary embedding of q and
   k, ``softmax(q kᵀ / √d + mask)`` in float32, the SiLU-gated MLP;
 * ``mlp.down_proj`` is called as a module, so the forward pre-hooks of
   :class:`~earlywarn.policies.capture.ActivationCapture` fire on every pass with the same
@@ -19,13 +19,16 @@ the operations:
 * q, k and v of a layer come from ONE matrix product with the three weights stacked, and gate
   and up from another (:meth:`LeanDecoder.packed`; the stacked copies are rebuilt whenever a
   weight changes, checked by its storage and version counter at every call, so a model being
-  trained is never decoded with stale weights); the rotary rotation of q and k is one ``roll`` times a signed sine table
-  (``rotate_half(x) * sin == roll(x) * [-sin₁, sin₂]`` exactly, negation being exact; not
-  ``addcmul``, whose fused multiply-add rounds differently), applied to q, k and v together
-  with cos 1 and sin 0 on v (``v * 1 + roll(v) * 0 == v`` exactly), so that k and v go into
-  the cache in one write;
-* a static KV cache: one preallocated ``(layers, 2, B, heads, L + 6, head_dim)`` buffer per
-  call, written in place, instead of a cache object that concatenates;
+  trained is never decoded with stale weights); the rotary rotation is applied to q, k and v
+  together, v with cos 1 and sin 0 (``v * 1 + roll(v) * 0 == v`` exactly), as ``x * cos +
+  roll(x) * sin_signed`` with a signed sine table (``rotate_half(x) * sin == roll(x) * [-sin₁, sin₂]``
+  exactly, negation being exact; not ``addcmul``, whose fused multiply-add rounds
+  differently), so that k and v go into the cache in one write;
+* a static KV cache: one preallocated ``(layers, 2, B, heads, L + 6, head_dim)`` buffer and its
+  per-pass views, kept per batch shape (:meth:`LeanDecoder._workspace`) and written in place,
+  instead of a cache object that concatenates;
+* the C bindings (``torch.rms_norm``, ``torch.softmax``, ``silu``, ``torch.embedding``) rather
+  than their Python wrappers in ``torch.nn.functional``;
 * the rotary cos/sin of positions ``0 .. max_position_embeddings - 1`` computed ONCE by the
   layers' own ``rotary_emb`` module (its value at a position does not depend on the other
   positions) and sliced per pass;
@@ -33,7 +36,8 @@ the operations:
   rows need one), with transformers' fill value (``finfo.min``, so a fully padded row still has
   a finite softmax);
 * the final norm and the LM head on the last position only (the only logits greedy decoding
-  reads).
+  reads);
+* Python's cyclic garbage collector paused during the call (nothing it makes is cyclic).
 
 The token ids and the captured activations are bit-identical to the transformers path on
 every input tested; the returned logits of a 1-row batch can differ in the last bits (the LM
@@ -49,6 +53,21 @@ import torch
 import torch.nn.functional as F
 
 N_ACTION = 7
+
+
+class paused_gc:
+    """Context: Python's cyclic garbage collector off inside (restored on exit, nesting-safe).
+    A policy step makes a few hundred short-lived tensor objects and no cycles; without the
+    pause the collector runs every few steps and walks the whole heap of a rollout process."""
+
+    def __enter__(self):
+        self.was = gc.isenabled()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc):
+        if self.was:
+            gc.enable()
 
 
 class LeanDecoder:
@@ -104,15 +123,11 @@ class LeanDecoder:
         yield from (self.lm.model.norm.weight, self.lm.lm_head.weight, self.lm.model.embed_tokens.weight)
 
     def packed(self) -> list:
-        """Per layer ``(w6, b6, w_o, b_o, w_gu, b_gu, w_in, eps_in, w_post, eps_post, down_proj)``:
-        ``w6`` the q, k, v weights stacked, then the same rows permuted within each head so that
-        the product gives ``roll(q), roll(k), roll(v)`` (the rotary ``rotate_half`` up to sign);
-        ``w_gu`` gate and up stacked. Rebuilt when any weight's storage or version changed."""
+        """Per layer ``(w_qkv, b_qkv, w_o, b_o, w_gu, b_gu, w_in, eps_in, w_post, eps_post, down_proj)``:
+        q, k, v weights stacked, gate and up stacked (biases likewise, or None). Rebuilt when any
+        weight's storage or version changed."""
         key = tuple((p.data_ptr(), p._version) for p in self._params())
         if key != self._key:
-            hd, nh = self.head_dim, self.heads
-            roll = (torch.arange(3 * nh)[:, None] * hd + torch.arange(hd).roll(self.half)[None]).reshape(-1)
-
             def stack(*ts):
                 if all(t is None for t in ts):
                     return None
@@ -124,10 +139,9 @@ class LeanDecoder:
             with torch.no_grad():
                 for layer in self.lm.model.layers:
                     a, m = layer.self_attn, layer.mlp
-                    w = stack(a.q_proj.weight, a.k_proj.weight, a.v_proj.weight)
-                    b = stack(a.q_proj.bias, a.k_proj.bias, a.v_proj.bias)
                     n_in, n_post = layer.input_layernorm, layer.post_attention_layernorm
-                    out.append((torch.cat([w, w[roll]]), None if b is None else torch.cat([b, b[roll]]),
+                    out.append((stack(a.q_proj.weight, a.k_proj.weight, a.v_proj.weight),
+                                stack(a.q_proj.bias, a.k_proj.bias, a.v_proj.bias),
                                 a.o_proj.weight.detach(), None if a.o_proj.bias is None else a.o_proj.bias.detach(),
                                 stack(m.gate_proj.weight, m.up_proj.weight), stack(m.gate_proj.bias, m.up_proj.bias),
                                 n_in.weight.detach(), float(n_in.variance_epsilon),
@@ -172,14 +186,8 @@ class LeanDecoder:
         (B, L) 0/1 for left-padded rows, None when every position is real). Returns (B, 7)
         int64 ids [, (B, 7, V) float32 logits of the last position of each pass]. Python's
         cyclic garbage collector is paused meanwhile (the decode makes only acyclic objects)."""
-        was = gc.isenabled()
-        gc.disable()
-        try:
-            with torch.inference_mode():
-                return self._decode(x, attention_mask, return_logits)
-        finally:
-            if was:
-                gc.enable()
+        with paused_gc(), torch.inference_mode():
+            return self._decode(x, attention_mask, return_logits)
 
     def _decode(self, x, attention_mask, return_logits):
         lm = self.lm
@@ -207,38 +215,41 @@ class LeanDecoder:
             pad_row = torch.zeros((B, 1, 1, T), dtype=dtype, device=dev)    # later passes: padding columns
             pad_row[:, 0, 0, :L].masked_fill_(pad, min_val)
         scale = self.scale
+        half = self.half
+        # the C bindings themselves (F.rms_norm, F.softmax, F.silu are Python wrappers around them)
+        linear, matmul, rms_norm, softmax, silu, f32 = F.linear, torch.matmul, torch.rms_norm, torch.softmax, \
+            torch._C._nn.silu, torch.float32
         h = x
         toks, logits = [], []
         for step, (q_len, n, views, cos, sin) in enumerate(passes):
             if pos is not None:                                              # (3, B, 1, q_len, hd)
                 cos, sin = cos3[:, pos].unsqueeze(2), sin3[:, pos].unsqueeze(2)
             amask = mask if step == 0 else (None if pad_row is None else pad_row[..., :n])
-            for (w6, b6, w_o, b_o, w_gu, b_gu, w_in, eps_in, w_post, eps_post, down), (kv_new, k_t, v) in zip(packed, views):
-                hs = F.rms_norm(h, (H,), w_in, eps_in)
-                # (2, 3, B, heads, q_len, hd): [q, k, v] and [roll(q), roll(k), roll(v)]
-                qkv, rolled = F.linear(hs, w6, b6).view(B, q_len, 2, 3, nh, hd).permute(2, 3, 0, 4, 1, 5).unbind(0)
-                qkv = qkv * cos + rolled * sin                               # q*cos + rotate_half(q)*sin; v*1 + 0
+            for (w_qkv, b_qkv, w_o, b_o, w_gu, b_gu, w_in, eps_in, w_post, eps_post, down), (kv_new, k_t, v) in zip(packed, views):
+                hs = rms_norm(h, (H,), w_in, eps_in)
+                qkv = linear(hs, w_qkv, b_qkv).view(B, q_len, 3, nh, hd).permute(2, 0, 3, 1, 4)   # (3, B, heads, q_len, hd)
+                qkv = qkv * cos + qkv.roll(half, -1) * sin                   # q*cos + rotate_half(q)*sin; v*1 + 0
                 kv_new.copy_(qkv[1:])                                        # k and v into the static cache
-                w = torch.matmul(qkv[0], k_t).div_(scale)
+                w = matmul(qkv[0], k_t).div_(scale)
                 if amask is not None:
                     w = w + amask
-                w = F.softmax(w, dim=-1, dtype=torch.float32)
+                w = softmax(w, -1, dtype=f32)
                 if w.dtype != dtype:
                     w = w.to(dtype)
-                o = torch.matmul(w, v)                                       # (B, heads, q_len, hd)
+                o = matmul(w, v)                                       # (B, heads, q_len, hd)
                 o = (o if q_len == 1 else o.transpose(1, 2)).reshape(B, q_len, H)
-                h = h + F.linear(o, w_o, b_o)
-                hs = F.rms_norm(h, (H,), w_post, eps_post)
-                g, u = F.linear(hs, w_gu, b_gu).chunk(2, dim=-1)
-                h = h + down(F.silu(g) * u)                                  # capture hooks fire here
-            lg = F.linear(F.rms_norm(h[:, -1], (H,), final.weight, final.variance_epsilon), head, head_b)
+                h = h + linear(o, w_o, b_o)
+                hs = rms_norm(h, (H,), w_post, eps_post)
+                g, u = linear(hs, w_gu, b_gu).chunk(2, dim=-1)
+                h = h + down(silu(g) * u)                                  # capture hooks fire here
+            lg = linear(rms_norm(h[:, -1], (H,), final.weight, final.variance_epsilon), head, head_b)
             if lg.dtype != torch.float32:
                 lg = lg.float()
             nxt = lg[:, lo:].argmax(-1) + lo                                 # (B,)
             toks.append(nxt)
             if return_logits:
                 logits.append(lg)
-            h = F.embedding(nxt[:, None], emb)
+            h = torch.embedding(emb, nxt[:, None])
             if pos is not None:
                 pos = pos[:, -1:] + 1
         ids = torch.stack(toks, 1)

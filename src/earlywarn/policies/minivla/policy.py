@@ -39,6 +39,7 @@ import torch
 from torch import nn
 
 from earlywarn.geometry import quat_xyzw_to_mat   # the expert's convention too
+from earlywarn.policies.minivla.lean import LeanDecoder, paused_gc
 from earlywarn.policies.minivla.tokenizer import N_BINS, ProjectTokenizer, build_tokenizer
 from earlywarn.policies.base import Policy
 
@@ -496,7 +497,6 @@ class MiniVLA(Policy):
         :attr:`decode`."""
         if self.decode == "lean":
             if self._lean is None:
-                from earlywarn.policies.minivla.lean import LeanDecoder
                 self._lean = LeanDecoder(self.model.language_model, N_BINS)
             return self._lean.decode(x, mask)
         if self.decode == "transformers":
@@ -530,7 +530,7 @@ class MiniVLA(Policy):
 
     def _tokens(self, images: np.ndarray, prompt: torch.Tensor, proprio) -> np.ndarray:
         """(B, S, S, 3) uint8, one prompt (1, L) → (B, 7) int64 token ids, one batched decode."""
-        with self._threads(), torch.inference_mode():
+        with self._threads(), paused_gc(), torch.inference_mode():
             img = torch.from_numpy(images)
             x = self.model.prefix_embeddings(img, prompt.expand(len(images), -1), proprio)
             return self._decode(x).numpy()
@@ -571,7 +571,7 @@ class MiniVLA(Policy):
                                  "for every row (policy.state_from_obs(obs))")
             proprio = self._proprio_tensor(np.stack([np.asarray(s, dtype=np.float64).reshape(PROPRIO_DIM)
                                                      for s in states]), len(states))
-        with self._threads():
+        with self._threads(), paused_gc():
             img = torch.from_numpy(np.ascontiguousarray(images))
             with torch.inference_mode():
                 rows = self.model.prefix_rows(img, [self.prompt_tensor(s) for s in instructions], proprio)
