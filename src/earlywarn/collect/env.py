@@ -120,8 +120,11 @@ def _fresh_python_state(inner) -> None:
     built values. The only such state in robosuite 1.4 / LIBERO is a gripper's smoothed command
     ``current_action`` (``GripperModel.__init__``: zeros); everything else is reset by
     ``_reset_internal`` in both paths (robots and controllers, observables, placements, fixture
-    poses). ``tests/collect/test_env_reset.py`` compares every attribute of the env's robosuite and
-    LIBERO objects, the MuJoCo state and the observations after both kinds of reset."""
+    poses): a recursive comparison of every attribute of the env's robosuite and LIBERO objects
+    after both kinds of reset (tasks 2 and 4, ad hoc) found this one only, besides LIBERO's
+    ``visualization_sites_list``, which every hard reset extends with duplicates (no effect).
+    ``tests/collect/test_env_reset.py`` compares the MuJoCo state, model parameters,
+    observations and rewards after both kinds of reset."""
     for robot in inner.robots:
         grippers = robot.gripper.values() if isinstance(robot.gripper, dict) else [robot.gripper]
         for g in grippers:
