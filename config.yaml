@@ -79,7 +79,7 @@ labels:
   tau: onset                  # onset (the failure began) | confirm (its detector fired: the reference study)
   k_sweep: [5, 10, 15, 20, 30]
   seed: 0
-  audit_file: null            # CSV of label-audit verdicts (results/audit/... shows the sheets)
+  audit_file: paper_outputs/audit/verdicts.csv   # the label audit carried out (issue 30): paper_outputs/audit/README.md
   detectors:                  # thresholds of the failure detectors (the events stage; rest: schema defaults)
     window: 25                # steps without progress that make a stall (the study's goal_drift window)
     tol: 0.015                # m a goal term's distance must improve on its best to be progress

@@ -77,6 +77,24 @@ def test_slow_progress_accumulates_and_stops_at_the_last_improvement():
     assert earliest_tau("goal_drift", "onset", P) == 0 and earliest_tau("goal_drift", "confirm", P) == W
 
 
+def test_a_drift_slower_than_the_tolerance_per_window_is_no_progress():
+    # the audit's hand frozen beside the pudding: a real reach to 5 cm by step 40, then the
+    # still hand's distance creeps 2 cm over 200 steps (0.1 mm a step)
+    n = 300
+    r = np.r_[np.linspace(0.3, 0.05, 40), 0.05 - 1e-4 * np.arange(1, 201), np.full(60, 0.03)]
+    ew = world(spec(), n, reach=[r])
+    imp = np.flatnonzero(progress_steps(ew, P))
+    assert imp.max() < 40                                   # the creep never counts
+    res = detect(ew)
+    assert res["failure"]["kind"] == "goal_drift" and 35 <= res["failure"]["t_onset"] < 40
+    assert not [e for e in res["events"] if e["kind"] == "pause"]
+    # the same 2 cm made within a window is progress (the onset moves there)
+    r2 = np.r_[np.linspace(0.3, 0.05, 40), np.full(100, 0.05), np.linspace(0.05, 0.03, 10), np.full(150, 0.03)]
+    res2 = detect(world(spec(), n, reach=[r2]))
+    assert 140 <= res2["failure"]["t_onset"] < 150
+    assert [e["kind"] for e in res2["events"]] == ["pause", "goal_drift"]
+
+
 def test_any_term_counts_and_a_new_predicate_resets_the_bests():
     n = 100
     sp = spec(2)

@@ -61,7 +61,7 @@ def test_verdicts_move_tau_exclude_and_measure_the_timing(shard, tmp_path):
     audit = read_audit_file(_csv(tmp_path / "v.csv", [(a, "wrong", 7), (b, "not_failure", ""), (c, "right", ""),
                                                       (d, "right", on[d] + 2), ("other/collection/ep", "wrong", 3)]))
     eps, summary = apply_audit(_events(shard), audit, "v.csv")
-    assert summary == {"right": 2, "wrong": 1, "not_failure": 1}
+    assert summary == {"right": 2, "wrong": 1, "not_failure": 1, "stale": 0}
     e = eps.set_index("episode_id")
     assert e.loc[a, "failure_t"] == 7 and e.loc[a, "tau_detected"] == on[a] and e.loc[a, "timing_error"] == 7 - on[a]
     assert bool(e.loc[b, "excluded"]) and not e.drop(index=b)["excluded"].any()
@@ -83,6 +83,27 @@ def test_verdicts_move_tau_exclude_and_measure_the_timing(shard, tmp_path):
         apply_audit(ok, read_audit_file(_csv(tmp_path / "s.csv", [(won, "not_failure", "")])))
 
 
+def test_a_verdict_given_on_another_onset_is_stale_and_not_applied(shard, tmp_path):
+    f = _failed(shard)
+    a, b, c = f["episode_id"][:3]
+    on = dict(zip(f["episode_id"], f["tau_onset"].astype(int)))
+    (tmp_path / "v.csv").write_text(
+        "episode_id,verdict,tau,onset,note\n"
+        f"{a},wrong,{on[a] + 9},{on[a] + 1},judged a detector that said onset+1\n"   # stale
+        f"{b},right,,{on[b]},judged this very onset\n"
+        f"{c},wrong,{on[c] + 4},,no onset recorded: applies\n")
+    eps, summary = apply_audit(_events(shard), read_audit_file(tmp_path / "v.csv"), "v.csv")
+    assert summary == {"right": 1, "wrong": 1, "not_failure": 0, "stale": 1}
+    e = eps.set_index("episode_id")
+    assert e.loc[a, "audit"] == "stale" and e.loc[a, "failure_t"] == on[a] and pd.isna(e.loc[a, "timing_error"])
+    assert e.loc[b, "audit"] == "right" and e.loc[c, "failure_t"] == on[c] + 4
+    fig = audit_figures(eps)
+    assert fig["stale"] == 1 and fig["reviewed_failed"] == 2 and fig["precision"] == 0.5
+    (tmp_path / "bad.csv").write_text("episode_id,verdict,tau,onset\ne1,right,,soon\n")
+    with pytest.raises(AuditError, match=r"bad.csv row 2: onset 'soon' is not a step"):
+        read_audit_file(tmp_path / "bad.csv")
+
+
 def test_the_events_stage_applies_the_audit_file_and_the_labels_follow(shard, tmp_path):
     f = _failed(shard)
     a, b = f["episode_id"][:2]
@@ -92,7 +113,7 @@ def test_the_events_stage_applies_the_audit_file_and_the_labels_follow(shard, tm
     stages.events(stages.Named(shards=[str(shard)], audit=[str(path)]), stages.Named(events=str(ev)),
                   stages.Named(collection="main", cfg=cfg), [str(tmp_path / "events.log")])
     prov = json.loads((tmp_path / "events.parquet.prov.json").read_text())
-    assert prov["audit"] == {"file": str(path), "right": 0, "wrong": 1, "not_failure": 1}
+    assert prov["audit"] == {"file": str(path), "right": 0, "wrong": 1, "not_failure": 1, "stale": 0}
     assert prov["tau"] == "onset" and prov["detectors"]["window"] == 25
     assert str(path) in prov["inputs"]                      # its sha256 is recorded
     out = tmp_path / "labels.parquet"

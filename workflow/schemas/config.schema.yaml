@@ -331,8 +331,9 @@ properties:
       audit_file:
         description: >-
           optional CSV of label-audit verdicts (episode_id, verdict right|wrong|not_failure, tau: the
-          onset the reviewer sees, required for wrong, note), applied by the events stage and recorded
-          in provenance (earlywarn.analysis.audit)
+          onset the reviewer sees, required for wrong, optional onset: the detected onset the verdict
+          judged, a verdict on another onset is stale and not applied, note), applied by the events
+          stage and recorded in provenance (earlywarn.analysis.audit)
         type: [string, "null"]
         default: null
       tau:

@@ -25,7 +25,13 @@ an episode writes one row of a CSV (config ``labels.audit_file``)::
   leaves the labels, so no table counts it.
 
 A successful episode's row says whether its events (pauses, recovered drops) are right
-(``right``/``wrong``; no ``tau``). The older verdict names ``ok`` and ``exclude`` read as
+(``right``/``wrong``; no ``tau``).
+
+An optional column ``onset`` records the detected onset a failed episode's verdict was given on
+(the sheet's). A verdict whose ``onset`` differs from the one the detectors give now (a threshold
+or a rule changed since the review) judged another label: it is not applied, the episode's
+``audit`` reads ``stale`` and :func:`audit_figures` counts it apart, so an audit never vouches for
+a label nobody looked at. Blank ``onset``: the verdict applies to whatever is detected. The older verdict names ``ok`` and ``exclude`` read as
 ``right`` and ``not_failure``. :func:`audit_figures` gives the precision of the failure event
 (``right`` over every reviewed failed episode) and the median |timing error|.
 """
@@ -40,6 +46,8 @@ import numpy as np
 import pandas as pd
 
 VERDICTS = ("right", "wrong", "not_failure")
+#: ``audit`` of an episode whose verdict was given on another detected onset
+STALE = "stale"
 ALIASES = {"ok": "right", "exclude": "not_failure"}
 #: the sheets' frame columns
 N_FRAMES = 6
@@ -72,6 +80,16 @@ def read_audit_file(path: str | Path) -> pd.DataFrame:
         if r["verdict"] == "wrong" and pd.isna(r["tau"]):
             raise AuditError(f"labels.audit_file {path} row {i + 2}: verdict wrong needs the onset the reviewer "
                              f"sees (tau)")
+    if "onset" in a.columns:
+        on = pd.to_numeric(a["onset"], errors="coerce")
+        bad = a["onset"].notna() & (on.isna() | (on != on.round()) | (on < 0))
+        if bad.any():
+            i = int(np.flatnonzero(bad.to_numpy())[0])
+            raise AuditError(f"labels.audit_file {path} row {i + 2}: onset {a['onset'].iloc[i]!r} is not a step "
+                             f"(a non-negative integer, or blank)")
+        a["onset"] = on.astype("Int64")
+    else:
+        a["onset"] = pd.array([pd.NA] * len(a), dtype="Int64")
     dup = a["episode_id"].duplicated()
     if dup.any():
         raise AuditError(f"labels.audit_file {path}: episode {a['episode_id'][dup].iloc[0]!r} appears twice")
@@ -85,17 +103,20 @@ def apply_audit(episodes: pd.DataFrame, audit: pd.DataFrame | None, path: str = 
     (its verdict or None), ``audit_tau`` (a reviewed failed episode's onset as the reviewer sees
     it), ``timing_error`` (``audit_tau`` − the detected onset) and ``excluded``. ``wrong`` moves
     ``failure_t`` to ``audit_tau`` (with ``tau = "confirm"``: plus the detected confirmation
-    delay); ``not_failure`` sets ``excluded`` (the label stage leaves the episode out). Verdicts
-    naming episodes of other collections are ignored (one audit file serves the whole study).
+    delay); ``not_failure`` sets ``excluded`` (the label stage leaves the episode out). A verdict
+    given on another detected onset (its ``onset``) is not applied: ``audit`` = ``stale``.
+    Verdicts naming episodes of other collections are ignored (one audit file serves the whole
+    study).
 
-    Returns ``(episodes, summary)``; summary counts the verdicts that applied here."""
+    Returns ``(episodes, summary)``; summary counts the verdicts that applied here (and the
+    stale ones, ``stale``)."""
     eps = episodes.copy()
     eps["tau_detected"] = eps["failure_t"]
     eps["audit"] = None
     eps["audit_tau"] = pd.array([pd.NA] * len(eps), dtype="Int64")
     eps["timing_error"] = pd.array([pd.NA] * len(eps), dtype="Int64")
     eps["excluded"] = False
-    summary = {v: 0 for v in VERDICTS}
+    summary = {v: 0 for v in VERDICTS} | {STALE: 0}
     if audit is None or not len(audit):
         return eps, summary
     here = audit[audit["episode_id"].isin(set(eps["episode_id"]))]
@@ -111,6 +132,11 @@ def apply_audit(episodes: pd.DataFrame, audit: pd.DataFrame | None, path: str = 
             if not (t == int(t) and 0 <= t < n):
                 raise AuditError(f"labels.audit_file {path}: episode {r.episode_id!r} tau = {r.tau} is outside "
                                  f"[0, {n}) (n_steps)")
+        given = getattr(r, "onset", pd.NA)
+        if failed and not pd.isna(given) and (pd.isna(eps.at[i, "tau_onset"]) or int(given) != int(eps.at[i, "tau_onset"])):
+            eps.at[i, "audit"] = STALE                 # judged another onset: not applied
+            summary[STALE] += 1
+            continue
         if failed and r.verdict in ("right", "wrong") and not pd.isna(eps.at[i, "tau_onset"]):
             onset = int(eps.at[i, "tau_onset"])
             seen = onset if pd.isna(r.tau) else int(r.tau)
@@ -128,8 +154,11 @@ def apply_audit(episodes: pd.DataFrame, audit: pd.DataFrame | None, path: str = 
 def audit_figures(events: pd.DataFrame) -> dict:
     """Reviewed episodes, the failure event's precision (``right`` over every reviewed failed
     episode) and the median |timing error| (over reviewed failed episodes with an onset) of an
-    events table (the events stage's, verdicts applied)."""
+    events table (the events stage's, verdicts applied); stale verdicts are counted apart
+    (``stale``) and in none of the others."""
     events = events.assign(**{c: events[c] if c in events.columns else None for c in ("audit", "timing_error")})
+    stale = int((events["audit"] == STALE).sum())
+    events = events[events["audit"] != STALE]
     failed = events[~events["success"].astype(bool)]
     rev_f = failed[failed["audit"].notna()]
     err = pd.to_numeric(rev_f["timing_error"], errors="coerce").dropna().abs()
@@ -138,7 +167,8 @@ def audit_figures(events: pd.DataFrame) -> dict:
             "reviewed_success": int(events.loc[events["success"].astype(bool), "audit"].notna().sum()),
             **{v: int((rev_f["audit"] == v).sum()) for v in VERDICTS},
             "precision": float((rev_f["audit"] == "right").sum() / n) if n else float("nan"),
-            "median_abs_timing_error": float(err.median()) if len(err) else float("nan")}
+            "median_abs_timing_error": float(err.median()) if len(err) else float("nan"),
+            "stale": stale}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,7 +11,12 @@ what must move; :mod:`earlywarn.collect.progress`). This module interprets it, s
 episode's best-so-far progress when it satisfies more predicates than ever before (the terms'
 bests then start again from that step), or when an unsatisfied term's ``dist`` or ``reach``
 falls more than the tolerance below its best so far (``tol`` metres; ``tol_rad`` for a hinge's
-``dist``). Slow progress accumulates: the best moves only in steps of the tolerance.
+``dist``) *and* more than the tolerance within the last ``window`` steps (below its value
+``window`` steps before, or at the step its best started if that is later). Progress at the pace
+of the study's stall rule (the tolerance per window) accumulates, the best moving in steps of the
+tolerance; a drift slower than that does not: a hand frozen 5 cm from the pudding whose distance
+creeps 1.5 cm in 180 steps is no progress (the audit found three such episodes, their onset
+100-180 steps late, under the ratchet without the window).
 
 **Events**, each with ``t_onset`` (the step the failure began) and ``t_confirm`` (the step a
 detector watching the episode could know it), and ``recovered``:
@@ -82,8 +87,10 @@ _PRIORITY = {"wrong_object": 0, "drop": 1, "goal_drift": 2}
 class DetectorParams:
     """The detectors' thresholds (config ``labels.detectors``; the study's where it had one).
 
-    window : steps without improvement that make a stall (the study's goal_drift window, 25).
-    tol : improvement (m) a distance must make below its best to count (the study's 0.015).
+    window : steps without improvement that make a stall (the study's goal_drift window, 25); an
+        improvement is also more than the tolerance within this many steps.
+    tol : improvement (m) a distance must make below its best, and within a window, to count
+        (the study's 0.015).
     tol_rad : the same for the joint distance of a hinge (rad).
     grasp_width : fingers closed below this mean |joint| (m) hold what both pads touch.
     drop_fall, drop_dist : a released object has fallen this far (m) and lies this far from the
@@ -176,8 +183,8 @@ class EpisodeWorld:
 def progress_detail(ew: EpisodeWorld, params: DetectorParams) -> tuple[np.ndarray, np.ndarray]:
     """``(level_up, gains)``: (n,) bool, the steps that satisfied more predicates than ever
     before, and (n, n_terms, 2) bool, which unsatisfied term's ``dist`` (0) or ``reach`` (1)
-    fell more than the tolerance below its best so far at each step (module docstring); step 0
-    is the reference and never counts."""
+    fell more than the tolerance below its best so far and within the last window at each step
+    (module docstring); step 0 is the reference and never counts."""
     n, k = ew.n, len(ew.terms)
     level_up = np.zeros(n, bool)
     gains = np.zeros((n, k, 2), bool)
@@ -188,17 +195,22 @@ def progress_detail(ew: EpisodeWorld, params: DetectorParams) -> tuple[np.ndarra
     vals = np.stack([ew.dist, ew.reach], axis=1) if k else np.zeros((0, 2, n))     # (k, 2, n)
     best_level = level[0]
     best = np.where(ew.sat[:, None, 0], np.nan, vals[:, :, 0])
+    start = np.zeros((k, 2), int)                             # the step each term's best started
+    w = int(params.window)
     for t in range(1, n):
         if level[t] > best_level:
             level_up[t] = True
             best_level = level[t]
             best = np.where(ew.sat[:, None, t], np.nan, vals[:, :, t])
+            start[:] = t
             continue
         v = vals[:, :, t]
         open_ = ~ew.sat[:, t]
         fresh = open_[:, None] & np.isnan(best)               # a term that came undone: its best starts now
         best = np.where(fresh, v, best)
-        gain = open_[:, None] & (v < best - tol)
+        start = np.where(fresh, t, start)
+        ref = np.take_along_axis(vals, np.maximum(start, t - w)[:, :, None], axis=2)[:, :, 0]
+        gain = open_[:, None] & (v < best - tol) & (v < ref - tol)   # below the best, and moving now
         if gain.any():
             gains[t] = gain
             best = np.where(gain, v, best)

@@ -219,6 +219,13 @@ def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
            f"$|\\Delta\\tau|$: median distance (steps) between the detected onset and the one the reviewer saw.")
     if not audit_file:
         cap += " No audit file: nothing reviewed."
+    else:
+        from earlywarn.analysis.audit import audit_figures
+        stale = audit_figures(events)["stale"]
+        if stale:
+            cap += (f" {stale} verdict{'s' if stale != 1 else ''} of the audit file "
+                    f"{'were' if stale != 1 else 'was'} given on another detected onset and "
+                    f"{'are' if stale != 1 else 'is'} counted nowhere (stale: to review again).")
     return table(cap, "tab:detectors", "@{}llrrcccccrccr@{}", body, size="\\scriptsize")
 
 
