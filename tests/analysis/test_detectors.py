@@ -221,6 +221,9 @@ def test_an_object_flung_off_the_table_is_a_drop_held_or_not():
     assert not [e for e in detect(world(sp, n, pos={"o0": low}))["events"] if e["kind"] == "drop"]
     res = detect(world(sp, n, pos={"o0": pos}, sat=[t >= 36]))              # it landed in its goal
     assert all(e["recovered"] for e in res["events"] if e["kind"] == "drop") and res["failure"]["kind"] != "drop"
+    # an object the goal does not place ("x") leaving the table is no drop (nothing fails by it)
+    res = detect(world(sp, n, pos={"x": pos}))
+    assert not [e for e in res["events"] if e["kind"] == "drop"] and res["failure"]["kind"] == "goal_drift"
 
 
 def test_a_fall_close_to_the_hand_is_no_drop():

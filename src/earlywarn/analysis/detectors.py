@@ -30,11 +30,13 @@ detector watching the episode could know it), and ``recovered``:
   ``drop_fall`` below its height in the hand and lies more than ``drop_dist`` from the end
   effector, is not in its goal, and has come to rest (``t_confirm``: slower than
   ``settle_speed``, or ``settle_steps`` after the fall was seen). Recovered when the object is
-  held again or its goal holds later. An object knocked or flung off the table (more than
-  ``off_table_fall`` below its starting height, not in its goal: a gripper closing on an edge of
-  the cream cheese can launch it metres away) is a drop too, held or not: ``t_onset`` = the start
-  of the motion that took it there (back from the step it was seen low, while it moved faster
-  than ``settle_speed``), ``t_confirm`` = at rest or ``settle_steps`` later;
+  held again or its goal holds later. An object of the goal knocked or flung off the table (more
+  than ``off_table_fall`` below its starting height, not in its goal: a gripper closing on an
+  edge of the cream cheese can launch it metres away) is a drop too, held or not (another object
+  leaving the table fails nothing: the audit's task-0 scene whose cream cheese slid off the
+  table edge at step 3 by itself): ``t_onset`` = the start of the motion that took it there
+  (back from the step it was seen low, while it moved faster than ``settle_speed``),
+  ``t_confirm`` = at rest or ``settle_steps`` later;
 - ``wrong_object``: the gripper holds (both pads on it, fingers closed below ``grasp_width``) a
   movable object the goal does not place: ``t_onset`` = the first step of the finger contact that
   led to the grasp, ``t_confirm`` = the grasp. Recovered when it is let go and progress improves
@@ -281,7 +283,7 @@ def drop_events(ew: EpisodeWorld, params: DetectorParams) -> list[dict]:
                 released = None
         if falling is not None:                       # still settling when the episode ended
             out.append({**falling, "t_confirm": n - 1})
-    for obj in ew.objects:                            # knocked or flung off the table, held or not
+    for obj in ew.targets:                            # a goal object knocked or flung off the table, held or not
         pos, placed = ew.pos[obj], ew.placed(obj)
         low = np.flatnonzero((pos[:, 2] < pos[0, 2] - params.off_table_fall) & ~placed)
         if not len(low):
