@@ -222,3 +222,36 @@ def test_tab_baselines_lists_every_monitor_with_intervals_and_dashes():
     assert body[4].endswith("& -- \\\\")                       # undefined time-matched AUROC
     assert "$\\tau$ window" in body[1] and "outcome only" in body[3] and "outcome (to $\\tau$)" in body[2]
     assert "12 failed episodes" in t and "all 20 episodes" in t and "SAFE-style MLP is scored max-so-far" in t
+
+
+def _ev(kind, onset, pauses=0):
+    import json
+    evs = [{"kind": "pause", "t_onset": 10 * i, "t_confirm": 10 * i + 25, "recovered": True} for i in range(pauses)]
+    if kind:
+        evs.append({"kind": kind, "t_onset": onset, "t_confirm": onset + 25, "recovered": False})
+    return json.dumps(evs)
+
+
+def test_the_detector_table_counts_pauses_kinds_early_onsets_and_the_audit():
+    from earlywarn.analysis.detectors import DetectorParams
+    rows = [  # task 0: 2 successes (1 and 3 pauses), 4 failures: stall at 2 (early) and 90, drop at 40, timeout
+        dict(success=True, failure_kind=None, failure_t=np.nan, events=_ev(None, 0, 1), audit="right", timing_error=pd.NA),
+        dict(success=True, failure_kind=None, failure_t=np.nan, events=_ev(None, 0, 3), audit=None, timing_error=pd.NA),
+        dict(success=False, failure_kind="goal_drift", failure_t=2, events=_ev("goal_drift", 2), audit="right", timing_error=0),
+        dict(success=False, failure_kind="goal_drift", failure_t=90, events=_ev("goal_drift", 90, 2), audit="wrong", timing_error=-30),
+        dict(success=False, failure_kind="drop", failure_t=40, events=_ev("drop", 40), audit="right", timing_error=4),
+        dict(success=False, failure_kind="timeout", failure_t=60, events=_ev(None, 0, 1), audit="stale", timing_error=pd.NA),
+    ]
+    ev = pd.DataFrame(rows).assign(task_id=0, shift="occlusion", excluded=False, shard_path="s/occ")
+    r = tables.detector_rows(ev, DetectorParams(), "onset")
+    assert (r["episodes"], r["successes"], r["failed"]) == (6, 2, 4)
+    assert r["pause_per_success"] == 2.0 and r["pause_per_failure"] == 0.75
+    assert (r["kind_drop"], r["kind_goal_drift"], r["kind_timeout"], r["kind_wrong_object"]) == (1, 2, 1, 0)
+    assert r["early_share"] == 0.25                        # the stall at 2 (a timeout counts by its onset)
+    assert tables.detector_rows(ev, DetectorParams(), "confirm")["early_share"] == pytest.approx(1 / 3)
+    assert (r["reviewed_failed"], r["reviewed_success"], r["stale"]) == (3, 1, 1)
+    assert r["precision"] == pytest.approx(2 / 3) and r["median_abs_timing_error"] == 4
+    tex = tables.tab_detectors(ev, DetectorParams(), "onset", {}, SHIFTS, audit_file="v.csv")
+    row = next(l for l in tex.splitlines() if l.strip().startswith("all & all"))
+    assert " & 25/0/50/25 & " in row and " & 25\\% & 3/1 & 67\\% & 4.0 \\\\" in row
+    assert "1 verdict of the audit file was given on another detected onset" in tex

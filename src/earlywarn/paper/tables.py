@@ -180,13 +180,14 @@ def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
     """How the detectors behave, per task and condition (every collection together), with a
     row per task over all conditions and one over everything (:func:`detector_rows`)."""
     head = ("Task & Condition & Ep. & Fail. & Pauses S/F & Drops S/F & Wrong S/F & "
-            "Drop/wrong/stall/timeout & $\\tau$ median [IQR] & Early & Reviewed F/S & Precision & $|\\Delta\\tau|$ \\\\")
+            "Drop/wrong/stall/timeout (\\%) & $\\tau$ median [IQR] & Early & Reviewed F/S & Precision & $|\\Delta\\tau|$ \\\\")
     body = [head, "\\midrule"]
 
     def line(task, cond, r):
         def ps(k):
             return f"{fmt(r[k + '_per_success'], 2)}/{fmt(r[k + '_per_failure'], 2)}"
-        kinds = "/".join(str(r[f"kind_{k}"]) for k in ("drop", "wrong_object", "goal_drift", "timeout"))
+        kinds = ("/".join(f"{100 * r[f'kind_{k}'] / r['failed']:.0f}" for k in ("drop", "wrong_object", "goal_drift", "timeout"))
+                 if r["failed"] else "--")
         taus = (f"{fmt(r['tau_median'], 0)} [{fmt(r['tau_q1'], 0)}, {fmt(r['tau_q3'], 0)}]"
                 if finite(r["tau_median"]) else "--")
         early = pct(100 * r["early_share"], 0) if finite(r["early_share"]) else "--"
@@ -211,10 +212,12 @@ def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
     w = int(params.window)
     cap = (f"Failure detectors per task and condition, every collection together (Ep.: episodes, Fail.: failed). "
            f"Pauses: {w} or more steps without progress that the episode recovered from; drops and wrong grasps "
-           f"counted whether recovered or not; S/F: per successful / failed episode. Failure kinds of the failed "
-           f"episodes (stall: no progress for the rest of the episode, at least {w} steps). $\\tau$ = the failure's "
-           f"{'onset' if tau == 'onset' else 'confirmation'} (labels.tau). Early: share of the non-timeout failures "
-           f"whose $\\tau$ lies within 5 steps of the earliest step its detector can fire. Reviewed: episodes a "
+           f"counted whether recovered or not; S/F: per successful / failed episode. Failure kinds: share (\\%) of the "
+           f"failed episodes whose failure is a drop, a wrong grasp, a stall (no progress for the rest of the "
+           f"episode, at least {w} steps) or the timeout. $\\tau$ = the failure's "
+           f"{'onset' if tau == 'onset' else 'confirmation'} (labels.tau). Early: share of the failures whose $\\tau$ "
+           f"lies within 5 steps of the earliest step its detector can fire (a timeout counted by its onset; "
+           f"with labels.tau = confirm, whose timeouts are confirmed at the last step, aside). Reviewed: episodes a "
            f"person looked at; precision: share of the reviewed failed episodes whose failure event was right; "
            f"$|\\Delta\\tau|$: median distance (steps) between the detected onset and the one the reviewer saw.")
     if not audit_file:
