@@ -17,5 +17,6 @@ evaluate:
   transfer_shifts: []
 labels:
   k_sweep: [5, 15]
+  audit_file: null      # config.yaml's verdicts judge the default study's episodes, not these shorter ones
 bootstrap:
   draws: 200

@@ -25,7 +25,8 @@ TINY = {
         "test": {"seed": 8, "resets": [20, 30], "shifts": ["clean", "occlusion", "jitter", "color"]},
         "calib": {"seed": 9, "resets": [40, 46], "shifts": ["clean"]},
     },
-    "labels": {"horizon_k": 5, "k_sweep": [5]},
+    # audit_file: none of config.yaml's verdicts (the default study's episodes, not these)
+    "labels": {"horizon_k": 5, "k_sweep": [5], "audit_file": None},
     "bootstrap": {"draws": 100},
 }
 

@@ -99,6 +99,11 @@ def test_a_verdict_given_on_another_onset_is_stale_and_not_applied(shard, tmp_pa
     assert e.loc[b, "audit"] == "right" and e.loc[c, "failure_t"] == on[c] + 4
     fig = audit_figures(eps)
     assert fig["stale"] == 1 and fig["reviewed_failed"] == 2 and fig["precision"] == 0.5
+    # a verdict on a failure (it has an onset) naming an episode that succeeded here: stale too
+    won = eps.loc[eps["success"], "episode_id"].iloc[0]
+    (tmp_path / "s.csv").write_text(f"episode_id,verdict,tau,onset\n{won},wrong,3,5\n")
+    eps2, summary2 = apply_audit(_events(shard), read_audit_file(tmp_path / "s.csv"), "s.csv")
+    assert summary2["stale"] == 1 and eps2.set_index("episode_id").loc[won, "audit"] == "stale"
     (tmp_path / "bad.csv").write_text("episode_id,verdict,tau,onset\ne1,right,,soon\n")
     with pytest.raises(AuditError, match=r"bad.csv row 2: onset 'soon' is not a step"):
         read_audit_file(tmp_path / "bad.csv")

@@ -34,7 +34,7 @@ CFG = {
     "protocols": {"heldout": {"fit": "main", "calibrate": "calib", "evaluate": "test"}},
     "responses": {"collections": {}},
     "capture": {"frames": False},
-    "labels": {"horizon_k": 5, "k_sweep": [5]},
+    "labels": {"horizon_k": 5, "k_sweep": [5], "audit_file": None},   # not the default study's verdicts
     "evaluate": {"transfer_shifts": []},
     "bootstrap": {"draws": 300},
     "baselines": {"mlp": {"epochs": 100}, "contrast": {"epochs": 100}},

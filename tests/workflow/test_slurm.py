@@ -67,7 +67,7 @@ def _tiny_config(ckpt: str) -> dict:
             "calib": {"seed": 9, "resets": [3, 4], "shifts": ["clean"]},
         },
         "disagreement": {"enabled": True, "samples": 2},
-        "labels": {"horizon_k": 3, "band_factor": 2, "k_sweep": [3]},
+        "labels": {"horizon_k": 3, "band_factor": 2, "k_sweep": [3], "audit_file": None},   # not the study's verdicts
         "evaluate": {"transfer_shifts": []},
         "bootstrap": {"draws": 50},
     }

@@ -29,11 +29,14 @@ A successful episode's row says whether its events (pauses, recovered drops) are
 
 An optional column ``onset`` records the detected onset a failed episode's verdict was given on
 (the sheet's). A verdict whose ``onset`` differs from the one the detectors give now (a threshold
-or a rule changed since the review) judged another label: it is not applied, the episode's
-``audit`` reads ``stale`` and :func:`audit_figures` counts it apart, so an audit never vouches for
-a label nobody looked at. Blank ``onset``: the verdict applies to whatever is detected. The older verdict names ``ok`` and ``exclude`` read as
-``right`` and ``not_failure``. :func:`audit_figures` gives the precision of the failure event
-(``right`` over every reviewed failed episode) and the median |timing error|.
+or a rule changed since the review; or the episode succeeded here) judged another label: it is
+not applied, the episode's ``audit`` reads ``stale`` and :func:`audit_figures` counts it apart,
+so an audit never vouches for a label nobody looked at. Blank ``onset``: the verdict applies to
+whatever is detected.
+
+The older verdict names ``ok`` and ``exclude`` read as ``right`` and ``not_failure``.
+:func:`audit_figures` gives the precision of the failure event (``right`` over every reviewed
+failed episode) and the median |timing error|.
 """
 from __future__ import annotations
 
@@ -124,6 +127,12 @@ def apply_audit(episodes: pd.DataFrame, audit: pd.DataFrame | None, path: str = 
     for r in here.itertuples():
         i = idx[r.episode_id]
         failed = not bool(eps.at[i, "success"])
+        given = getattr(r, "onset", pd.NA)
+        if not pd.isna(given) and (not failed or pd.isna(eps.at[i, "tau_onset"])
+                                   or int(given) != int(eps.at[i, "tau_onset"])):
+            eps.at[i, "audit"] = STALE                 # judged another onset (or a failure): not applied
+            summary[STALE] += 1
+            continue
         if not failed and (r.verdict == "not_failure" or not pd.isna(r.tau)):
             raise AuditError(f"labels.audit_file {path}: episode {r.episode_id!r} succeeded: its verdict is right or "
                              f"wrong (its events), with no tau")
@@ -132,11 +141,6 @@ def apply_audit(episodes: pd.DataFrame, audit: pd.DataFrame | None, path: str = 
             if not (t == int(t) and 0 <= t < n):
                 raise AuditError(f"labels.audit_file {path}: episode {r.episode_id!r} tau = {r.tau} is outside "
                                  f"[0, {n}) (n_steps)")
-        given = getattr(r, "onset", pd.NA)
-        if failed and not pd.isna(given) and (pd.isna(eps.at[i, "tau_onset"]) or int(given) != int(eps.at[i, "tau_onset"])):
-            eps.at[i, "audit"] = STALE                 # judged another onset: not applied
-            summary[STALE] += 1
-            continue
         if failed and r.verdict in ("right", "wrong") and not pd.isna(eps.at[i, "tau_onset"]):
             onset = int(eps.at[i, "tau_onset"])
             seen = onset if pd.isna(r.tau) else int(r.tau)
