@@ -63,13 +63,14 @@ def score_col(kind: str, layer: int) -> str:
     return f"{kind}_L{int(layer):02d}"
 
 
-def episode_rows(rows: pd.DataFrame, cols: Sequence[str]) -> pd.DataFrame:
+def episode_rows(rows: pd.DataFrame, cols: Sequence[str], carry: Sequence[str] = ()) -> pd.DataFrame:
     """One row per (fold, episode) of step rows ``rows``: ``y`` = 1 iff the episode failed, each
     column of ``cols`` = the maximum of its step scores (NaN if any of them is NaN), and the
-    episode's ``task_id``, ``seed``, ``episode_id``."""
+    episode's ``task_id``, ``seed``, ``episode_id`` (and its first value of each ``carry``
+    column)."""
     keys = ["fold", "episode_id"] if "fold" in rows.columns else ["episode_id"]
     g = rows.groupby(keys, sort=True)
-    out = g[["task_id", "seed", "success"]].first()
+    out = g[["task_id", "seed", "success", *carry]].first()
     for c in cols:
         v = rows[c].astype(float)
         mx = v.groupby([rows[k] for k in keys], sort=True).max()
@@ -84,18 +85,9 @@ def time_matched_rows(rows: pd.DataFrame, cols: Sequence[str], q: float) -> pd.D
     each column of ``cols`` = the maximum of the step scores at t ≤ t_q = round((t_min − 1)·q)
     (NaN if one of them is NaN), ``t_q``, ``y`` = 1 iff the episode failed, its ``task_id``,
     ``seed``, ``episode_id``."""
-    keys = ["fold", "episode_id"] if "fold" in rows.columns else ["episode_id"]
     tq = np.round((rows["t_min"].to_numpy(np.float64) - 1.0) * float(q))
-    w = rows[rows["t"].to_numpy(np.float64) <= tq].assign(t_q=tq[rows["t"].to_numpy(np.float64) <= tq])
-    g = w.groupby(keys, sort=True)
-    out = g[["task_id", "seed", "success", "t_q"]].first()
-    for c in cols:
-        v = w[c].astype(float)
-        mx = v.groupby([w[k] for k in keys], sort=True).max()
-        bad = v.isna().groupby([w[k] for k in keys], sort=True).any()
-        out[c] = mx.where(~bad)
-    out["y"] = (~out["success"].astype(bool)).astype(np.int8)
-    return out.reset_index()
+    keep = rows["t"].to_numpy(np.float64) <= tq
+    return episode_rows(rows[keep].assign(t_q=tq[keep]), cols, carry=("t_q",))
 
 
 def variant_rows(rows: pd.DataFrame, variant: str, cols: Sequence[str]) -> pd.DataFrame:
