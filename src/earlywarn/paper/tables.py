@@ -208,7 +208,8 @@ def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
                              detector_rows(te[te["shift"] == shift], params, tau)))
         body.append(line("", "\\emph{all}", detector_rows(te, params, tau)))
         sources[f"task {task}"] = events_shards(te)
-    body += ["\\midrule", line("all", "all", detector_rows(events, params, tau))]
+    overall = detector_rows(events, params, tau)
+    body += ["\\midrule", line("all", "all", overall)]
     w = int(params.window)
     cap = (f"Failure detectors per task and condition, every collection together (Ep.: episodes, Fail.: failed). "
            f"Pauses: {w} or more steps without progress that the episode recovered from; drops and wrong grasps "
@@ -223,8 +224,7 @@ def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
     if not audit_file:
         cap += " No audit file: nothing reviewed."
     else:
-        from earlywarn.analysis.audit import audit_figures
-        stale = audit_figures(events)["stale"]
+        stale = overall["stale"]
         if stale:
             cap += (f" {stale} verdict{'s' if stale != 1 else ''} of the audit file "
                     f"{'were' if stale != 1 else 'was'} given on another detected onset and "
