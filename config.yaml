@@ -40,19 +40,29 @@ demos:
   task_placements: {0: [1000, 1100]}
 
 # Rollout collections: each makes one shard per (shift, task) at its seed over init states
-# [resets[0], resets[1]). The held-out test records every shift, so transfer is measured on scenes
-# the monitors were not fitted on. Action disagreement is computed only on the shards its tables read
-# (disagreement: auto = fit.shift of the collections a protocol evaluates; or a list of shifts).
-# Sized for <= 2 h of `make study` on 2 cores (docs/rollout.md, "Sizing"): 6 init states per task
-# and condition (30 per condition over the five tasks); config/reference.yaml has the reference
-# study's 20 per task.
+# [resets[0], resets[1]). The reference study's scale (issue 32): 20 benchmark scenes per task for
+# fitting (main: clean and occlusion), 20 other scenes per task held out (test: every shift, so
+# transfer is measured on scenes the monitors were not fitted on), 10 per task for calibration;
+# the held-out test is 100 episodes per condition over the five tasks. Action disagreement is
+# computed only on the shards its tables read (disagreement: auto = fit.shift of the collections a
+# protocol evaluates; or a list of shifts). Sizing: docs/rollout.md ("Sizing"), paper_outputs/RUN.md.
 collections:
-  main:  {seed: 7, resets: [0, 6],   shifts: [clean, occlusion, jitter, color]}
-  test:  {seed: 8, resets: [20, 26], shifts: [clean, occlusion, jitter, color]}
-  calib: {seed: 9, resets: [40, 46], shifts: [clean]}
+  main:  {seed: 7, resets: [0, 20],  shifts: [clean, occlusion]}
+  test:  {seed: 8, resets: [20, 40], shifts: [clean, occlusion, jitter, color]}
+  calib: {seed: 9, resets: [40, 50], shifts: [clean]}
   # fresh placements (LIBERO's own sampler, env.seed(r) for r in resets; no demonstration and no
   # benchmark init state): the policy's clean success on scenes it never saw, beside main's
   fresh: {seed: 10, resets: [2000, 2002], placement: fresh, shifts: [clean]}
+  # the strength sweep (strength_sweep below): occlusion at other strengths on 5 held-out scenes
+  # per task (test's first five; 0.35 is test itself), disagreement recorded for its figure
+  sweep15: {seed: 11, resets: [20, 25], shifts: [occlusion], strength: 0.15, disagreement: [occlusion]}
+  sweep25: {seed: 12, resets: [20, 25], shifts: [occlusion], strength: 0.25, disagreement: [occlusion]}
+  sweep50: {seed: 13, resets: [20, 25], shifts: [occlusion], strength: 0.5,  disagreement: [occlusion]}
+
+strength_sweep:               # fig_strength, tab_strength: success and the monitors' scores on successes per strength
+  shift: occlusion
+  collections: [sweep15, sweep25, test, sweep50]
+  protocol: heldout
 
 shift:
   strength: 0.35
@@ -135,12 +145,12 @@ warnings:
 # stage calibrated run live in the rollout; one shard per (shift, task, monitor, layer).
 responses:
   protocol: heldout
-  monitors: [logistic]
+  monitors: [logistic, direction]
   layers: [deepest]
-  collections:
-    noop:      {seed: 17, resets: [20, 22], shifts: [occlusion, clean]}
-    hold_last: {seed: 18, resets: [20, 22], shifts: [occlusion]}
-    abort:     {seed: 19, resets: [20, 22], shifts: [occlusion]}
+  collections:                # per monitor: no-op on 50 occlusion + 50 clean episodes, hold-last and abort on 25
+    noop:      {seed: 17, resets: [20, 30], shifts: [occlusion, clean]}
+    hold_last: {seed: 18, resets: [20, 25], shifts: [occlusion]}
+    abort:     {seed: 19, resets: [20, 25], shifts: [occlusion]}
 
 conformal:                    # functional conformal band beside the percentile controller (held-out)
   alphas: [0.05, 0.1, 0.2]

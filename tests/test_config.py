@@ -32,3 +32,17 @@ def test_layer_meets_int_and_str_task_keys_on_one_key():
     out = layer(base, {"demos": {"task_placements": {"0": [1200, 1300], 4: [5, 6]}}})
     assert out["demos"]["task_placements"] == {"0": [1200, 1300], "4": [5, 6]}
     assert out["demos"]["placements"] == [1000, 1050]
+
+
+def test_an_override_naming_its_own_collections_drops_the_bases_responses_and_sweep():
+    """The base's online responses and strength sweep name the base's collections and protocols:
+    a file that sets its own collections runs neither unless it names them too."""
+    base = {"collections": {"main": {"seed": 7}, "sweep15": {"seed": 11}},
+            "responses": {"protocol": "heldout", "collections": {"noop": {"seed": 17}}},
+            "strength_sweep": {"shift": "occlusion", "collections": ["sweep15"], "protocol": "heldout"}}
+    out = layer(base, {"collections": {"quick": {"seed": 1}}})
+    assert out["responses"] == {"protocol": "heldout", "collections": {}}
+    assert out["strength_sweep"] == {"shift": "occlusion", "collections": [], "protocol": "heldout"}
+    own = {"collections": {"quick": {"seed": 1}}, "strength_sweep": {"collections": ["quick"]}}
+    assert layer(base, own)["strength_sweep"] == {"shift": "occlusion", "collections": ["quick"], "protocol": "heldout"}
+    assert layer(base, {"labels": {"horizon_k": 20}})["strength_sweep"]["collections"] == ["sweep15"]

@@ -20,6 +20,16 @@ import yaml
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCHEMA_PATH = REPO_ROOT / "workflow" / "schemas" / "config.schema.yaml"
 
+
+def repo_path(path) -> Path:
+    """A configured file's path as given (relative to the working directory), else relative to
+    the repository when only the repository has it: the committed checkpoint and label audit of
+    the default study, for ``snakemake --directory`` runs."""
+    p = Path(path)
+    if not p.is_absolute() and not p.exists() and (REPO_ROOT / p).exists():
+        return REPO_ROOT / p
+    return p
+
 #: protocols whose fit / calibrate / evaluate partitions must share no episode, reset or seed
 DISJOINT_PROTOCOLS = ("heldout", "task_holdout")
 
@@ -409,13 +419,16 @@ def layer(base: Mapping, over: Mapping) -> dict:
     """``over`` merged into ``base`` (nested maps merged key by key, other values replaced), except
     the maps of :data:`REPLACED`, which ``over`` replaces wholesale when it sets them. An
     ``over`` that sets ``collections`` or ``protocols`` but not ``responses`` turns the
-    online-response rollouts off (a smaller study names its own)."""
+    online-response rollouts off, and one that sets them but not ``strength_sweep`` the strength
+    sweep (a smaller study names its own: both name collections and a protocol)."""
     out = deep_merge(dict(base), {k: v for k, v in over.items() if k not in REPLACED})
     for k in REPLACED:
         if k in over:
             out[k] = copy.deepcopy(over[k])
     if ("protocols" in over or "collections" in over) and "responses" not in over and "responses" in out:
         out["responses"] = {**out["responses"], "collections": {}}
+    if ("protocols" in over or "collections" in over) and "strength_sweep" not in over and "strength_sweep" in out:
+        out["strength_sweep"] = {**out["strength_sweep"], "collections": []}
     return out
 
 

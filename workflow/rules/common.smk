@@ -9,7 +9,7 @@ from pathlib import Path
 from earlywarn import stages
 from earlywarn.collect.job import BOOKKEEPING, live_config, rollout_code, run_job, shard_config, shard_spec
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
-from earlywarn.config import ConfigError, check_layers, load_config, study_config, subset, with_k
+from earlywarn.config import ConfigError, check_layers, load_config, repo_path, study_config, subset, with_k
 from earlywarn.paper import registry as paper_registry
 from earlywarn.policies import backend
 from earlywarn.provenance import code_files
@@ -63,17 +63,7 @@ ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
 CONFORMAL = f"{OFFLINE['conformal']}/{{protocol}}.parquet"
 CONFORMAL_TRACES = f"{OFFLINE['conformal']}/{{protocol}}_traces.parquet"
 AUDIT = f"{RESULTS}/audit/{POLICY}/{{collection}}"
-def repo_or_workdir(path: str) -> str:
-    """A config path as given (relative to the working directory), else relative to the repository
-    when only it has the file (the committed audit of the default study, for --directory runs;
-    the committed checkpoint resolves the same way: earlywarn.policies.minivla.checkpoint_path)."""
-    p = Path(path)
-    if p.is_absolute() or p.exists() or not (Path(workflow.basedir) / p).exists():
-        return str(p)
-    return str(Path(workflow.basedir) / p)
-
-
-AUDIT_FILE = [repo_or_workdir(EW["labels"]["audit_file"])] if EW["labels"]["audit_file"] else []
+AUDIT_FILE = [str(repo_path(EW["labels"]["audit_file"]))] if EW["labels"]["audit_file"] else []
 POLICY_DIR = f"{RESULTS}/policy/minivla"
 DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
 DEMO_FILES = expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"]))   # what BC and DAgger read

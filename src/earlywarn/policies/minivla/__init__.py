@@ -15,12 +15,9 @@ from earlywarn.policies.base import Backend, register_backend
 def checkpoint_path(cfg: Mapping) -> Path:
     """``policy.minivla.checkpoint`` as given (relative to the working directory), else relative
     to the repository (the committed checkpoint, for ``--directory`` runs)."""
-    from earlywarn.config import REPO_ROOT
+    from earlywarn.config import repo_path
 
-    p = Path(cfg["policy"]["minivla"]["checkpoint"])
-    if not p.is_absolute() and not p.exists() and (REPO_ROOT / p).exists():
-        p = REPO_ROOT / p
-    return p
+    return repo_path(cfg["policy"]["minivla"]["checkpoint"])
 
 
 def check_config(cfg: Mapping) -> None:
