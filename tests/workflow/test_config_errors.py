@@ -122,21 +122,33 @@ def test_a_fresh_collection_and_a_benchmark_collection_may_share_numbers(work):
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
 
 
-def test_the_reference_config_has_the_reference_scale(work):
-    """config/reference.yaml: the five default tasks, 20 trials per task and condition (100 per condition) in
-    main and test, fresh placements beside them, online responses on test's scenes; it plans
-    every shard (no job runs)."""
+def test_the_default_config_has_the_reference_scale(work):
+    """config.yaml (issue 32): the five default tasks; main 20 scenes per task in clean and
+    occlusion, test 20 others per task in every shift (100 episodes per condition), calib 10;
+    the strength sweep on held-out scenes; both monitors live; it plans every shard (no job runs)."""
     from offline_fixtures import ROOT
 
-    from earlywarn.config import load_config, study_config
+    from earlywarn.config import load_config
 
-    cfg = load_config(study_config(ROOT / "config.yaml", [ROOT / "config" / "reference.yaml"]))
+    cfg = load_config()
     tasks = cfg["env"]["tasks"]
-    assert tasks == load_config()["env"]["tasks"] == [0, 1, 2, 4, 6]
-    per_condition = {n: len(tasks) * (c["resets"][1] - c["resets"][0]) for n, c in cfg["collections"].items()}
-    assert per_condition["main"] == per_condition["test"] == 100 and per_condition["fresh"] == 100
-    assert cfg["collections"]["fresh"]["placement"] == "fresh"
-    res = snakemake(work, "-n", "--forceall", configfile=ROOT / "config" / "reference.yaml", timeout=300)
+    assert tasks == [0, 1, 2, 4, 6]
+    cols = cfg["collections"]
+    per_condition = {n: len(tasks) * (c["resets"][1] - c["resets"][0]) for n, c in cols.items()}
+    assert per_condition["main"] == per_condition["test"] == 100 and per_condition["calib"] == 50
+    assert cols["main"]["shifts"] == ["clean", "occlusion"]
+    assert cols["test"]["shifts"] == ["clean", "occlusion", "jitter", "color"]
+    assert cols["fresh"]["placement"] == "fresh"
+    sweep = cfg["strength_sweep"]["collections"]
+    strengths = sorted(cols[n].get("strength", cfg["shift"]["strength"]) for n in sweep)
+    assert strengths == [0.15, 0.25, 0.35, 0.5] and min(per_condition[n] for n in sweep) >= 25
+    test_scenes = set(range(*cols["test"]["resets"]))          # held out: the test collection's scenes
+    assert all(set(range(*cols[n]["resets"])) <= test_scenes for n in sweep)
+    r = cfg["responses"]
+    assert r["monitors"] == ["logistic", "direction"]
+    n_live = {k: len(tasks) * (c["resets"][1] - c["resets"][0]) for k, c in r["collections"].items()}
+    assert n_live["noop"] >= 50 and n_live["hold_last"] >= 25 and n_live["abort"] >= 25
+    res = snakemake(work, "-n", "--forceall", configfile=ROOT / "config.yaml", timeout=300)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-2000:]
     live = set(re.findall(r"results/rollouts/minivla/(\w+)/task(\d)/seed(\d+)_(noop|hold_last|abort)_(\w+)_Ldeepest", out))
