@@ -229,3 +229,29 @@ def test_an_infinite_band_is_a_legend_note(study, tmp_path):
     entries = dict(score_traces_figure(tr, "logistic", 1, 0.1, 5, [str(tmp_path / "f.png")], "occlusion"))
     assert "Conformal band (α=0.1) = +∞: too few calibration successes" in entries
     assert "Conformal band (α=0.1)" not in entries and "Band crossing (first)" not in entries
+
+
+def test_the_time_matched_figure_draws_one_panel_per_family_with_the_clock_as_reference(tmp_path):
+    """Activations, observations (and the trace's disagreement) and clocks each get a panel; the
+    task x time prior is the reference line of the panels it is not in; a monitor without a
+    finite time-matched value is not drawn."""
+    import numpy as np
+
+    from earlywarn.analysis.evaluate import QUANTILES
+    from earlywarn.paper.figures import time_matched_figure
+    from earlywarn.paper.tables import time_matched_kinds
+
+    rows = []
+    for kind, layer, value in (("logistic", 2, 0.7), ("direction", 2, 0.6), ("obsimage", -1, 0.55),
+                               ("taskclock", -1, 0.65), ("stepindex", -1, 0.5), ("disagreement", -1, 0.6),
+                               ("velocity", -1, np.nan)):
+        for v in [f"tm{q:.2f}" for q in QUANTILES] + ["early"]:
+            rows.append(dict(monitor=kind, layer=layer, shift="occlusion", group="episodes", variant=v,
+                             auroc=value, auroc_lo=value - 0.1, auroc_hi=value + 0.1))
+    boot = pd.DataFrame(rows)
+    panels = dict(time_matched_figure(boot, time_matched_kinds(boot, 2), "occlusion", [str(tmp_path / "t.png")]))
+    assert (tmp_path / "t.png").stat().st_size > 1000
+    ref = "Task x time prior (reference)"
+    assert panels["The policy's activations"] == [ref, "Mean direction (L2)", "Logistic probe (L2)"]
+    assert panels["Observations, the policy's output"] == [ref, "Input image (logistic)", "Action disagreement"]
+    assert panels["Clocks (no observation)"] == ["Step index t", "Task x time prior"]

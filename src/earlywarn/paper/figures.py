@@ -12,8 +12,9 @@ their bootstrap interval as a vertical bar, and the held-out task × time prior 
 no observation) is a grey reference band: its estimate (line) and interval (shaded).
 
 Time-matched figure (:func:`time_matched_figure`): held-out ROC-AUC against the time quantile q
-(every episode scored by its running maximum up to t_q), one line per monitor with its bootstrap
-interval shaded, chance at 0.5.
+(every episode scored by its running maximum up to t_q), one panel per family (activations;
+observations and the policy's output; clocks), one line per monitor with its bootstrap interval
+shaded, the task × time prior as a grey dashed reference in the other panels, chance at 0.5.
 
 Score-trace figure (:func:`score_traces_figure`): small multiples of the per-step score of a few
 failed (top row) and successful (bottom row) held-out episodes, with the percentile threshold,
@@ -306,12 +307,25 @@ def score_traces_figure(traces: pd.DataFrame, monitor: str, layer: int, alpha: f
     return [(k, marker(handles[k])) for k in labels]
 
 
+#: the time-matched figure's panels: (title, which (monitor, layer) of its kinds it draws)
+TIME_MATCHED_PANELS = (
+    ("The policy's activations", lambda kind: kind in MONITORS and MONITORS[kind].source == "layer"),
+    ("Observations, the policy's output", lambda kind: kind not in MONITORS or MONITORS[kind].role == "observation"),
+    ("Clocks (no observation)", lambda kind: kind in MONITORS and MONITORS[kind].role == "clock"),
+)
+#: the clock drawn in every other panel as a grey reference (line and interval)
+TIME_MATCHED_REFERENCE = "taskclock"
+
+
 @_styled(**{"font.size": 8})
 def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], shift: str,
-                        outputs: Sequence[str]) -> None:
+                        outputs: Sequence[str]) -> list[tuple[str, list[str]]]:
     """ROC-AUC against the time quantile q (``tm0.10`` … ``tm1.00`` of the bootstrap table) of
-    every (monitor, layer) in ``kinds``: a line per monitor, its interval shaded; chance dotted;
-    the early-detection point (q = 0.25) marked."""
+    every (monitor, layer) in ``kinds``, in one panel per family (:data:`TIME_MATCHED_PANELS`:
+    the activations, the observations and the policy's output, the clocks): a line per monitor,
+    its interval shaded; the task × time prior as a grey dashed reference (its interval dotted)
+    in the other panels; chance dotted; the early-detection point (q = 0.25) marked. A panel with
+    nothing to draw is left out. Returns ``[(panel title, [legend labels])]``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -320,39 +334,59 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
     from earlywarn.analysis.evaluate import QUANTILES
 
     src = boot[(boot["group"] == "episodes") & (boot["shift"] == shift)]
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), constrained_layout=True)
     qs = np.asarray(QUANTILES)
-    for kind, layer in kinds:
-        cls = MONITORS.get(kind)
-        color = cls.color if cls is not None else DISAGREEMENT_COLOR
-        name = (cls.name if cls is not None else TRACE_SCORES.get(kind, kind)).replace("$\\times$", "x").replace("$t$", "t")
+
+    def curve(kind, layer):
         r = src[(src["monitor"] == kind) & (src["layer"] == layer)].set_index("variant")
-        v = np.array([float(r.loc[f"tm{q:.2f}", "auroc"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
-        lo = np.array([float(r.loc[f"tm{q:.2f}", "auroc_lo"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
-        hi = np.array([float(r.loc[f"tm{q:.2f}", "auroc_hi"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
-        if not np.isfinite(v).any():
-            continue
-        ls = "--" if cls is not None and cls.role in ("clock", "observation") else "-"
-        ax.plot(qs, v, ls, marker=cls.marker if cls is not None else ".", ms=4, lw=1.3, color=color,
-                label=name + (f" (L{layer})" if layer >= 0 else ""))
-        ok = np.isfinite(lo) & np.isfinite(hi)
-        if ok.any():
-            ax.fill_between(qs[ok], lo[ok], hi[ok], color=color, alpha=0.10, lw=0)
-        if "early" in r.index and np.isfinite(r.loc["early", "auroc"]):
-            ax.plot([0.25], [float(r.loc["early", "auroc"])], "o", ms=4, mfc="white", color=color)
-    ax.axhline(0.5, ls=":", lw=1.0, color="#888888", label="Chance")
-    ax.axvline(0.25, ls=":", lw=0.8, color="#bbbbbb")
-    ax.annotate("early (q = 0.25)", (0.25, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -10),
-                textcoords="offset points", fontsize=7, color="#777777")
-    ax.set_xlim(0.05, 1.02)
-    ax.set_ylim(0.0, 1.0)
-    ax.set_xlabel("time quantile q  (scores up to round((T_min - 1) q))", fontsize=8)
-    ax.set_ylabel("ROC-AUC, failed vs successful episodes", fontsize=8)
-    ax.grid(axis="y", color="#e6e6e6", lw=0.8)
-    ax.set_title(f"Time-matched ROC-AUC, held-out {shift} episodes", fontsize=9)
-    ax.legend(fontsize=6.5, ncol=2, loc="lower right", frameon=False)
+        get = lambda col: np.array([float(r.loc[f"tm{q:.2f}", col]) if f"tm{q:.2f}" in r.index else np.nan
+                                    for q in qs])
+        early = float(r.loc["early", "auroc"]) if "early" in r.index else np.nan
+        return get("auroc"), get("auroc_lo"), get("auroc_hi"), early
+
+    drawn = [(k, l) for k, l in kinds if np.isfinite(curve(k, l)[0]).any()]
+    panels = [(title, [(k, l) for k, l in drawn if pick(k)]) for title, pick in TIME_MATCHED_PANELS]
+    panels = [(t, ks) for t, ks in panels if ks]
+    if not panels:
+        panels = [("", [])]
+    ref = next(((k, l) for k, l in drawn if k == TIME_MATCHED_REFERENCE), None)
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.3 * len(panels), 3.5), sharey=True,
+                             constrained_layout=True, squeeze=False)
+    for ax, (title, ks) in zip(axes[0], panels):
+        if ref is not None and ref not in ks:
+            v, lo, hi, _ = curve(*ref)
+            ax.plot(qs, v, "--", lw=1.1, color="#8a8a8a", label=MONITORS[ref[0]].name.replace("$\\times$", "x")
+                    + " (reference)")
+            ax.plot(qs, lo, ":", lw=0.9, color="#8a8a8a")
+            ax.plot(qs, hi, ":", lw=0.9, color="#8a8a8a")
+        for kind, layer in ks:
+            cls = MONITORS.get(kind)
+            color = cls.color if cls is not None else DISAGREEMENT_COLOR
+            name = (cls.name if cls is not None else TRACE_SCORES.get(kind, kind)).replace("$\\times$", "x").replace("$t$", "t")
+            v, lo, hi, early = curve(kind, layer)
+            ax.plot(qs, v, "-", marker=cls.marker if cls is not None else ".", ms=4, lw=1.3, color=color,
+                    label=name + (f" (L{layer})" if layer >= 0 else ""))
+            ok = np.isfinite(lo) & np.isfinite(hi)
+            if ok.any():
+                ax.fill_between(qs[ok], lo[ok], hi[ok], color=color, alpha=0.12, lw=0)
+            if np.isfinite(early):
+                ax.plot([0.25], [early], "o", ms=4, mfc="white", color=color)
+        ax.axhline(0.5, ls=":", lw=1.0, color="#888888")
+        ax.axvline(0.25, ls=":", lw=0.8, color="#bbbbbb")
+        ax.annotate("early", (0.25, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -10),
+                    textcoords="offset points", fontsize=7, color="#777777")
+        ax.set_xlim(0.05, 1.02)
+        ax.set_ylim(0.0, 1.0)
+        ax.set_xlabel("time quantile q", fontsize=8)
+        ax.grid(axis="y", color="#e6e6e6", lw=0.8)
+        ax.set_title(title, fontsize=8.5)
+        ax.legend(fontsize=6, loc="lower right", frameon=False)
+    axes[0][0].set_ylabel("ROC-AUC, failed vs successful episodes", fontsize=8)
+    fig.suptitle(f"Time-matched ROC-AUC, held-out {shift} episodes (scores up to round((T_min - 1) q); "
+                 "chance dotted)", fontsize=9)
     _save(fig, outputs)
+    drawn_labels = [(ax.get_title(), ax.get_legend_handles_labels()[1]) for ax in axes[0]]
     plt.close(fig)
+    return drawn_labels
 
 
 @_styled(**{"font.size": 8})
