@@ -3,9 +3,8 @@ output (tables and both figure files) with its caption, and the workflow descrip
 import json
 
 import pytest
-import yaml
 
-from earlywarn.config import REPO_ROOT, deep_merge, load_config
+from earlywarn.config import REPO_ROOT, load_config, study_config
 from earlywarn.paper import registry
 from offline_fixtures import _BUILT, built_study, snakemake
 
@@ -19,8 +18,7 @@ def report():
 
 
 def test_report_holds_every_output_with_its_caption(report):
-    base = yaml.safe_load((REPO_ROOT / "config.yaml").read_text())       # as Snakemake merges them
-    cfg = load_config(deep_merge(base, yaml.safe_load(_BUILT["config"].read_text())))
+    cfg = load_config(study_config(REPO_ROOT / "config.yaml", [_BUILT["config"]]))   # as the workflow layers them
     outs = registry.outputs(cfg)
     assert "tab_layer_performance_heldout" in outs and len(outs) >= 9
     for name, out in outs.items():
