@@ -37,6 +37,14 @@ from earlywarn.paper.latex import main_fold
 DISAGREEMENT_COLOR = "#3d3d3d"
 
 
+def plain_name(kind: str) -> str:
+    """A monitor's or trace score's display name without its LaTeX (``$\\times$`` → x, ``$t$`` →
+    t), for matplotlib legends: the tables' names are LaTeX, the figures' plain text."""
+    cls = MONITORS.get(kind)
+    name = cls.name if cls is not None else TRACE_SCORES.get(kind, kind)
+    return name.replace("$\\times$", "x").replace("$t$", "t")
+
+
 def _styled(**rc):
     """Draw the decorated figure inside ``plt.rc_context(rc)``: its style never leaks into the
     next figure of the same process (the paper rule runs several writers in one Snakemake
@@ -131,7 +139,7 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
                 if np.isfinite(lo) and np.isfinite(hi):
                     ax.axhspan(lo, hi, color="#9e9e9e", alpha=0.18, lw=0, zorder=0)
                     bounds += [np.array([lo, hi])]
-                clock_name = MONITORS["taskclock"].name.replace("$\\times$", "x")
+                clock_name = plain_name("taskclock")
                 ax.axhline(v, color="#7a7a7a", lw=1.1, zorder=1, label=f"{clock_name}, {_proto(boot_protocol)}")
                 bounds += [np.array([v])]
         allv = np.concatenate(bounds)
@@ -354,14 +362,14 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
     for ax, (title, ks) in zip(axes[0], panels):
         if ref is not None and ref not in ks:
             v, lo, hi, _ = curve(*ref)
-            ax.plot(qs, v, "--", lw=1.1, color="#8a8a8a", label=MONITORS[ref[0]].name.replace("$\\times$", "x")
+            ax.plot(qs, v, "--", lw=1.1, color="#8a8a8a", label=plain_name(ref[0])
                     + " (reference)")
             ax.plot(qs, lo, ":", lw=0.9, color="#8a8a8a")
             ax.plot(qs, hi, ":", lw=0.9, color="#8a8a8a")
         for kind, layer in ks:
             cls = MONITORS.get(kind)
             color = cls.color if cls is not None else DISAGREEMENT_COLOR
-            name = (cls.name if cls is not None else TRACE_SCORES.get(kind, kind)).replace("$\\times$", "x").replace("$t$", "t")
+            name = plain_name(kind)
             v, lo, hi, early = curve(kind, layer)
             ax.plot(qs, v, "-", marker=cls.marker if cls is not None else ".", ms=4, lw=1.3, color=color,
                     label=name + (f" (L{layer})" if layer >= 0 else ""))
@@ -417,7 +425,7 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
         if not np.isfinite(g["z"]).any():
             continue
         color = cls.color if cls is not None else DISAGREEMENT_COLOR
-        name = (cls.name if cls is not None else TRACE_SCORES.get(c, c)).replace("$\\times$", "x").replace("$t$", "t")
+        name = plain_name(kind if cls is not None else c)
         ls = "--" if cls is not None and cls.role in ("clock", "observation") else "-"
         b.plot(g["strength"], g["z"], ls, marker=cls.marker if cls is not None else ".", ms=4, color=color,
                label=name + (f" (L{layer})" if layer else ""))
