@@ -351,7 +351,8 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
         early = float(r.loc["early", "auroc"]) if "early" in r.index else np.nan
         return get("auroc"), get("auroc_lo"), get("auroc_hi"), early
 
-    drawn = [(k, l) for k, l in kinds if np.isfinite(curve(k, l)[0]).any()]
+    curves = {(k, l): curve(k, l) for k, l in kinds}
+    drawn = [kl for kl in kinds if np.isfinite(curves[kl][0]).any()]
     panels = [(title, [(k, l) for k, l in drawn if pick(k)]) for title, pick in TIME_MATCHED_PANELS]
     panels = [(t, ks) for t, ks in panels if ks]
     if not panels:
@@ -361,7 +362,7 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
                              constrained_layout=True, squeeze=False)
     for ax, (title, ks) in zip(axes[0], panels):
         if ref is not None and ref not in ks:
-            v, lo, hi, _ = curve(*ref)
+            v, lo, hi, _ = curves[ref]
             ax.plot(qs, v, "--", lw=1.1, color="#8a8a8a", label=plain_name(ref[0])
                     + " (reference)")
             ax.plot(qs, lo, ":", lw=0.9, color="#8a8a8a")
@@ -370,7 +371,7 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
             cls = MONITORS.get(kind)
             color = cls.color if cls is not None else DISAGREEMENT_COLOR
             name = plain_name(kind)
-            v, lo, hi, early = curve(kind, layer)
+            v, lo, hi, early = curves[(kind, layer)]
             ax.plot(qs, v, "-", marker=cls.marker if cls is not None else ".", ms=4, lw=1.3, color=color,
                     label=name + (f" (L{layer})" if layer >= 0 else ""))
             ok = np.isfinite(lo) & np.isfinite(hi)
