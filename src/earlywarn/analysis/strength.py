@@ -7,8 +7,9 @@ without refitting. Per strength: the success rate, and for every monitor its sco
 standardised by the clean successful episodes of the protocol's calibration collection
 (z = (mean − the clean mean) / the clean episodes' standard deviation). A monitor that warns of
 failure should not drift with the strength on episodes that succeed; one that measures the
-shift does (action disagreement under input noise is the known case: arXiv 2605.30660).
-Intervals: percentile bootstrap over episodes (``bootstrap.draws``, seeded).
+shift does (action disagreement under input noise is the known case: arXiv 2605.30660). A score
+the calibration collection did not record (action disagreement is computed only on the shards its
+tables read) has no z; its raw mean on the successful episodes is reported instead. Intervals: percentile bootstrap over episodes (``bootstrap.draws``, seeded).
 """
 from __future__ import annotations
 
@@ -61,7 +62,8 @@ def strength_table(sweep: pd.DataFrame, reference: pd.DataFrame, draws: int = 20
     """Per (strength, score column) of the sweep's episode means: episodes, successes, the
     success rate with its bootstrap interval, the successful episodes' mean score and its
     interval, and the same standardised by ``reference`` (clean successful calibration
-    episodes: z = (mean − their mean) / their standard deviation)."""
+    episodes: z = (mean − their mean) / their standard deviation; NaN for a column that the
+    reference did not record, whose raw mean is then the only number)."""
     rng = np.random.default_rng(seed)
     id_cols = {"episode_id", "shift", "strength", "task_id", "seed", "success"}
     cols = [c for c in sweep.columns if c not in id_cols]
@@ -73,7 +75,11 @@ def strength_table(sweep: pd.DataFrame, reference: pd.DataFrame, draws: int = 20
         for c in cols:
             v = g.loc[succ, c].to_numpy(float)
             mlo, mhi = _boot_mean(v, draws, rng, level)
-            mu, sd = float(ref[c].mean()) if len(ref) else np.nan, float(ref[c].std(ddof=1)) if len(ref) > 1 else np.nan
+            # a score the reference did not record (action disagreement is computed only on the
+            # shards its tables read, not on clean calibration) has no z: its raw mean stands alone
+            r = ref[c].to_numpy(float) if c in ref.columns else np.full(len(ref), np.nan)
+            r = r[np.isfinite(r)]
+            mu, sd = float(r.mean()) if len(r) else np.nan, float(r.std(ddof=1)) if len(r) > 1 else np.nan
             mean = float(np.nanmean(v)) if np.isfinite(v).any() else np.nan
             z = (lambda x: (x - mu) / sd if np.isfinite(sd) and sd > 0 else np.nan)
             rows.append({"strength": float(strength), "column": c, "n_episodes": int(len(g)), "n_success": int(succ.sum()),

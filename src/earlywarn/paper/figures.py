@@ -400,43 +400,54 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
 
 @_styled(**{"font.size": 8})
 def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, outputs: Sequence[str]) -> None:
-    """Two panels against the shift's strength: the success rate (with its interval), and each
-    score column's standardised score on successful episodes (with its interval; 0 = as on clean
-    calibration successes)."""
+    """Panels against the shift's strength: the success rate (with its interval); each score
+    column's standardised score on successful episodes (with its interval; 0 = as on clean
+    calibration successes); and, when some column has no clean reference (action disagreement is
+    not recorded on clean calibration), a third panel with those columns' raw scores."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(8.4, 3.3), constrained_layout=True)
+    finite_z = {c: bool(np.isfinite(strength.loc[strength["column"] == c, "z"]).any()) for c in columns}
+    raw = [c for c in columns if not finite_z[c] and np.isfinite(strength.loc[strength["column"] == c, "score_success"]).any()]
+    fig, axes = plt.subplots(1, 3 if raw else 2, figsize=(11.4 if raw else 8.4, 3.3), constrained_layout=True,
+                             gridspec_kw={"width_ratios": [1, 1.35, 0.8] if raw else [1, 1.35]})
+    a, b = axes[0], axes[1]
     first = strength.drop_duplicates("strength").sort_values("strength")
     s = first["strength"].to_numpy(float)
     a.errorbar(s, first["success_rate"], yerr=[first["success_rate"] - first["success_lo"],
                                                first["success_hi"] - first["success_rate"]],
                marker="o", color="#333333", capsize=3, lw=1.3)
     a.set_ylim(0, 1)
-    a.set_xlabel(f"{shift} strength s", fontsize=8)
     a.set_ylabel("success rate", fontsize=8)
     a.set_title("Success", fontsize=9)
-    a.grid(axis="y", color="#e6e6e6", lw=0.8)
-    for c in columns:
+
+    def line(ax, c, est):
         kind, _, layer = c.partition("_L")
         cls = MONITORS.get(kind)
         g = strength[strength["column"] == c].sort_values("strength")
-        if not np.isfinite(g["z"]).any():
-            continue
         color = cls.color if cls is not None else DISAGREEMENT_COLOR
-        name = plain_name(kind if cls is not None else c)
         ls = "--" if cls is not None and cls.role in ("clock", "observation") else "-"
-        b.plot(g["strength"], g["z"], ls, marker=cls.marker if cls is not None else ".", ms=4, color=color,
-               label=name + (f" (L{layer})" if layer else ""))
-        ok = np.isfinite(g["z_lo"]) & np.isfinite(g["z_hi"])
-        b.fill_between(g["strength"][ok], g["z_lo"][ok], g["z_hi"][ok], color=color, alpha=0.10, lw=0)
+        ax.plot(g["strength"], g[est[0]], ls, marker=cls.marker if cls is not None else ".", ms=4, color=color,
+                label=plain_name(kind if cls is not None else c) + (f" (L{int(layer)})" if layer else ""))
+        ok = np.isfinite(g[est[1]]) & np.isfinite(g[est[2]])
+        ax.fill_between(g["strength"][ok], g[est[1]][ok], g[est[2]][ok], color=color, alpha=0.10, lw=0)
+
+    for c in (c for c in columns if finite_z[c]):
+        line(b, c, ("z", "z_lo", "z_hi"))
     b.axhline(0, ls=":", lw=1.0, color="#888888")
-    b.set_xlabel(f"{shift} strength s", fontsize=8)
     b.set_ylabel("score on successful episodes (z vs clean)", fontsize=8)
     b.set_title("Monitor scores where nothing failed", fontsize=9)
-    b.grid(axis="y", color="#e6e6e6", lw=0.8)
     b.legend(fontsize=6, ncol=2, frameon=False)
+    for c in raw:
+        line(axes[2], c, ("score_success", "score_lo", "score_hi"))
+    if raw:
+        axes[2].set_ylabel("raw score on successful episodes", fontsize=8)
+        axes[2].set_title("Not recorded on clean calibration", fontsize=9)
+        axes[2].legend(fontsize=6, frameon=False)
+    for ax in axes:
+        ax.set_xlabel(f"{shift} strength s", fontsize=8)
+        ax.grid(axis="y", color="#e6e6e6", lw=0.8)
     _save(fig, outputs)
     plt.close(fig)

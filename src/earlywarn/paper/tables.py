@@ -815,17 +815,24 @@ def tab_strength(strength: pd.DataFrame, shift: str, protocol: str, level: float
     body.append("Episodes (successes) & " + " & ".join(
         f"{int(first.loc[s, 'n_episodes'])} ({int(first.loc[s, 'n_success'])})" for s in levels) + " \\\\")
     body.append("\\midrule")
+    raw_rows = False
     for c in strength_columns(strength):
         k, l = column_monitor(c)
         g = strength[strength["column"] == c].set_index("strength")
         name = _name(k) + (f" (L{l})" if l >= 0 else "")
-        body.append(f"{name} & " + " & ".join(interval(g.loc[s, "z"], g.loc[s, "z_lo"], g.loc[s, "z_hi"], 2)
-                                             if s in g.index else "--" for s in levels) + " \\\\")
+        raw = not np.isfinite(g["z"].to_numpy(float)).any()      # no clean reference: the raw mean
+        raw_rows |= raw
+        est = ("score_success", "score_lo", "score_hi") if raw else ("z", "z_lo", "z_hi")
+        mark = "$^\\dagger$" if raw else ""
+        body.append(f"{name}{mark} & " + " & ".join(interval(*(g.loc[s, e] for e in est), 3 if raw else 2)
+                                                     if s in g.index else "--" for s in levels) + " \\\\")
     n_ref = int(strength["n_reference"].iloc[0]) if len(strength) else 0
     cap = (f"Does a monitor track failure, or the shift? {shift_label(shifts, shift)} at several strengths $s$ on "
            f"held-out scenes, scored by the {protocol.replace('_', '-')} monitors without refitting: the success rate, "
            "and each monitor's mean score on the \\emph{successful} episodes, standardised against the "
            f"{n_ref} clean successful calibration episodes ($z$ = (mean $-$ their mean) / their standard deviation). "
-           "A monitor of failure should not drift with $s$ on episodes that succeed. Brackets: "
-           f"{100 * level:.0f}\\% bootstrap intervals over episodes.")
+           "A monitor of failure should not drift with $s$ on episodes that succeed. "
+           + ("$^\\dagger$: not recorded on the clean calibration episodes, so its raw mean score on the "
+              "successful episodes is given instead of $z$. " if raw_rows else "")
+           + f"Brackets: {100 * level:.0f}\\% bootstrap intervals over episodes.")
     return table(cap, "tab:strength", "@{}l" + "c" * len(levels) + "@{}", body, size="\\scriptsize", tabcolsep="3pt")
