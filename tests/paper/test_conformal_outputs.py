@@ -255,3 +255,23 @@ def test_the_time_matched_figure_draws_one_panel_per_family_with_the_clock_as_re
     assert panels["The policy's activations"] == [ref, "Mean direction (L2)", "Logistic probe (L2)"]
     assert panels["Observations, the policy's output"] == [ref, "Input image (logistic)", "Action disagreement"]
     assert panels["Clocks (no observation)"] == ["Step index t", "Task x time prior"]
+
+
+def test_the_time_matched_figure_without_a_defined_curve_says_so_without_a_warning(tmp_path):
+    """No failed or no successful episode: every ROC-AUC is NaN; one panel says why, and no
+    legend of nothing is asked for (its warning once crashed a Slurm run's paper job)."""
+    import warnings
+
+    import numpy as np
+
+    from earlywarn.analysis.evaluate import QUANTILES
+    from earlywarn.paper.figures import time_matched_figure
+    from earlywarn.paper.tables import time_matched_kinds
+
+    boot = pd.DataFrame([dict(monitor="logistic", layer=2, shift="occlusion", group="episodes", variant=v,
+                              auroc=np.nan, auroc_lo=np.nan, auroc_hi=np.nan)
+                         for v in [f"tm{q:.2f}" for q in QUANTILES] + ["early"]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        panels = time_matched_figure(boot, time_matched_kinds(boot, 2), "occlusion", [str(tmp_path / "t.png")])
+    assert panels == [("", [])] and (tmp_path / "t.png").stat().st_size > 1000

@@ -190,6 +190,10 @@ def test_jobs_went_through_slurm(study, cluster):
     text = runs["slurm"].stdout
     assert any("/group_prepare_" in log for log in jobs.values()), jobs
     assert "localrule paper:" in text and not any("rule_paper" in log for log in jobs.values())
+    # the local paper jobs run in the Snakemake process one at a time: each log is its own job's
+    # (two at once mixed their log lines and once wrote to another job's closed log file)
+    for log in sorted((work / "logs" / "paper").rglob("*.log")):
+        assert log.read_text().count(" done in ") == 1, (log, log.read_text()[-2000:])
     names = set()
     for jid, log in jobs.items():
         rec = cluster.job(jid)

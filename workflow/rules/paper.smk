@@ -2,6 +2,13 @@
 # figures (.pdf, .png), each with <file>.prov.json beside it (git state, config subset + hash,
 # sha256 of every input, versions, rule, command, trace shards per row) and its report caption
 # (workflow/report/<caption>.rst). Cheap, so it runs locally even under a cluster executor.
+import threading
+
+# Under a cluster executor Snakemake runs local jobs (this rule) as threads of its own process,
+# several at once, and a stage sends that process's stderr and the earlywarn logger to its job's
+# log file (earlywarn.stages.logging_to): two at once mixed their logs, and one wrote a warning to
+# the other's closed file and failed. They take seconds each, so they run one at a time.
+PAPER_JOB = threading.Lock()
 
 
 rule paper:
@@ -27,4 +34,5 @@ rule paper:
         mem_mb=1000,
         runtime=5,
     run:
-        stages.paper(input, output, params, log)
+        with PAPER_JOB:
+            stages.paper(input, output, params, log)

@@ -388,7 +388,11 @@ def time_matched_figure(boot: pd.DataFrame, kinds: Sequence[tuple[str, int]], sh
         ax.set_xlabel("time quantile q", fontsize=8)
         ax.grid(axis="y", color="#e6e6e6", lw=0.8)
         ax.set_title(title, fontsize=8.5)
-        ax.legend(fontsize=6, loc="lower right", frameon=False)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6, loc="lower right", frameon=False)
+        else:                           # no monitor has a defined time-matched ROC-AUC
+            ax.text(0.5, 0.5, "no time-matched ROC-AUC defined\n(failed and successful episodes needed)",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=7, color="#777777")
     axes[0][0].set_ylabel("ROC-AUC, failed vs successful episodes", fontsize=8)
     fig.suptitle(f"Time-matched ROC-AUC, held-out {shift} episodes (scores up to round((T_min - 1) q); "
                  "chance dotted)", fontsize=9)
