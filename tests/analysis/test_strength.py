@@ -70,11 +70,12 @@ def test_a_score_the_clean_reference_did_not_record_is_reported_raw(tmp_path):
     ref = _episodes(rng, 0.0, p_success=1.0).assign(shift="clean").drop(columns="disagreement")
     tab = strength_table(sweep, ref, draws=400, seed=0).set_index(["column", "strength"])
     dis, lg = tab.loc["disagreement"], tab.loc["logistic_L03"]
-    assert dis["z"].isna().all() and (dis["score_success"].diff().dropna() > 0).all()
+    assert dis["z"].isna().all() and not dis["referenced"].any() and lg["referenced"].all()
+    assert (dis["score_success"].diff().dropna() > 0).all()
     assert lg["z"].notna().all() and (lg["z"].abs() < 1.0).all()
     text = _through_the_paper_stage(tab.reset_index(), tmp_path)
     row = next(r.strip() for r in text.splitlines() if r.strip().startswith("Action disagreement"))
-    assert row.startswith("Action disagreement$^\\dagger$ &") and f"{dis.loc[0.5, 'score_success']:.3f}" in row
+    assert row.startswith("Action disagreement$^\\dagger$ &") and f"{dis.loc[0.5, 'score_success']:.4f}" in row
     assert "not recorded on the clean calibration" in text
     with Image.open(tmp_path / "fig_strength.png") as im:
         wide = im.size[0]

@@ -9,7 +9,8 @@ standardised by the clean successful episodes of the protocol's calibration coll
 failure should not drift with the strength on episodes that succeed; one that measures the
 shift does (action disagreement under input noise is the known case: arXiv 2605.30660). A score
 the calibration collection did not record (action disagreement is computed only on the shards its
-tables read) has no z; its raw mean on the successful episodes is reported instead. Intervals: percentile bootstrap over episodes (``bootstrap.draws``, seeded).
+tables read) has no z (``referenced`` False); its raw mean on the successful episodes is reported
+instead. Intervals: percentile bootstrap over episodes (``bootstrap.draws``, seeded).
 """
 from __future__ import annotations
 
@@ -62,8 +63,8 @@ def strength_table(sweep: pd.DataFrame, reference: pd.DataFrame, draws: int = 20
     """Per (strength, score column) of the sweep's episode means: episodes, successes, the
     success rate with its bootstrap interval, the successful episodes' mean score and its
     interval, and the same standardised by ``reference`` (clean successful calibration
-    episodes: z = (mean − their mean) / their standard deviation; NaN for a column that the
-    reference did not record, whose raw mean is then the only number)."""
+    episodes: z = (mean − their mean) / their standard deviation; NaN, with ``referenced``
+    False, for a column that the reference did not record, whose raw mean is then the number)."""
     rng = np.random.default_rng(seed)
     id_cols = {"episode_id", "shift", "strength", "task_id", "seed", "success"}
     cols = [c for c in sweep.columns if c not in id_cols]
@@ -86,5 +87,6 @@ def strength_table(sweep: pd.DataFrame, reference: pd.DataFrame, draws: int = 20
                          "success_rate": float(succ.mean()), "success_lo": lo, "success_hi": hi,
                          "score_success": mean, "score_lo": mlo, "score_hi": mhi,
                          "z": z(mean), "z_lo": z(mlo), "z_hi": z(mhi), "n_reference": int(len(ref)),
+                         "referenced": bool(len(r)),
                          "shift": str(g["shift"].iloc[0])})
     return pd.DataFrame(rows)

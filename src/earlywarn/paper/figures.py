@@ -413,8 +413,8 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    finite_z = {c: bool(np.isfinite(strength.loc[strength["column"] == c, "z"]).any()) for c in columns}
-    raw = [c for c in columns if not finite_z[c] and np.isfinite(strength.loc[strength["column"] == c, "score_success"]).any()]
+    referenced = {c: bool(strength.loc[strength["column"] == c, "referenced"].all()) for c in columns}
+    raw = [c for c in columns if not referenced[c]]
     fig, axes = plt.subplots(1, 3 if raw else 2, figsize=(11.4 if raw else 8.4, 3.3), constrained_layout=True,
                              gridspec_kw={"width_ratios": [1, 1.35, 0.8] if raw else [1, 1.35]})
     a, b = axes[0], axes[1]
@@ -438,8 +438,9 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
         ok = np.isfinite(g[est[1]]) & np.isfinite(g[est[2]])
         ax.fill_between(g["strength"][ok], g[est[1]][ok], g[est[2]][ok], color=color, alpha=0.10, lw=0)
 
-    for c in (c for c in columns if finite_z[c]):
-        line(b, c, ("z", "z_lo", "z_hi"))
+    for c in columns:
+        if referenced[c] and np.isfinite(strength.loc[strength["column"] == c, "z"]).any():
+            line(b, c, ("z", "z_lo", "z_hi"))
     b.axhline(0, ls=":", lw=1.0, color="#888888")
     b.set_ylabel("score on successful episodes (z vs clean)", fontsize=8)
     b.set_title("Monitor scores where nothing failed", fontsize=9)

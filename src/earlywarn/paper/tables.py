@@ -820,11 +820,11 @@ def tab_strength(strength: pd.DataFrame, shift: str, protocol: str, level: float
         k, l = column_monitor(c)
         g = strength[strength["column"] == c].set_index("strength")
         name = _name(k) + (f" (L{l})" if l >= 0 else "")
-        raw = not np.isfinite(g["z"].to_numpy(float)).any()      # no clean reference: the raw mean
+        raw = not g["referenced"].all()          # not recorded on the clean reference: the raw mean
         raw_rows |= raw
         est = ("score_success", "score_lo", "score_hi") if raw else ("z", "z_lo", "z_hi")
         mark = "$^\\dagger$" if raw else ""
-        body.append(f"{name}{mark} & " + " & ".join(interval(*(g.loc[s, e] for e in est), 3 if raw else 2)
+        body.append(f"{name}{mark} & " + " & ".join(interval(*(g.loc[s, e] for e in est), 4 if raw else 2)
                                                      if s in g.index else "--" for s in levels) + " \\\\")
     n_ref = int(strength["n_reference"].iloc[0]) if len(strength) else 0
     cap = (f"Does a monitor track failure, or the shift? {shift_label(shifts, shift)} at several strengths $s$ on "
