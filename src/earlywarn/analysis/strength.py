@@ -69,6 +69,11 @@ def strength_table(sweep: pd.DataFrame, reference: pd.DataFrame, draws: int = 20
     id_cols = {"episode_id", "shift", "strength", "task_id", "seed", "success"}
     cols = [c for c in sweep.columns if c not in id_cols]
     ref = reference[reference["success"].astype(bool)]
+    # each score's finite values on the clean successes; a score the reference did not record
+    # (action disagreement is computed only on the shards its tables read, not on clean
+    # calibration) has none, so no z: its raw mean stands alone
+    clean = {c: ref[c].to_numpy(float) if c in ref.columns else np.empty(0) for c in cols}
+    clean = {c: r[np.isfinite(r)] for c, r in clean.items()}
     rows = []
     for strength, g in sweep.groupby("strength", sort=True):
         succ = g["success"].astype(bool).to_numpy()
@@ -76,10 +81,7 @@ def strength_table(sweep: pd.DataFrame, reference: pd.DataFrame, draws: int = 20
         for c in cols:
             v = g.loc[succ, c].to_numpy(float)
             mlo, mhi = _boot_mean(v, draws, rng, level)
-            # a score the reference did not record (action disagreement is computed only on the
-            # shards its tables read, not on clean calibration) has no z: its raw mean stands alone
-            r = ref[c].to_numpy(float) if c in ref.columns else np.full(len(ref), np.nan)
-            r = r[np.isfinite(r)]
+            r = clean[c]
             mu, sd = float(r.mean()) if len(r) else np.nan, float(r.std(ddof=1)) if len(r) > 1 else np.nan
             mean = float(np.nanmean(v)) if np.isfinite(v).any() else np.nan
             z = (lambda x: (x - mu) / sd if np.isfinite(sd) and sd > 0 else np.nan)

@@ -413,7 +413,8 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    referenced = {c: bool(strength.loc[strength["column"] == c, "referenced"].all()) for c in columns}
+    by = {c: g.sort_values("strength") for c, g in strength.groupby("column", sort=False)}
+    referenced = {c: bool(by[c]["referenced"].all()) for c in columns}
     raw = [c for c in columns if not referenced[c]]
     fig, axes = plt.subplots(1, 3 if raw else 2, figsize=(11.4 if raw else 8.4, 3.3), constrained_layout=True,
                              gridspec_kw={"width_ratios": [1, 1.35, 0.8] if raw else [1, 1.35]})
@@ -430,7 +431,7 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
     def line(ax, c, est):
         kind, _, layer = c.partition("_L")
         cls = MONITORS.get(kind)
-        g = strength[strength["column"] == c].sort_values("strength")
+        g = by[c]
         color = cls.color if cls is not None else DISAGREEMENT_COLOR
         ls = "--" if cls is not None and cls.role in ("clock", "observation") else "-"
         ax.plot(g["strength"], g[est[0]], ls, marker=cls.marker if cls is not None else ".", ms=4, color=color,
@@ -439,12 +440,13 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
         ax.fill_between(g["strength"][ok], g[est[1]][ok], g[est[2]][ok], color=color, alpha=0.10, lw=0)
 
     for c in columns:
-        if referenced[c] and np.isfinite(strength.loc[strength["column"] == c, "z"]).any():
+        if referenced[c] and np.isfinite(by[c]["z"]).any():
             line(b, c, ("z", "z_lo", "z_hi"))
     b.axhline(0, ls=":", lw=1.0, color="#888888")
     b.set_ylabel("score on successful episodes (z vs clean)", fontsize=8)
     b.set_title("Monitor scores where nothing failed", fontsize=9)
-    b.legend(fontsize=6, ncol=2, frameon=False)
+    if b.get_legend_handles_labels()[0]:       # none without a successful episode (no empty legend)
+        b.legend(fontsize=6, ncol=2, frameon=False)
     for c in raw:
         line(axes[2], c, ("score_success", "score_lo", "score_hi"))
     if raw:
