@@ -5,9 +5,12 @@
 import threading
 
 # Under a cluster executor Snakemake runs local jobs (this rule) as threads of its own process,
-# several at once, and a stage sends that process's stderr and the earlywarn logger to its job's
-# log file (earlywarn.stages.logging_to): two at once mixed their logs, and one wrote a warning to
-# the other's closed file and failed. They take seconds each, so they run one at a time.
+# several at once. A paper job is not thread-safe as a whole: its stage sends that process's
+# stderr and the earlywarn logger to its job's log file (earlywarn.stages.logging_to: two at once
+# mixed their logs, and one wrote a warning to the other's closed file and failed), and its
+# figures draw in matplotlib's process-wide state (rcParams under plt.rc_context, pyplot's figure
+# registry). So the lock is here, around the whole job, not in logging_to alone; the jobs take
+# seconds each and run one at a time.
 PAPER_JOB = threading.Lock()
 
 
