@@ -39,6 +39,7 @@ study's rollout floor: the bare steps alone, and at the loop target (1.5x the ba
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import subprocess
 import sys
@@ -123,7 +124,7 @@ def policy_floors(checkpoint: str, task: int, samples: int, sigma: float, calls:
     state = rng.normal(size=11)
     instruction = INSTRUCTIONS[task]
     noise_rng = np.random.default_rng(1)
-    r = {"policy_id": policy.policy_id, "task": task, "samples": samples, "sigma": sigma,
+    r = {"sha256": policy.sha256 or "?", "task": task, "samples": samples, "sigma": sigma,
          "image_size": size, "layers": len(policy.decoder_layers()), "hidden": model.cfg.hidden}
 
     with ActivationCapture(policy.decoder_layers(), layers="all") as cap:
@@ -194,11 +195,12 @@ def report(r: dict, s: dict | None, argv: list, calls: int, rounds: int) -> str:
     lines = [
         "# floors -- what issue 32's loop and time targets cost at the least on this machine",
         "",
-        f"Command: `{' '.join(['benchmarks/floors.py'] + argv)}` (pinned to one core, one torch thread)",
+        f"Command: `{' '.join(['benchmarks/floors.py'] + argv)}` (one torch thread; the process may run on "
+        f"{len(os.sched_getaffinity(0))} of {os.cpu_count()} cores)",
         "",
         f"- {datetime.now(timezone.utc):%Y-%m-%d %H:%M:%S} UTC; commit {commit}{' (dirty)' if dirty else ''}; "
         f"{platform.node()}, {platform.processor() or platform.machine()}, torch {torch.__version__}",
-        f"- mini-VLA {r['policy_id'][:8]}, {r['image_size']} px, {r['layers']} decoder layers captured, "
+        f"- mini-VLA {r['sha256'][:8]}, {r['image_size']} px, {r['layers']} decoder layers captured, "
         f"task {r['task']}'s instruction (prefix {r['prefix_len']} positions), {n} samples, sigma {r['sigma']}",
         "",
         f"CPU ms per call, in isolation (a lower bound of the same call inside the loop; the least of "
@@ -217,7 +219,7 @@ def report(r: dict, s: dict | None, argv: list, calls: int, rounds: int) -> str:
         f"(measured {r['encoder_1']:.2f} ms at batch 1).",
         f"- The decoder's products over the {r['prefix_len']}-position prefix: {r['prefix_mflop']:.1f} MFLOP a row, "
         f"{prefix_peak:.2f} ms at that rate (measured: the whole 7-pass decode {r['decode_1']:.2f} ms at batch 1).",
-        f"- Operator calls: `act` issues {r['ops_act']} ATen operators ({r['ops_encoder']} of them the encoder); "
+        f"- Operator calls: `act` (capture off) issues {r['ops_act']} ATen operators ({r['ops_encoder']} of them the encoder); "
         f"a trivial one (`torch.add` of two 1 x {r['hidden']} rows) costs {r['op_us']:.1f} us of CPU: "
         f"{r['ops_act'] * r['op_us'] / 1e3:.2f} ms of dispatch alone.",
         f"- **Policy floor** at the product rate, dispatch included: {r['encoder_at_peak']:.2f} + {prefix_peak:.2f} + "
