@@ -20,8 +20,8 @@ the least over ``--rounds`` rounds of ``--calls`` calls each:
   call, as the loop does) in one batched decode; the difference is the samples' cost (target
   <= 6 ms more);
 * its parts: the noise draw alone; the image encoder (``patch_embeddings``) at batch 1 and
-  1 + samples; the lean 7-pass decode (:class:`~earlywarn.policies.minivla.lean.LeanDecoder`) of
-  the prefix at batch 1 and 1 + samples;
+  1 + samples; the policy's own 7-pass decode of the prefix (``MiniVLA._decode``: the lean one,
+  :class:`~earlywarn.policies.minivla.lean.LeanDecoder`) at batch 1 and 1 + samples;
 * the core's float32 matrix-product rate (a 1024^3 ``torch.mm``), the encoder's convolution
   FLOPs and the decoder's over the prefix: their time if they ran at that rate;
 * the ATen operators one ``act`` issues (counted by a ``TorchDispatchMode``) and the CPU cost of
@@ -41,7 +41,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import subprocess
 import sys
 import time
 from datetime import datetime, timezone
@@ -49,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from earlywarn import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 # LIBERO-10's instructions (../shared/study/libero10_tasks.txt): the prompt's length sets the prefix
@@ -112,8 +113,7 @@ def count_ops(fn) -> int:
 def policy_floors(checkpoint: str, task: int, samples: int, sigma: float, calls: int, rounds: int) -> dict:
     from earlywarn.collect.disagreement import noisy_copies
     from earlywarn.policies.capture import ActivationCapture
-    from earlywarn.policies.minivla.lean import LeanDecoder
-    from earlywarn.policies.minivla.policy import N_BINS, MiniVLA
+    from earlywarn.policies.minivla.policy import MiniVLA
 
     torch.set_num_threads(1)
     policy = MiniVLA.load(checkpoint)
@@ -143,14 +143,13 @@ def policy_floors(checkpoint: str, task: int, samples: int, sigma: float, calls:
     r["noise"] = cpu_ms(lambda: noisy_copies(image, samples, sigma, noise_rng), calls, rounds)
 
     prompt = policy.prompt_tensor(instruction)
-    lean = LeanDecoder(model.language_model, N_BINS)
     with torch.inference_mode():
         for b, tag in ((1, "1"), (1 + samples, "n")):
             img = torch.from_numpy(np.ascontiguousarray(np.repeat(image[None], b, axis=0)))
             proprio = policy._proprio_tensor(state, b)
             r[f"encoder_{tag}"] = cpu_ms(lambda: model.patch_embeddings(img), calls, rounds)
             x = model.prefix_embeddings(img, prompt.expand(b, -1), proprio)
-            r[f"decode_{tag}"] = cpu_ms(lambda: lean.decode(x), calls, rounds)
+            r[f"decode_{tag}"] = cpu_ms(lambda: policy._decode(x), calls, rounds)     # act's own (lean) decode
         r["prefix_len"] = int(x.shape[1])
         img1 = torch.from_numpy(np.ascontiguousarray(image[None]))
         r["ops_act"] = count_ops(lambda: policy.act(image, instruction, state))
@@ -188,10 +187,9 @@ def report(r: dict, s: dict | None, argv: list, calls: int, rounds: int) -> str:
     prefix_peak = r["prefix_mflop"] / r["gemm_gflops"]
     policy_peak = r["encoder_at_peak"] + prefix_peak + r["ops_act"] * r["op_us"] / 1e3
     samples_peak = n * (r["encoder_at_peak"] + prefix_peak) + r["noise"]
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True).stdout.strip())
+    git = provenance.git_state(ROOT)
+    commit = (git["commit"] or "?")[:7]
+    dirty = bool(git["dirty"])
     lines = [
         "# floors -- what issue 32's loop and time targets cost at the least on this machine",
         "",
@@ -260,13 +258,11 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     bare = {}
     for item in a.bare_ms:
-        task, sep, ms = item.partition("=")
-        try:
+        task, _, ms = item.partition("=")
+        try:                            # without '=' ms is '' and float() refuses it too
             bare[int(task)] = float(ms)
         except ValueError:
             raise SystemExit(f"floors: --bare-ms {item!r} is not TASK=MS") from None
-        if not sep:
-            raise SystemExit(f"floors: --bare-ms {item!r} is not TASK=MS")
     r = policy_floors(a.checkpoint, a.task, a.samples, a.sigma, a.calls, a.rounds)
     s = study_floor(a.episodes, a.live_steps, bare, a.cores) if a.episodes else None
     text = report(r, s, argv, a.calls, a.rounds)
