@@ -1,4 +1,4 @@
-# earlywarn study DAG: rollout -> label -> split -> fit -> evaluate -> bootstrap -> paper outputs.
+# earlywarn study DAG: rollout (or import) -> label -> split -> fit -> evaluate -> bootstrap -> paper outputs.
 # All logic lives in src/earlywarn/; each rule is a thin call into one function there.
 import os
 
@@ -31,6 +31,7 @@ wildcard_constraints:
 
 include: "workflow/rules/policy.smk"
 include: "workflow/rules/rollout.smk"
+include: "workflow/rules/import.smk"
 include: "workflow/rules/label.smk"
 include: "workflow/rules/split.smk"
 include: "workflow/rules/fit.smk"

@@ -5,7 +5,8 @@
 ``earlywarn audit paper_outputs/<name>.tex`` reads the output's provenance sidecar
 (``<name>.tex.prov.json``), checks that the output itself and every input file still have the
 recorded sha256, follows inputs that have their own sidecar (``<file>.prov.json``, written by
-every offline stage) back to the trace shards, checks each shard's ``manifest.json`` and (with
+every offline stage) back to the trace shards, checks each shard's ``manifest.json`` (and, for an
+imported shard, the source files its manifest names, against their sha256) and (with
 ``--shards``) every file of the shard against the manifest's checksums, and prints which trace
 shards the numbers (and, for tables, each row) came from. Exit status 0 when everything
 matches, 1 when something changed or is missing, 2 when there is no provenance record.
@@ -74,6 +75,10 @@ class Audit:
         from earlywarn.traces.shard import TraceError, read_shard
 
         self.shards.add(label)
+        man = shard_dir / "manifest.json"
+        if man.is_file():          # an imported shard: the source files it was read from
+            for f, h in sorted(json.loads(man.read_text()).get("source", {}).get("files", {}).items()):
+                self.file(_resolve(f, [Path.cwd(), shard_dir]), h, f"{f} (source of {label})")
         if not self.check_shards:
             return
         try:

@@ -32,6 +32,28 @@ def repo_path(path) -> Path:
 
 #: protocols whose fit / calibrate / evaluate partitions must share no episode, reset or seed
 DISJOINT_PROTOCOLS = ("heldout", "task_holdout")
+#: the field's split protocols on one collection (seeded partitions, numbers averaged over seeds)
+FIELD_PROTOCOLS = ("seen", "unseen")
+
+
+def is_imported(col: Mapping) -> bool:
+    """Whether a collection's episodes are imported from a source (``collections.<name>.source``)
+    instead of rolled out."""
+    return "source" in col
+
+
+def imported_study(cfg: Mapping) -> bool:
+    """Whether the config's collections are imported ones (then all are: :func:`check_semantics`)."""
+    return any(is_imported(c) for c in cfg["collections"].values())
+
+
+def study_policy(cfg: Mapping) -> str:
+    """The policy a study's results are filed under: the imported collections' ``source.policy``,
+    else ``policy.backend``."""
+    for c in cfg["collections"].values():
+        if is_imported(c):
+            return str(c["source"]["policy"])
+    return str(cfg["policy"]["backend"])
 
 
 class ConfigError(ValueError):
@@ -185,7 +207,10 @@ def validate(cfg: dict, names: Mapping[str, Iterable[str]] | None = None) -> dic
 def check_semantics(cfg: dict) -> None:
     """Cross-key rules that a JSON schema cannot state."""
     cols = cfg["collections"]
+    check_imported(cfg)
     for name, col in cols.items():
+        if is_imported(col):
+            continue
         lo, hi = col["resets"]
         fresh = col.get("placement", "benchmark") == "fresh"
         if not lo < hi or (not fresh and hi > 50):
@@ -208,6 +233,9 @@ def check_semantics(cfg: dict) -> None:
             raise ConfigError(
                 f"config: fit.shift = {cfg['fit']['shift']!r} is not recorded in collection "
                 f"{spec['fit']!r} (allowed values: {', '.join(cols[spec['fit']]['shifts'])})")
+        if proto in FIELD_PROTOCOLS and len({spec[r] for r in ("fit", "calibrate", "evaluate")}) != 1:
+            raise ConfigError(f"config: protocols.{proto} names {spec['fit']!r}, {spec['calibrate']!r}, "
+                              f"{spec['evaluate']!r}: the {proto} protocol splits one collection (name it three times)")
         if proto in DISJOINT_PROTOCOLS:
             roles = [(r, spec[r]) for r in ("fit", "calibrate", "evaluate")]
             for i in range(len(roles)):
@@ -227,6 +255,8 @@ def check_semantics(cfg: dict) -> None:
     named = [(f"collections.{n}", c) for n, c in cols.items()] + [
         (f"responses.collections.{n}", c) for n, c in cfg["responses"]["collections"].items()]
     for key, col in named:
+        if is_imported(col):
+            continue
         s = int(col["seed"])
         if s in seeds:
             raise ConfigError(
@@ -260,6 +290,31 @@ def check_semantics(cfg: dict) -> None:
     if not any(abs(float(conf["figure_alpha"]) - float(a)) < 1e-12 for a in conf["alphas"]):
         raise ConfigError(f"config: conformal.figure_alpha = {conf['figure_alpha']} is not among conformal.alphas "
                           f"(allowed values: {', '.join(str(a) for a in conf['alphas'])})")
+
+
+def check_imported(cfg: dict) -> None:
+    """Imported collections (``source``): all of a config's collections or none (the results
+    are filed under one policy, :func:`study_policy`), every source of the same policy. Each gets
+    ``shifts: [clean]`` (its episodes are unshifted) so the offline rules read it like a rollout
+    collection."""
+    cols = cfg["collections"]
+    kinds = {n: is_imported(c) for n, c in cols.items()}
+    if len(set(kinds.values())) > 1:
+        a = next(n for n, v in kinds.items() if v)
+        b = next(n for n, v in kinds.items() if not v)
+        raise ConfigError(f"config: collections.{a} is imported (source) but collections.{b} is rolled out: a "
+                          f"config's collections are all imported or all rolled out")
+    pols = {n: c["source"]["policy"] for n, c in cols.items() if is_imported(c)}
+    if len(set(pols.values())) > 1:
+        (a, pa), (b, pb) = list(pols.items())[:2]
+        raise ConfigError(f"config: collections.{b}.source.policy = {pb!r} differs from collections.{a}'s {pa!r} "
+                          f"(one study, one policy)")
+    for c in cols.values():
+        if is_imported(c):
+            c["shifts"] = ["clean"]
+    if pols and cfg["fit"]["shift"] != "clean":
+        raise ConfigError(f"config: fit.shift = {cfg['fit']['shift']!r} is not allowed for imported collections "
+                          f"(allowed values: clean: imported episodes have no visual shift)")
 
 
 def check_dip(dip: Mapping, key: str = "demos.dip") -> None:
@@ -302,7 +357,7 @@ def check_scene_leak(cfg: dict) -> None:
     collection's. (Whether a drawn scene neighbours a benchmark init state is checked when it is
     drawn: :func:`earlywarn.collect.placement.check_fresh`.) Only the embedded policy is trained
     here, so other backends are not checked."""
-    if cfg["policy"]["backend"] != "minivla":
+    if cfg["policy"]["backend"] != "minivla" or imported_study(cfg):
         return
     cols = cfg["collections"]
     d = cfg["demos"]

@@ -174,6 +174,38 @@ def detector_settings(cfg: Mapping):
     return DetectorParams.from_config(lab.get("detectors")), lab.get("tau", "onset")
 
 
+def import_source(input, output, params, log_files):
+    """A collection's source (``collections.<name>.source``) → its imported shard, every episode
+    checked before anything is written (:func:`earlywarn.sources.importer.import_source`)."""
+    with logging_to(log_files[0]):
+        from earlywarn.config import repo_path
+        from earlywarn.provenance import collect
+        from earlywarn.sources.importer import import_source as run
+
+        src = _cfg(params)["collections"][params.collection]["source"]
+        rec = collect(config_subset=_cfg(params), rule="import_source", command=" ".join(sys.argv))
+        summary = run(src["format"], repo_path(src["path"]), output.shard, src["policy"], params.collection,
+                      manifest_extra={k: rec[k] for k in ("git", "config", "config_hash", "versions", "created")
+                                      if k in rec})
+        log.info("imported %s (%s) as %s: %s", src["path"], src["format"], output.shard, summary)
+
+
+def source_files(shards) -> dict:
+    """{source file: sha256} that the imported shards among ``shards`` were read from (their
+    manifests' ``source.files``; empty for rollout shards)."""
+    out = {}
+    for sh in shards:
+        m = Path(sh) / "manifest.json"
+        if m.is_file():
+            out.update(json.loads(m.read_text()).get("source", {}).get("files", {}))
+    return dict(sorted(out.items()))
+
+
+def _imported(ts) -> bool:
+    """Whether the shards of a trace set are imported ones (then all are: one collection)."""
+    return any(m.get("trace_kind") == "imported" for m in ts.manifests)
+
+
 def events(input, output, params, log_files):
     """Shards of one collection (+ the optional ``labels.audit_file``) → the events table: every
     episode's detector events, its failure (kind, onset, confirmation) and τ (``labels.tau``),
@@ -182,11 +214,12 @@ def events(input, output, params, log_files):
         import numpy as np
 
         from earlywarn.analysis.audit import apply_audit, read_audit_file
-        from earlywarn.analysis.detectors import failure_times
+        from earlywarn.analysis.detectors import failure_times, given_failure_times
 
         det, tau = detector_settings(_cfg(params))
         ts = _traces(input.shards)
-        eps = failure_times(ts, det, tau)
+        # an imported shard has no world state: its failure times are the source's (or none)
+        eps = given_failure_times(ts) if _imported(ts) else failure_times(ts, det, tau)
         audit_path = (input.get("audit") or [None])[0]
         eps, audit = apply_audit(eps, read_audit_file(audit_path) if audit_path else None, audit_path or "", tau)
         eps["collection"] = params.collection
@@ -220,7 +253,10 @@ def label(input, output, params, log_files):
         eps = eps[~eps["excluded"].astype(bool)]          # audited not_failure: out of the study
         steps = ts.steps[ts.steps["episode_id"].isin(set(eps["episode_id"]))].copy()
         steps["shard"] = [str(ts.paths[i]) for i in steps["shard"]]
-        lab = label_steps(eps, steps, c["horizon_k"], c["band_factor"], c["post_failure"], c.get("tau", "onset"))
+        # a source without failure times: every step of a failed episode is labelled by its outcome
+        outcome_only = _imported(ts) and not any(m.get("failure_times") for m in ts.manifests)
+        lab = label_steps(eps, steps, c["horizon_k"], c["band_factor"], c["post_failure"], c.get("tau", "onset"),
+                          outcome_only=outcome_only)
         lab["audit"] = eps.set_index("episode_id").loc[lab["episode_id"], "audit"].to_numpy()
         lab["collection"] = params.collection
         _write_parquet(lab, output.labels)
@@ -311,6 +347,13 @@ def score(input, output, params, log_files):
         _prov(output.scores, input, params, "score", {"layers": layers})
 
 
+def _aggregate(input) -> str:
+    """How the split's folds combine (``aggregate``: ``pool``, or ``mean`` for replicate folds)."""
+    from earlywarn.analysis.splits import load_split
+
+    return load_split(input.split).get("aggregate", "pool")
+
+
 def metrics(input, output, params, log_files):
     """Score table → AUROC/AUPRC/prevalence table."""
     with logging_to(log_files[0]):
@@ -318,7 +361,8 @@ def metrics(input, output, params, log_files):
 
         from earlywarn.analysis.evaluate import metrics_table
 
-        _write_parquet(metrics_table(pd.read_parquet(input.scores), params.protocol), output.metrics)
+        _write_parquet(metrics_table(pd.read_parquet(input.scores), params.protocol, _aggregate(input)),
+                       output.metrics)
         _prov(output.metrics, input, params, "metrics")
 
 
@@ -332,7 +376,7 @@ def bootstrap(input, output, params, log_files):
 
         c = _cfg(params)["bootstrap"]
         b, paired = bootstrap_table(pd.read_parquet(input.scores), c["draws"], c["level"], c["seed"], params.protocol,
-                                    c["resample"])
+                                    c["resample"], _aggregate(input))
         _write_parquet(b, output.bootstrap)
         _write_parquet(paired, output.paired)
         log.info("%d interval rows, %d paired differences (%s resampling, %d draws)", len(b), len(paired),
@@ -498,4 +542,8 @@ def paper(input, output, params, log_files):
 
         inputs = {k: list(v) if isinstance(v, list) else [v] for k, v in input.items() if k != "code"}
         rows = build(params.name, inputs, [output.out], _cfg(params), shift_labels())
-        _prov(output.out, input, params, f"paper_{params.name}", {"row_shards": rows})
+        extra = {"row_shards": rows}
+        files = source_files(sorted({s for ss in rows.values() for s in ss}))
+        if files:
+            extra["source_files"] = files
+        _prov(output.out, input, params, f"paper_{params.name}", extra)

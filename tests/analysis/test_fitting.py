@@ -42,10 +42,12 @@ def test_study_fitting_set_gives_a_direction_that_is_not_the_shift_offset(fittin
     ts, lab = fitting
     mons = _fit(ts, lab, clean_successes=False)
     # the probes at every layer; the learned baselines at the deepest only; the observation
-    # monitors and the clocks once
+    # monitors, the clocks and the diagnostic once; the feature probe left out (rollout traces
+    # record no named step features)
     assert [(m.kind, m.meta.layer) for m in mons] == [
         ("direction", 0), ("logistic", 0), ("direction", 1), ("logistic", 1), ("safemlp", 1), ("taufree", 1),
-        ("obsstate", -1), ("obsimage", -1), ("stepindex", -1), ("taskclock", -1), ("velocity", -1), ("action", -1)]
+        ("obsstate", -1), ("obsimage", -1), ("stepindex", -1), ("taskclock", -1), ("taskrate", -1), ("velocity", -1),
+        ("action", -1), ("eplength", -1)]
     d1 = [m for m in mons if m.kind == "direction" and m.meta.layer == 1][0]
     c = d1.meta.diagnostics["cosine_shift_offset"]
     assert abs(c) < 0.5, c                    # failed vs successful occluded: the offset cancels

@@ -7,6 +7,7 @@
 rule bootstrap:
     input:
         scores=SCORES,
+        split=SPLIT,
         code=stage_code("bootstrap"),
     output:
         bootstrap=BOOTSTRAP,

@@ -9,7 +9,8 @@ from pathlib import Path
 from earlywarn import stages
 from earlywarn.collect.job import BOOKKEEPING, live_config, rollout_code, run_job, shard_config, shard_spec
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
-from earlywarn.config import ConfigError, check_layers, load_config, repo_path, study_config, subset, with_k
+from earlywarn.config import (ConfigError, check_layers, imported_study, is_imported, load_config, repo_path,
+                              study_config, study_policy, subset, with_k)
 from earlywarn.paper import registry as paper_registry
 from earlywarn.policies import backend
 from earlywarn.provenance import code_files
@@ -33,7 +34,7 @@ try:
 except ConfigError as err:
     _die(err)
 
-POLICY = EW["policy"]["backend"]
+POLICY = study_policy(EW)       # policy.backend, or the imported collections' source.policy
 K = EW["labels"]["horizon_k"]
 PKG_DIR = Path(workflow.basedir) / "src" / "earlywarn"
 
@@ -42,6 +43,8 @@ RESULTS = "results"
 ROLLOUTS = f"{RESULTS}/rollouts"
 ROLLOUT_PARTIAL = f"{ROLLOUTS}/.partial"   # finished episodes of unfinished shards (resume)
 SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}"
+# an imported collection's one shard (collections.<name>.source; rule import_source)
+IMPORTED = f"{RESULTS}/imported/{POLICY}/{{collection}}"
 # an online-response shard: the controller ran live with monitor {kind} at {layer} (responses.*)
 LIVE_SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}"
 OFFLINE = {
@@ -83,7 +86,7 @@ PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
 # one Snakemake benchmark TSV per job, logs/benchmark/<rule>/<job>.tsv (wall s, CPU s, max RSS);
 # `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
 BENCHMARKS = f"{LOGS}/benchmark"
-STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
+STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "splits": SPLIT, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
                "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "strength": STRENGTH, "online": ONLINE, "conformal": CONFORMAL,
                "conformal_traces": CONFORMAL_TRACES}
 
@@ -124,10 +127,33 @@ def shard(shift, task, seed):
 
 
 def collection_shards(name, shifts=None):
-    """Shard directories of a collection (optionally only some shifts)."""
+    """Shard directories of a collection (optionally only some shifts); an imported collection
+    has one shard, of shift clean."""
     col = EW["collections"][name]
+    if is_imported(col):
+        return [IMPORTED.format(collection=name)] if shifts is None or "clean" in shifts else []
     return [shard(s, t, col["seed"]) for s in col["shifts"] if shifts is None or s in shifts
             for t in EW["env"]["tasks"]]
+
+
+def _source_files():
+    """{collection: the files its source is read from} (the import rule's inputs); a source
+    that cannot be listed is a one-line error at parse time."""
+    from earlywarn.sources import SourceError
+    from earlywarn.sources.importer import source_files
+
+    out = {}
+    for name, col in EW["collections"].items():
+        if is_imported(col):
+            src = col["source"]
+            try:
+                out[name] = [str(p) for p in source_files(src["format"], repo_path(src["path"]))]
+            except SourceError as err:
+                _die(f"config: collections.{name}.source: {str(err).removeprefix('source: ')}")
+    return out
+
+
+SOURCE_FILES = _source_files()
 
 
 def all_shards():
@@ -245,7 +271,8 @@ PAPER_FILES = {f: o for o in paper_registry.outputs(EW).values() for f in o.file
 def get_final_output():
     """Every paper output the default target builds (one per file of each registry entry), and
     the label-audit page of every collection when the shards store frames."""
-    audit = [f"{AUDIT}/index.html".format(collection=c) for c in EW["collections"]] if EW["capture"]["frames"] else []
+    audit = [f"{AUDIT}/index.html".format(collection=c) for c, col in EW["collections"].items()
+             if EW["capture"]["frames"] and not is_imported(col)]
     return [f"{PAPER}/{f}" for f in PAPER_FILES] + audit
 
 

@@ -31,6 +31,7 @@ rule score:
 rule metrics:
     input:
         scores=SCORES,
+        split=SPLIT,
         code=stage_code("metrics"),
     output:
         metrics=METRICS,

@@ -165,11 +165,35 @@ properties:
     default:
       main: {seed: 7, resets: [0, 20], shifts: [clean, occlusion, jitter, color]}
     additionalProperties:
-      description: one collection
+      description: one collection (rollouts, or with source an imported one)
       type: object
       additionalProperties: false
-      required: [seed, resets, shifts]
+      if: {required: [source]}
+      then: {required: [source]}
+      else: {required: [seed, resets, shifts]}
       properties:
+        source:
+          description: >-
+            rollouts recorded elsewhere, imported instead of rolled out (docs/external.md): the
+            import rule reads them into one shard of this collection; seed, resets, shifts and
+            the rollout keys do not apply (its episodes' shift is clean)
+          type: object
+          additionalProperties: false
+          required: [format, path, policy]
+          properties:
+            format:
+              description: the source's format (registered in earlywarn.sources)
+              type: string
+              x-registry: sources
+            path:
+              description: the source's folder, as given or relative to the repository
+              type: string
+            policy:
+              description: >-
+                the policy the rollouts are of (a word of letters, digits, '_'); names the
+                study's results folder, as policy.backend does for rollouts
+              type: string
+              pattern: "^[A-Za-z0-9_]+$"
         seed:
           description: env seed and shift RNG key; distinct per collection (a shard path names only the seed)
           type: integer
@@ -426,6 +450,18 @@ properties:
       task_holdout:
         description: as heldout, in leave-one-task-out folds
         $ref: "#/$defs/protocol"
+      seen:
+        description: >-
+          the field's seen-task protocol on one collection (fit, calibrate and evaluate name the
+          same one): per seed, per task and per outcome 70 % fit / 15 % calibrate / 15 %
+          evaluate; every number is the mean over the seeds
+        $ref: "#/$defs/field_protocol"
+      unseen:
+        description: >-
+          the field's unseen-task protocol on one collection: per seed, heldout_tasks tasks drawn
+          at random are evaluated whole; the other tasks' episodes, per outcome, 70 % fit / 30 %
+          calibrate; every number is the mean over the seeds
+        $ref: "#/$defs/field_protocol"
   fit:
     description: fitting the monitors
     type: object
@@ -433,9 +469,11 @@ properties:
     default: {}
     properties:
       shift:
-        description: the shift whose rollouts fit the monitors
+        description: >-
+          the shift whose rollouts fit the monitors (clean for imported collections, whose
+          episodes are all clean)
         type: string
-        x-registry: shifted
+        x-registry: shifts
         default: occlusion
       monitors:
         description: monitors fitted (all registered ones, or a list of their kinds)
@@ -640,9 +678,11 @@ properties:
       resample:
         description: >-
           what a draw resamples: tasks (the tasks with replacement, then the episodes of each drawn
-          task with replacement: the design's two levels) or episodes (the episodes alone)
+          task with replacement: the design's two levels, "tasks like these"), stratified (the
+          tasks fixed, the episodes of each task with replacement: "these tasks") or episodes
+          (the episodes alone)
         type: string
-        enum: [tasks, episodes]
+        enum: [tasks, episodes, stratified]
         default: tasks
       refit:
         description: >-
@@ -1187,8 +1227,36 @@ properties:
       protocol:
         description: protocol of the study-layout tables (the held-out table is separate)
         type: string
-        enum: [matched_reset, heldout, task_holdout]
+        enum: [matched_reset, heldout, task_holdout, seen, unseen]
         default: matched_reset
+      external:
+        description: >-
+          the tables of a study of imported collections (docs/external.md): tab_external_<name>
+          and fig_external_time_matched_<name>; null for a rollout study
+        oneOf:
+          - {type: "null"}
+          - type: object
+            additionalProperties: false
+            required: [name, title]
+            properties:
+              name:
+                description: the outputs' name (letters, digits, '_')
+                type: string
+                pattern: "^[A-Za-z0-9_]+$"
+              title:
+                description: the policy and benchmark in words, for captions (LaTeX)
+                type: string
+              published:
+                description: >-
+                  the benchmark's column of the published table set beside ours
+                  (earlywarn.paper.published), or null
+                type: [string, "null"]
+                default: null
+              tasks_note:
+                description: what the published numbers' task set is beside ours, for the caption
+                type: string
+                default: ""
+        default: null
       transfer_layer:
         description: layer of tab_transfer and tab_k_sweep (deepest shown, or an index)
         oneOf:
@@ -1196,6 +1264,32 @@ properties:
           - {type: integer, minimum: 0}
         default: deepest
 $defs:
+  field_protocol:
+    type: object
+    additionalProperties: false
+    required: [fit, calibrate, evaluate]
+    properties:
+      fit:
+        description: the collection (the same for fit, calibrate and evaluate)
+        type: string
+      calibrate:
+        description: the collection (the same for fit, calibrate and evaluate)
+        type: string
+      evaluate:
+        description: the collection (the same for fit, calibrate and evaluate)
+        type: string
+      seeds:
+        description: split seeds; every number is the mean over them
+        type: array
+        items: {type: integer, minimum: 0}
+        minItems: 1
+        uniqueItems: true
+        default: [0, 1, 2]
+      heldout_tasks:
+        description: unseen only, the tasks held out per seed (the field's 3 of LIBERO-10's 10)
+        type: integer
+        minimum: 1
+        default: 3
   protocol:
     type: object
     additionalProperties: false

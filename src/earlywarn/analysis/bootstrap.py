@@ -51,20 +51,34 @@ def episode_counts(n_episodes: int, draws: int, rng: np.random.Generator) -> np.
     return rng.multinomial(n_episodes, np.full(n_episodes, 1.0 / n_episodes), size=draws)
 
 
+#: what a bootstrap draw resamples (``bootstrap.resample``): the tasks then their episodes ("tasks
+#: like these"), each task's episodes with the tasks fixed ("these tasks"), or the episodes alone
+RESAMPLE = ("tasks", "stratified", "episodes")
+#: what each resampling's interval bounds, in words (captions)
+RESAMPLE_WORDS = {"tasks": "tasks, then episodes within them, resampled: tasks like these",
+                  "stratified": "episodes resampled within each task, the tasks fixed: these tasks",
+                  "episodes": "episodes resampled"}
+
+
 def design_counts(groups: np.ndarray, draws: int, rng: np.random.Generator, resample: str = "tasks") -> np.ndarray:
     """(draws, n_episodes) counts of a bootstrap that knows the design: ``resample = "tasks"``
     draws the tasks (``groups`` (E,): each episode's task) with replacement, then, inside each
-    drawn task, as many of its episodes with replacement; ``"episodes"`` draws the episodes
-    alone (the study's flat episode bootstrap)."""
+    drawn task, as many of its episodes with replacement; ``"stratified"`` keeps every task
+    and draws its episodes with replacement; ``"episodes"`` draws the episodes alone (the
+    study's flat episode bootstrap)."""
     groups = np.asarray(groups)
     E = len(groups)
     if resample == "episodes" or E == 0:
         return episode_counts(E, draws, rng) if E else np.zeros((draws, 0), np.int64)
-    if resample != "tasks":
-        raise ValueError(f"bootstrap.resample = {resample!r} is not allowed (allowed values: tasks, episodes)")
+    if resample not in RESAMPLE:
+        raise ValueError(f"bootstrap.resample = {resample!r} is not allowed (allowed values: {', '.join(RESAMPLE)})")
     tasks, codes = np.unique(groups, return_inverse=True)
     members = [np.flatnonzero(codes == k) for k in range(len(tasks))]
     out = np.zeros((draws, E), np.int64)
+    if resample == "stratified":          # the tasks fixed: each one's episodes resampled within it
+        for m in members:
+            out[:, m] = rng.multinomial(len(m), np.full(len(m), 1.0 / len(m)), size=draws)
+        return out
     picks = rng.integers(0, len(tasks), size=(draws, len(tasks)))
     for b in range(draws):
         for k in picks[b]:
@@ -138,8 +152,105 @@ def paired_columns(cols) -> tuple[list, list]:
     return head, base
 
 
+def detectable(se: float, level: float = 0.95, power: float = 0.8) -> float:
+    """The minimum detectable difference of a paired difference with bootstrap standard error
+    ``se``: the true difference that a two-sided test at ``1 − level`` finds with probability
+    ``power`` under a normal approximation, (z_{(1+level)/2} + z_power) · se."""
+    from statistics import NormalDist
+
+    z = NormalDist()
+    return float((z.inv_cdf(0.5 + float(level) / 2) + z.inv_cdf(float(power))) * se) if np.isfinite(se) else np.nan
+
+
+def _pair_row(a: np.ndarray, b: np.ndarray, point_a: float, point_b: float, level: float) -> dict:
+    """Δ = a − b on the data and over the draws: interval, one-sided p, its standard error and
+    minimum detectable difference at 80 % power (:func:`detectable`)."""
+    d = a - b
+    ok = np.isfinite(d)
+    lo, hi = percentile_interval(d, level)
+    se = float(np.std(d[ok], ddof=1)) if ok.sum() > 1 else np.nan
+    return {"auroc": point_a, "baseline_auroc": point_b, "delta": point_a - point_b, "delta_lo": lo, "delta_hi": hi,
+            "p_one_sided": float((d[ok] <= 0).mean()) if ok.any() else np.nan, "valid": int(ok.sum()),
+            "se": se, "mdd80": detectable(se, level)}
+
+
+#: the references every monitor is set beside in a replicate table's paired differences: the task's
+#: failure rate (knows the task, not the time) and the step index (knows the time, not the task)
+REFERENCES = ("taskrate", "stepindex")
+
+
+def replicate_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0, protocol: str = "",
+                    resample: str = "stratified") -> tuple[pd.DataFrame, pd.DataFrame]:
+    """:func:`bootstrap_table` for a split whose folds are replicates (``aggregate = "mean"``:
+    the seen / unseen protocols' seeds, :mod:`earlywarn.analysis.splits`): every number is the
+    mean over the folds of the fold's metric on its own evaluate episodes. A draw resamples the
+    evaluated episodes of all folds once (:func:`design_counts`, by default ``stratified``: the
+    tasks fixed) and every fold reads its episodes' counts from it, so the folds, the monitors
+    and the variants share the draws; the mean of a draw is undefined where a fold's is.
+
+    Returns ``(table, paired)``: ``table`` has ``group = "episodes"`` rows (the mean, its interval,
+    ``n_episodes`` the distinct evaluated episodes) and ``group = "fold"`` rows (each fold's point
+    estimate); ``paired`` gives every monitor column against each of :data:`REFERENCES` present
+    (Δ of the means, interval, one-sided p, standard error and minimum detectable difference)."""
+    from earlywarn.analysis.evaluate import ALL_VARIANTS, variant_rows
+
+    ev = scores[scores["partition"] == "evaluate"]
+    cols = monitor_columns(scores)
+    names = [c for _, _, c in cols]
+    refs = [c for c in cols if c[0] in REFERENCES]
+    folds = list(dict.fromkeys(ev["fold"]))
+    rows, pairs = [], []
+    nan = np.full(draws, np.nan)
+    for si, shift in enumerate(sorted(set(ev["shift"]))):
+        sub = ev[ev["shift"] == shift]
+        eps = sub.drop_duplicates("episode_id")[["episode_id", "task_id"]]
+        counts = design_counts(eps["task_id"].to_numpy(), draws, np.random.default_rng([seed, si]), resample)
+        pos = {e: i for i, e in enumerate(eps["episode_id"])}
+        for variant in ALL_VARIANTS:
+            point = {c: [] for c in names}
+            drawn = {c: [] for c in names}
+            n_eps = []
+            for fold in folds:
+                r = variant_rows(sub[sub["fold"] == fold], variant, names)
+                y = r["y"].to_numpy()
+                svec = {c: r[c].to_numpy(float) for c in names}
+                res = draw_metrics(y, svec, r["episode_id"].map(pos).to_numpy(np.int64), counts) if len(r) else {}
+                n_eps.append(r["episode_id"].nunique())
+                for kind, layer, c in cols:
+                    m = binary_metrics(y, svec[c]) if len(r) else {"auroc": np.nan, "auprc": np.nan,
+                                                                   "prevalence": np.nan, "n_pos": 0, "n_neg": 0}
+                    point[c].append(m)
+                    drawn[c].append(res.get(c, (nan, nan)))
+                    rows.append({"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift,
+                                 "variant": variant, "level": level, "draws": draws, "resample": resample,
+                                 "group": "fold", "group_value": str(fold), "n_episodes": n_eps[-1], **m})
+            mean = {}
+            for kind, layer, c in cols:
+                au = np.mean([d[0] for d in drawn[c]], axis=0)
+                ap = np.mean([d[1] for d in drawn[c]], axis=0)
+                pm = {k: float(np.mean([m[k] for m in point[c]])) for k in ("auroc", "auprc", "prevalence")}
+                pm.update({k: int(sum(m[k] for m in point[c])) for k in ("n_pos", "n_neg")})
+                mean[c] = (au, pm["auroc"])
+                lo, hi = percentile_interval(au, level)
+                plo, phi = percentile_interval(ap, level)
+                rows.append({"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift, "variant": variant,
+                             "level": level, "draws": draws, "resample": resample, "group": "episodes",
+                             "group_value": "mean", "n_episodes": len(eps), "n_folds": len(folds), **pm,
+                             "auroc_lo": lo, "auroc_hi": hi, "auprc_lo": plo, "auprc_hi": phi,
+                             "valid": int(np.isfinite(au).sum())})
+            for kind, layer, c in cols:
+                for bk, bl, bc in refs:
+                    if bc == c:
+                        continue
+                    pairs.append({"protocol": protocol, "shift": shift, "variant": variant, "monitor": kind,
+                                  "layer": layer, "baseline": bk, "baseline_layer": bl,
+                                  **_pair_row(mean[c][0], mean[bc][0], mean[c][1], mean[bc][1], level),
+                                  "n_episodes": len(eps), "level": level, "draws": draws, "resample": resample})
+    return pd.DataFrame(rows), pd.DataFrame(pairs)
+
+
 def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0,
-                    protocol: str = "", resample: str = "tasks") -> tuple[pd.DataFrame, pd.DataFrame]:
+                    protocol: str = "", resample: str = "tasks", aggregate: str = "pool") -> tuple[pd.DataFrame, pd.DataFrame]:
     """Intervals and task/seed summaries for every monitor column on the evaluate partition,
     and the paired differences of the headline monitors against every baseline.
 
@@ -151,9 +262,13 @@ def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95
     evaluate episodes: tasks, then episodes within them, by default), so ``paired`` can give,
     per (shift, variant, headline monitor, baseline), Δ = metric(monitor) − metric(baseline)
     on the data, the percentile interval of Δ over the draws where both are defined, and the
-    one-sided p-value P(Δ ≤ 0) over those draws (H1: the monitor beats the baseline)."""
+    one-sided p-value P(Δ ≤ 0) over those draws (H1: the monitor beats the baseline), its standard
+    error over the draws and the minimum detectable difference at 80 % power (:func:`detectable`).
+    ``aggregate = "mean"`` (folds that are replicates): :func:`replicate_table`."""
     from earlywarn.analysis.evaluate import ALL_VARIANTS, variant_rows
 
+    if aggregate == "mean":
+        return replicate_table(scores, draws, level, seed, protocol, resample)
     ev = scores[scores["partition"] == "evaluate"]
     cols = monitor_columns(scores)
     names = [c for _, _, c in cols]
@@ -192,15 +307,10 @@ def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95
                 for bk, bl, bc in base:
                     a = res.get(hc, (np.full(draws, np.nan),))[0]
                     b = res.get(bc, (np.full(draws, np.nan),))[0]
-                    d = a - b
-                    ok = np.isfinite(d)
-                    lo, hi = percentile_interval(d, level)
                     pairs.append({"protocol": protocol, "shift": shift, "variant": variant, "monitor": hk,
                                   "layer": hl, "baseline": bk, "baseline_layer": bl,
-                                  "auroc": point[hc]["auroc"], "baseline_auroc": point[bc]["auroc"],
-                                  "delta": point[hc]["auroc"] - point[bc]["auroc"], "delta_lo": lo, "delta_hi": hi,
-                                  "p_one_sided": float((d[ok] <= 0).mean()) if ok.any() else np.nan,
-                                  "valid": int(ok.sum()), "n_episodes": r["episode_id"].nunique(),
+                                  **_pair_row(a, b, point[hc]["auroc"], point[bc]["auroc"], level),
+                                  "n_episodes": r["episode_id"].nunique(),
                                   "level": level, "draws": draws, "resample": resample})
     return pd.DataFrame(rows), pd.DataFrame(pairs)
 

@@ -236,10 +236,17 @@ def fit_band(S: np.ndarray, alphas: Iterable[float], fit_fraction: float = 0.5, 
     return band
 
 
-def outcomes(first_t: np.ndarray, success: np.ndarray, tau: np.ndarray, window: float) -> dict:
+def outcomes(first_t: np.ndarray, success: np.ndarray, tau: np.ndarray, window: float,
+             length: np.ndarray | None = None) -> dict:
     """TPR, TNR, balanced accuracy, normalised detection time and early share of episodes with
     first flag step ``first_t`` (n,) (−1 or NaN: never flagged), ``success`` (n,) and failure
-    step ``tau`` (n,) (NaN for successes and censored failures). See the module docstring."""
+    step ``tau`` (n,) (NaN for successes and censored failures). See the module docstring.
+
+    Also the field's counting (``EVALUATION.md``), which needs no τ: ``tpr_any`` = failed
+    episodes flagged anywhere among their scored steps / every failed episode, ``bal_acc_any``
+    = (tpr_any + TNR) / 2, ``det_time_len`` = first flag / ``length`` (the episode's scored steps)
+    over the flagged failed episodes. With τ (rollouts, ``post_failure: exclude``) the scored
+    steps end before τ, so tpr_any equals TPR; an outcome-only source has only these."""
     ft = np.asarray(first_t, float)
     ft = np.where(ft >= 0, ft, np.nan)
     success = np.asarray(success, bool)
@@ -251,7 +258,16 @@ def outcomes(first_t: np.ndarray, success: np.ndarray, tau: np.ndarray, window: 
     tpr = det.sum() / n_f if n_f else np.nan
     tnr = (success & ~flagged).sum() / n_s if n_s else np.nan
     norm = ft[det] / np.maximum(tau[det], 1.0)
-    return {"n_failed": n_f, "n_success": n_s, "tpr": float(tpr), "tnr": float(tnr),
+    fail_all = ~success
+    n_fa = int(fail_all.sum())
+    hit = fail_all & flagged
+    tpr_any = hit.sum() / n_fa if n_fa else np.nan
+    ln = np.asarray(length, float) if length is not None else np.full(len(ft), np.nan)
+    by_len = ft[hit] / np.maximum(ln[hit], 1.0)
+    return {"n_failed_all": n_fa, "tpr_any": float(tpr_any),
+            "bal_acc_any": float((tpr_any + tnr) / 2) if n_fa and n_s else np.nan,
+            "det_time_len": float(by_len.mean()) if len(by_len) and np.isfinite(by_len).all() else np.nan,
+            "n_failed": n_f, "n_success": n_s, "tpr": float(tpr), "tnr": float(tnr),
             "bal_acc": float((tpr + tnr) / 2) if n_f and n_s else np.nan,
             "det_time": float(norm.mean()) if len(norm) else np.nan,
             "lead_mean": float((tau[det] - ft[det]).mean()) if det.any() else np.nan,
@@ -260,13 +276,15 @@ def outcomes(first_t: np.ndarray, success: np.ndarray, tau: np.ndarray, window: 
 
 def _episodes(frame: pd.DataFrame) -> pd.DataFrame:
     """One row per episode of ``frame``: episode_id, task_id, shift, success, tau (NaN for a
-    success or a censored failure), sorted by id."""
+    success or a censored failure), length (its scored steps: the last t + 1), sorted by id."""
     e = frame.drop_duplicates("episode_id").copy()
     e["episode_id"] = e["episode_id"].astype(str)
+    length = frame.groupby(frame["episode_id"].astype(str))["t"].max() + 1
     e = e.sort_values("episode_id").reset_index(drop=True)
+    e["length"] = e["episode_id"].map(length).to_numpy(float)
     succ = e["success"].astype(bool).to_numpy()
     e["tau"] = np.where(succ, np.nan, pd.to_numeric(e["tau"], errors="coerce").to_numpy(float))
-    return e[["episode_id", "task_id", "shift", "success", "tau"]]
+    return e[["episode_id", "task_id", "shift", "success", "tau", "length"]]
 
 
 def p95_first_onsets(S: np.ndarray, threshold: float, consecutive: int = 2, active_steps: int = 3,
@@ -338,16 +356,17 @@ def conformal_table(scores: pd.DataFrame, columns: Iterable[tuple[str, int, str]
                         "n_calibration": n_calib, "n_fit": band.n_fit, "n_cal": band.n_cal,
                         "n_episodes": len(eps)}
                 succ, tau = eps["success"].to_numpy(bool), eps["tau"].to_numpy(float)
+                length = eps["length"].to_numpy(float)
                 if np.isfinite(theta) and np.isfinite(S).any():
                     first = p95_first_onsets(S, theta, consecutive, active_steps, cooldown)[0]
-                    out = outcomes(first, succ, tau, window)
+                    out = outcomes(first, succ, tau, window, length)
                 else:
                     out = {k: np.nan for k in outcomes([], [], [], window)} | {"n_failed": 0, "n_success": 0}
                 rows.append({**base, "method": "percentile", "alpha": np.nan, "percentile": float(percentile),
                              "threshold": theta, "c": np.nan, **out})
                 for a in alphas:
                     if band.defined and np.isfinite(S).any():
-                        out = outcomes(band.first_flag(S, a), succ, tau, window)
+                        out = outcomes(band.first_flag(S, a), succ, tau, window, length)
                     else:
                         out = {k: np.nan for k in outcomes([], [], [], window)} | {"n_failed": 0, "n_success": 0}
                     rows.append({**base, "method": "conformal", "alpha": a, "percentile": np.nan,

@@ -371,6 +371,24 @@ def episode_worlds(ts) -> dict:
     return out
 
 
+def given_failure_times(ts) -> pd.DataFrame:
+    """``ts.episodes`` of imported shards (no world state to detect from) with :data:`EVENT_COLUMNS`
+    from what the source gave: ``failure_t`` (onset and confirmation alike) and ``failure_kind``
+    where it gave them, null otherwise (outcome-only sources: the label stage labels their failed
+    episodes by outcome), no events."""
+    eps = ts.episodes.copy()
+    ft = pd.to_numeric(eps["failure_t"], errors="coerce") if "failure_t" in eps.columns else pd.Series(np.nan, eps.index)
+    ft = ft.where(~eps["success"].astype(bool))
+    for c in ("failure_t", "tau_onset", "tau_confirm"):
+        eps[c] = ft.astype("Int64")
+    kind = eps["failure_kind"] if "failure_kind" in eps.columns else pd.Series(None, eps.index, dtype=object)
+    eps["failure_kind"] = kind.where(~eps["success"].astype(bool), None)
+    eps["events"] = "[]"
+    for c in ("n_pauses", "n_recovered_drops", "n_recovered_wrong"):
+        eps[c] = 0
+    return eps
+
+
 def failure_times(ts, params: DetectorParams, tau: str = "onset", worlds: dict | None = None) -> pd.DataFrame:
     """``ts.episodes`` with :data:`EVENT_COLUMNS`: ``failure_t`` = the failure's onset or
     confirmation (``tau``), ``failure_kind``, both times, every event as JSON and the counts of

@@ -14,8 +14,12 @@ Variants
   collection (the split's ``tmin``; the score table's ``t_min``), labelled 1 iff it failed; every
   step up to t_q counts, the failure's steps included (nothing here looks at τ). Failed and
   successful episodes are compared at the same time, so a clock cannot separate them;
-* ``early`` (ActProbe's early-detection ROC-AUC): the same at q = 0.25 (the first quarter of
-  T_min).
+* ``early``: the same at q = 0.25 (the first quarter of T_min; SAFE's time quantile, not
+  ActProbe's cutoff);
+* ``actprobe`` (ActProbe's early-detection ROC-AUC, its code's ``taskmax`` cutoff): every episode
+  scored by the maximum of its step scores at t < c = min(⌈0.25 · L_task⌉, its own length),
+  L_task the longest episode of its task among the rows evaluated (the test split); labelled 1
+  iff it failed. The cutoff reads the evaluated episodes' lengths, as ActProbe's does.
 
 Score columns: ``{kind}_L{layer}`` for a layer monitor, ``{kind}`` for an observation monitor
 (``source`` ``state``/``image``, layer -1), ``disagreement`` from the trace. A monitor with
@@ -48,8 +52,11 @@ EPISODE = "episode"
 QUANTILES = tuple(round(0.1 * i, 1) for i in range(1, 11))
 EARLY = "early"
 TIME_VARIANTS = {**{f"tm{q:.2f}": q for q in QUANTILES}, EARLY: 0.25}
+#: ActProbe's early-detection variant (rows = episodes, score = max over its first quarter)
+ACTPROBE = "actprobe"
+ACTPROBE_Q = 0.25
 #: every variant, in table order
-ALL_VARIANTS = VARIANTS + (EPISODE,) + tuple(TIME_VARIANTS)
+ALL_VARIANTS = VARIANTS + (EPISODE,) + tuple(TIME_VARIANTS) + (ACTPROBE,)
 #: scores read from the trace itself (not fitted), with their display names; layer -1
 TRACE_SCORES = {"disagreement": "Action disagreement"}
 META_COLS = ["fold", "partition", "episode_id", "shard", "row", "shift", "task_id", "seed",
@@ -90,6 +97,21 @@ def time_matched_rows(rows: pd.DataFrame, cols: Sequence[str], q: float) -> pd.D
     return episode_rows(rows[keep].assign(t_q=tq[keep]), cols, carry=("t_q",))
 
 
+def actprobe_rows(rows: pd.DataFrame, cols: Sequence[str], q: float = ACTPROBE_Q) -> pd.DataFrame:
+    """One row per (fold, episode) of step rows ``rows`` (every step of each episode): each
+    column of ``cols`` = the maximum of the step scores at t < c, c = min(⌈q · L⌉, the episode's
+    length), L the longest episode of its task (and fold) among ``rows``; ``cutoff`` = c, ``y`` = 1
+    iff the episode failed (ActProbe's early-detection score, its ``taskmax`` mode)."""
+    keys = ["fold"] if "fold" in rows.columns else []
+    length = rows.groupby(keys + ["episode_id"], sort=False)["t"].transform("max").to_numpy(np.int64) + 1
+    longest = pd.Series(length, index=rows.index).groupby([rows[k] for k in keys + ["task_id"]],
+                                                           sort=False).transform("max").to_numpy(np.int64)
+    cut = np.minimum(np.ceil(float(q) * longest - 1e-9).astype(np.int64), length)
+    cut = np.maximum(cut, 1)
+    keep = rows["t"].to_numpy(np.int64) < cut
+    return episode_rows(rows[keep].assign(cutoff=cut[keep]), cols, carry=("cutoff",))
+
+
 def variant_rows(rows: pd.DataFrame, variant: str, cols: Sequence[str]) -> pd.DataFrame:
     """The rows a metric of ``variant`` (module docstring) is computed on, from the score rows
     of one shift: labelled steps (``failed``, ``with_successes``) or one row per episode
@@ -100,6 +122,8 @@ def variant_rows(rows: pd.DataFrame, variant: str, cols: Sequence[str]) -> pd.Da
         return episode_rows(eval_rows(rows, with_successes=True), cols)
     if variant in TIME_VARIANTS:
         return time_matched_rows(rows, cols, TIME_VARIANTS[variant])
+    if variant == ACTPROBE:
+        return actprobe_rows(rows, cols)
     raise ValueError(f"evaluate: variant {variant!r} is not known (allowed: {', '.join(ALL_VARIANTS)})")
 
 
@@ -158,15 +182,17 @@ def score_split(traces, labels: pd.DataFrame, split: Mapping, monitors: Sequence
     index = {str(p): i for i, p in enumerate(traces.paths)}
     frames = []
     for fold in split["folds"]:
+        # the fold's own T_min where it has one (the seen/unseen folds), else the split's
+        tmin = {int(k): int(v) for k, v in (fold.get("tmin", split.get("tmin")) or {}).items()}
+        fallback = int(fold.get("tmin_fallback", split.get("tmin_fallback")) or 0)
         for part in ("calibrate", "evaluate"):
             lab = labels[labels["episode_id"].isin(set(fold[part])) & (labels["role"] != "censored")]
             f = lab.copy()
             f.insert(0, "partition", part)
             f.insert(0, "fold", fold["name"])
+            f["t_min"] = f["task_id"].astype(int).map(tmin).fillna(fallback).astype(np.int64)
             frames.append(f)
     df = pd.concat(frames, ignore_index=True)
-    tmin = {int(k): int(v) for k, v in (split.get("tmin") or {}).items()}
-    df["t_min"] = df["task_id"].astype(int).map(tmin).fillna(int(split.get("tmin_fallback") or 0)).astype(np.int64)
     sidx = df["shard"].map(index)
     if sidx.isna().any():
         raise ValueError(f"evaluate: label rows of shard {df['shard'][sidx.isna()].iloc[0]!r} not in traces")
@@ -234,16 +260,18 @@ def monitor_columns(scores: pd.DataFrame) -> list[tuple[str, int, str]]:
     return out
 
 
-def metrics_table(scores: pd.DataFrame, protocol: str = "") -> pd.DataFrame:
+def metrics_table(scores: pd.DataFrame, protocol: str = "", aggregate: str = "pool") -> pd.DataFrame:
     """AUROC/AUPRC/prevalence of every monitor column on the evaluate partition.
 
-    One row per (fold, monitor, layer, shift, variant); ``fold = "pooled"`` pools the folds
-    (only added when there is more than one fold).
+    One row per (fold, monitor, layer, shift, variant); with more than one fold also
+    ``fold = "pooled"`` (the folds' rows pooled) or, with ``aggregate = "mean"`` (folds that are
+    replicates: the seen / unseen seeds), ``fold = "mean"`` (the mean of the folds' metrics and
+    counts).
     """
     ev = scores[scores["partition"] == "evaluate"]
     folds = list(dict.fromkeys(ev["fold"]))
     groups = [(f, ev[ev["fold"] == f]) for f in folds]
-    if len(folds) > 1:
+    if len(folds) > 1 and aggregate != "mean":
         groups.append(("pooled", ev))
     cols = monitor_columns(scores)
     names = [c for _, _, c in cols]
@@ -260,4 +288,10 @@ def metrics_table(scores: pd.DataFrame, protocol: str = "") -> pd.DataFrame:
                     rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
                                  "shift": shift, "variant": variant, "n_episodes": n_eps,
                                  "n_failed": n_failed, **m})
-    return pd.DataFrame(rows)
+    out = pd.DataFrame(rows)
+    if aggregate == "mean" and len(out):
+        keys = ["protocol", "monitor", "layer", "shift", "variant"]
+        mean = out.groupby(keys, sort=False, dropna=False)[["n_episodes", "n_failed", "n_pos", "n_neg", "prevalence",
+                                                            "auroc", "auprc"]].mean().reset_index()
+        out = pd.concat([out, mean.assign(fold="mean")[out.columns]], ignore_index=True)
+    return out

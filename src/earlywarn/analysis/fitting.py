@@ -120,6 +120,10 @@ def fit_monitors(traces, labels: pd.DataFrame, split: Mapping, layers: Sequence[
             cls = MONITORS[kind]
             if cls.source == "layer":
                 continue
+            if not cls.available(traces):
+                log.info("fold %s: %s left out: the traces do not record its %s features", fold["name"], kind,
+                         cls.source)
+                continue
             meta = MonitorMeta(policy=traces.policy, site=cls.source, layer=-1, K=K, protocol=protocol,
                                fold=fold["name"], fit_episodes=eps)
             m = cls.from_config(meta, cfg)

@@ -15,7 +15,10 @@ role        condition (onset; confirm)                      y       evaluation  
 ``post``    d ≤ 0;  d < 0 (after τ)                         --      excluded      excluded
 ==========  ==============================================  ======  ============  ==============
 
-Every step of a successful episode is ``neg`` (y = 0). Post-failure steps (t > τ) are
+Every step of a successful episode is ``neg`` (y = 0). A source that gives no failure times
+(an imported collection of outcomes only, ``outcome_only``) labels every step of a failed
+episode ``fail`` (y = 1, kept: fitted as a positive, as the field's probes are trained, and
+scored); its step-level τ metrics do not exist (the tables say "no failure time"). Post-failure steps (t > τ) are
 *excluded from fitting and evaluation alike* (``labels.post_failure: exclude``), and from the
 warning replay: the original code dropped them when fitting but scored them as negatives when
 evaluating (flaw 7). Negatives of the fitting subset are capped at ``negative_cap`` × positives
@@ -34,7 +37,7 @@ LABEL_COLUMNS = ["episode_id", "shard", "row", "t", "shift", "task_id", "seed", 
 
 
 def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor: float = 3,
-                post_failure: str = "exclude", tau: str = "onset") -> pd.DataFrame:
+                post_failure: str = "exclude", tau: str = "onset", outcome_only: bool = False) -> pd.DataFrame:
     """The label table: one row per step, columns :data:`LABEL_COLUMNS`.
 
     Parameters
@@ -47,6 +50,8 @@ def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor
     post_failure : only ``"exclude"`` (steps from τ on (onset), after τ (confirm) leave fitting
         and evaluation).
     tau : ``onset`` | ``confirm`` (``labels.tau``: what τ marks).
+    outcome_only : the failed episodes have no τ (an outcome-only source): their steps are
+        ``fail`` (y = 1, kept).
 
     Returns
     -------
@@ -78,7 +83,8 @@ def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor
     aborted = (ep.loc[st["episode_id"], "aborted"].fillna(False).to_numpy(bool)
                if "aborted" in ep.columns else np.zeros(len(st), bool))
     censored = ~success & ~np.isfinite(tau) & aborted
-    bad = ~success & ~np.isfinite(tau) & ~aborted
+    outcome = ~success & ~np.isfinite(tau) & ~aborted & bool(outcome_only)
+    bad = ~success & ~np.isfinite(tau) & ~aborted & ~outcome
     if bad.any():
         raise ValueError(f"labels: failed episode {st['episode_id'].iloc[np.argmax(bad)]!r} has no failure_t")
     st["tau"] = tau
@@ -90,15 +96,17 @@ def label_steps(episodes: pd.DataFrame, steps: pd.DataFrame, k: int, band_factor
     role[fail & (d >= first) & (d <= k)] = "pos"
     role[fail & (d < first)] = "post"
     role[censored] = "censored"
+    role[outcome] = "fail"
     st["role"] = role
-    st["y"] = (role == "pos").astype(np.int8)
+    st["y"] = ((role == "pos") | (role == "fail")).astype(np.int8)
     st["keep"] = (role != "post") & (role != "censored")
     return st[LABEL_COLUMNS].reset_index(drop=True)
 
 
 def fit_subset(labels: pd.DataFrame, episode_ids: Iterable[str] | None = None,
                negative_cap: float = 3.0, seed: int = 0) -> pd.DataFrame:
-    """Rows used to fit the logistic probe: positives plus (capped) negatives, band omitted.
+    """Rows used to fit the logistic probe: positives (``pos``; ``fail`` of an outcome-only
+    source) plus (capped) negatives, band omitted.
 
     Negatives are ``neg`` steps of failed episodes (more than band_factor·K before τ) and all
     steps of successful episodes. If there are more than ``floor(negative_cap · n_pos)`` of
@@ -106,7 +114,7 @@ def fit_subset(labels: pd.DataFrame, episode_ids: Iterable[str] | None = None,
     Returns the selected label rows (sorted by shard, row) with their ``y``.
     """
     lab = labels if episode_ids is None else labels[labels["episode_id"].isin(set(episode_ids))]
-    pos = lab[lab["role"] == "pos"]
+    pos = lab[lab["role"].isin(("pos", "fail"))]
     neg = lab[lab["role"] == "neg"]
     cap = int(np.floor(negative_cap * len(pos)))
     if len(neg) > cap:

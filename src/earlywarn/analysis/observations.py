@@ -7,7 +7,9 @@ Feature sources of the trace, each a function of global rows ``grows`` of a
   (``steps.parquet``'s :data:`~earlywarn.traces.shard.ROBOT_STATE_COLS`: end-effector position,
   orientation quaternion, two finger joints) plus the time index ``t / max_steps``; from the
   same table, the clock (:func:`clock_features`: task and step index), the robot's recent
-  motion (:func:`velocity_features`) and the policy's own action output (:func:`action_features`);
+  motion (:func:`velocity_features`), the policy's own action output (:func:`action_features`),
+  an imported source's named step features (:func:`step_features`) and the episode's full
+  length (:func:`episode_lengths`, a diagnostic of what whole-episode protocols leak);
 * ``image`` (:func:`image_features`): the policy's input image as it saw it (after the shift),
   decoded from the shard's ``frames.parquet`` (stored when ``capture.frames`` is true),
   downsampled to ``size × size × 3`` (box filter, pixel values in [0, 1]) plus three simple
@@ -70,6 +72,36 @@ def clock_features(traces, grows: np.ndarray) -> np.ndarray:
     return np.column_stack([task, sub["t"].to_numpy(np.float64)])
 
 
+#: the steps.parquet prefix of an imported source's named step features (earlywarn.sources.importer)
+FEATURE_PREFIX = "feat_"
+
+
+def step_feature_columns(traces) -> list[str]:
+    """The steps table's named step features (``feat_<name>`` columns of imported traces), in order."""
+    return [c for c in traces.steps.columns if str(c).startswith(FEATURE_PREFIX)]
+
+
+def step_features(traces, grows: np.ndarray) -> np.ndarray:
+    """The source's named step features at global rows ``grows`` → (len(grows), F) float64
+    (imported traces: e.g. ActProbe's action-space features)."""
+    cols = step_feature_columns(traces)
+    if not cols:
+        raise FeaturesUnavailable("the traces record no named step features (no feat_<name> column)")
+    X = _steps_at(traces, grows)[cols].to_numpy(np.float64)
+    if not np.isfinite(X).all():
+        raise FeaturesUnavailable("a step feature is missing (NaN) at some steps")
+    return X
+
+
+def episode_lengths(traces, grows: np.ndarray) -> np.ndarray:
+    """(len(grows), 3) float64: the task id, the step index t and the whole episode's length
+    ``n_steps`` of each row (the length is known only once the episode has ended)."""
+    sub = _steps_at(traces, grows)
+    e = traces.episodes.set_index("episode_id").reindex(sub["episode_id"])
+    return np.column_stack([e["task_id"].to_numpy(np.float64), sub["t"].to_numpy(np.float64),
+                            e["n_steps"].to_numpy(np.float64)])
+
+
 def velocity_names(lags) -> list[str]:
     return [f"{what}_lag{k}" for k in lags for what in ("eef_move", "finger_move")]
 
@@ -101,11 +133,18 @@ def velocity_features(traces, grows: np.ndarray, lags=(1, 5, 10)) -> np.ndarray:
     return out
 
 
+def has_columns(traces, cols) -> bool:
+    """Whether the traces' steps table has every column of ``cols``."""
+    return all(c in traces.steps.columns for c in cols)
+
+
 def action_features(traces, grows: np.ndarray) -> np.ndarray:
     """The policy's action output (``action_0..action_6``, before any online response) at each
     row → (len(grows), 7) float64."""
     from earlywarn.traces.shard import ACTION_COLS
 
+    if not has_columns(traces, ACTION_COLS):
+        raise FeaturesUnavailable("the traces record no policy action (steps.parquet lacks action_0)")
     X = _steps_at(traces, grows)[ACTION_COLS].to_numpy(np.float64)
     if not np.isfinite(X).all():
         raise FeaturesUnavailable("the policy's action is missing (NaN) at some steps")

@@ -15,6 +15,15 @@ Partitions of one fold:
 * ``calibrate`` — clean episodes of the calibration collection;
 * ``evaluate`` — every episode (all shifts) of the evaluation collection.
 
+* ``seen`` and ``unseen`` (the field's protocols, ActProbe/SAFE; one collection, typically an
+  imported one): one fold ``seed{s}`` per seed of ``protocols.<p>.seeds``. ``seen``: within each
+  task and outcome (success, failure) the episodes are shuffled (numpy's generator seeded with
+  ``[s, 0]``) and the first ⌊0.7 n⌋ fit, the next ⌊0.15 n⌋ calibrate, the rest evaluate.
+  ``unseen``: ``heldout_tasks`` tasks drawn at random (generator ``[s, 1]``) are evaluated whole
+  (``heldout_tasks`` of the fold lists them); the other tasks' episodes, per outcome, ⌊0.7 n⌋ fit
+  and the rest calibrate. Folds are replicates: ``aggregate = "mean"`` tells the metrics and
+  bootstrap stages to average each number over them (the other protocols pool their folds).
+
 The split also records ``tmin``: per task, the length of its shortest successful episode in
 the fitting collection (any shift), the time scale of the time-matched metrics
 (:mod:`earlywarn.analysis.evaluate`); a task without a successful episode there gets
@@ -24,12 +33,15 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
+import numpy as np
 import pandas as pd
 
 from earlywarn.config import DISJOINT_PROTOCOLS as DISJOINT   # one list, checked at parse time too
+from earlywarn.config import FIELD_PROTOCOLS
 
 PARTITIONS = ("fit", "calibrate", "evaluate")
 
@@ -83,7 +95,61 @@ def make_split(protocol: str, spec: Mapping[str, str], episodes: Mapping[str, pd
                       "calibrate": ids(cal), "evaluate": ids(ev)})
     tmin, fallback = shortest_successes(fe)
     return {"protocol": protocol, "spec": dict(spec), "fit_shift": fit_shift,
-            "clean_successes": bool(clean_successes), "folds": folds, "tmin": tmin, "tmin_fallback": fallback}
+            "clean_successes": bool(clean_successes), "aggregate": "pool", "folds": folds, "tmin": tmin,
+            "tmin_fallback": fallback}
+
+
+#: the field's partition shares: seen (fit, calibrate; the rest evaluates), unseen (fit; the rest calibrates)
+SEEN_SHARES = (0.70, 0.15)
+UNSEEN_FIT_SHARE = 0.70
+
+
+def field_split(protocol: str, spec: Mapping[str, str], episodes: pd.DataFrame, fit_shift: str,
+                seeds: Sequence[int] = (0, 1, 2), heldout_tasks: int = 3) -> dict:
+    """The ``seen`` / ``unseen`` split of one collection's ``fit_shift`` episodes (module
+    docstring): one fold per seed, each with its own ``tmin`` (its fit partition's shortest
+    successful episode per task) and, for ``unseen``, ``heldout_tasks``."""
+    eps = episodes[episodes["shift"] == fit_shift].drop_duplicates("episode_id")
+    tasks = sorted(int(t) for t in set(eps["task_id"]))
+    if protocol == "unseen" and not 0 < int(heldout_tasks) < len(tasks):
+        raise SplitError(f"split: unseen holds out {heldout_tasks} of the {len(tasks)} tasks of {spec['evaluate']!r} "
+                         f"(must leave at least one task to fit on)")
+    folds = []
+    for seed in seeds:
+        rng = np.random.default_rng([int(seed), 0 if protocol == "seen" else 1])
+        held = sorted(int(t) for t in rng.choice(tasks, int(heldout_tasks), replace=False)) if protocol == "unseen" else []
+        part = {p: [] for p in PARTITIONS}
+        for task in tasks:
+            g = eps[eps["task_id"].astype(int) == task]
+            if task in held:
+                part["evaluate"] += list(g["episode_id"].astype(str))
+                continue
+            for outcome in (True, False):
+                grp = sorted(g.loc[g["success"].astype(bool) == outcome, "episode_id"].astype(str))
+                grp = [grp[i] for i in rng.permutation(len(grp))]
+                n = len(grp)
+                n_fit = math.floor(n * (SEEN_SHARES[0] if protocol == "seen" else UNSEEN_FIT_SHARE))
+                n_cal = math.floor(n * SEEN_SHARES[1]) if protocol == "seen" else n - n_fit
+                part["fit"] += grp[:n_fit]
+                part["calibrate"] += grp[n_fit:n_fit + n_cal]
+                part["evaluate"] += grp[n_fit + n_cal:]
+        tmin, fallback = shortest_successes(eps[eps["episode_id"].astype(str).isin(set(part["fit"]))])
+        folds.append({"name": f"seed{int(seed)}", "heldout_task": None, "heldout_tasks": held,
+                      **{p: sorted(v) for p, v in part.items()}, "tmin": tmin, "tmin_fallback": fallback})
+    tmin, fallback = shortest_successes(eps)
+    return {"protocol": protocol, "spec": dict(spec), "fit_shift": fit_shift, "clean_successes": False,
+            "aggregate": "mean", "seeds": [int(s) for s in seeds], "heldout_tasks": int(heldout_tasks),
+            "folds": folds, "tmin": tmin, "tmin_fallback": fallback}
+
+
+def check_partitions(split: Mapping) -> None:
+    """Raise :class:`SplitError` if two partitions of a fold share an episode id."""
+    for fold in split["folds"]:
+        for a, b in itertools.combinations(PARTITIONS, 2):
+            shared = set(fold[a]) & set(fold[b])
+            if shared:
+                raise SplitError(f"split: {split['protocol']} fold {fold['name']}: partitions {a} and {b} share "
+                                 f"episode {sorted(shared)[0]!r}")
 
 
 def shortest_successes(episodes: pd.DataFrame) -> tuple[dict, int]:
@@ -122,7 +188,13 @@ def make_protocol_split(protocol: str, cfg: Mapping, episodes: pd.DataFrame, col
     ``fit.shift``, ``fit.clean_successes``) and an episodes table with a ``collection`` column,
     checked disjoint (:func:`check_disjoint`) for the protocols that must be."""
     by = {c: episodes[episodes["collection"] == c] for c in collections}
-    sp = make_split(protocol, cfg["protocols"][protocol], by, cfg["fit"]["shift"], cfg["fit"]["clean_successes"])
+    spec = cfg["protocols"][protocol]
+    if protocol in FIELD_PROTOCOLS:
+        sp = field_split(protocol, {r: spec[r] for r in PARTITIONS}, by[spec["fit"]], cfg["fit"]["shift"],
+                         spec.get("seeds", (0, 1, 2)), spec.get("heldout_tasks", 3))
+        check_partitions(sp)
+        return sp
+    sp = make_split(protocol, spec, by, cfg["fit"]["shift"], cfg["fit"]["clean_successes"])
     if protocol in DISJOINT:
         check_disjoint(sp, episodes)
     return sp

@@ -79,9 +79,19 @@ def register_output(name: str, writer, inputs: Mapping[str, Input], keys: Sequen
     return out
 
 
+def external_name(cfg: Mapping | None) -> str | None:
+    """``paper.external.name`` of a study of imported collections (None for a rollout study)."""
+    ext = ((cfg or {}).get("paper") or {}).get("external")
+    return ext["name"] if ext else None
+
+
 def outputs(cfg: Mapping | None = None) -> dict[str, PaperOutput]:
     """Every registered output in registration order, then one warnings table per monitor with
-    ``warning_table``; with ``cfg``, only those whose ``when`` holds under it."""
+    ``warning_table``; with ``cfg``, only those whose ``when`` holds under it. A study of
+    imported collections (``paper.external``) has its own outputs instead
+    (:func:`external_outputs`)."""
+    if external_name(cfg):
+        return external_outputs(cfg)
     out = dict(OUTPUTS)
     for kind, cls in MONITORS.items():
         if cls.warning_table:
@@ -466,11 +476,62 @@ register_output("fig_score_traces", _score_traces,
                 exts=("pdf", "png"), when=HELDOUT)
 
 
+def _external_frames(ctx: Context, stage: str) -> dict:
+    return {p: ctx.frame(f"{stage}_{p}") for p in ("seen", "unseen") if ctx.inputs.get(f"{stage}_{p}")}
+
+
+def _external_table(ctx: Context) -> str:
+    import json
+
+    from earlywarn.paper.external import tab_external
+
+    ext = ctx.cfg["paper"]["external"]
+    labels = ctx.frame("labels")
+    col = ctx.spec("seen")["evaluate"]
+    ctx.sources["all rows"] = tables.shards_of(labels, col)
+    splits = {p: json.loads(Path(ctx.inputs[f"splits_{p}"][0]).read_text()) for p in ("seen", "unseen")
+              if ctx.inputs.get(f"splits_{p}")}
+    events = ctx.frame("events")
+    failure_times = bool(events.loc[~events["success"].astype(bool), "failure_t"].notna().any())
+    return _external_writer(ctx, tab_external, splits, events, ext, failure_times)
+
+
+def _external_writer(ctx, writer, splits, events, ext, failure_times) -> str:
+    return writer(_external_frames(ctx, "bootstrap"), _external_frames(ctx, "paired"), _external_frames(ctx, "conformal"),
+                  splits, events, ext["title"], float(ctx.cfg["conformal"]["figure_alpha"]), failure_times,
+                  ext.get("published"), ext.get("tasks_note", ""), label=f"tab:external_{ext['name']}")
+
+
+def _external_figure(ctx: Context) -> None:
+    from earlywarn.paper.external import time_matched_external
+
+    ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), ctx.spec("seen")["evaluate"])
+    time_matched_external(_external_frames(ctx, "bootstrap"), ctx.cfg["paper"]["external"]["title"], ctx.outputs)
+
+
+def external_outputs(cfg: Mapping) -> dict[str, PaperOutput]:
+    """The outputs of a study of imported collections (``paper.external.name`` = N):
+    ``tab_external_N`` and ``fig_external_time_matched_N`` (:mod:`earlywarn.paper.external`),
+    from the seen and unseen protocols it configures."""
+    name = external_name(cfg)
+    protos = [p for p in ("seen", "unseen") if p in cfg["protocols"]]
+    ins = {"labels": Input("labels", protos[0] if protos else "seen"), "events": Input("events", "all")}
+    for p in protos:
+        ins.update({f"bootstrap_{p}": Input("bootstrap", p), f"paired_{p}": Input("paired", p),
+                    f"conformal_{p}": Input("conformal", p), f"splits_{p}": Input("splits", p)})
+    keys = ("bootstrap", "paper.external", "conformal.alphas", "conformal.figure_alpha")
+    tab = PaperOutput(f"tab_external_{name}", _external_table, ins, keys, ("tex",), "tab_external.rst")
+    fig = PaperOutput(f"fig_external_time_matched_{name}", _external_figure,
+                      {k: v for k, v in ins.items() if k.startswith("bootstrap") or k == "labels"},
+                      ("bootstrap", "paper.external"), ("pdf", "png"), "fig_external_time_matched.rst")
+    return {o.name: o for o in (tab, fig)}
+
+
 def build(name: str, inputs: Mapping[str, Sequence[str]], outputs_: Sequence[str], cfg: Mapping,
           shifts: Mapping[str, str] | None = None) -> dict:
     """Write paper output ``name`` to ``outputs_`` from ``inputs`` {input name: [paths]}; returns
     the row sources ({row label: [shard paths]})."""
-    reg = outputs()
+    reg = outputs(cfg) if external_name(cfg) else outputs()
     if name not in reg:
         raise ValueError(f"paper: unknown output {name!r} (registered: {', '.join(reg)})")
     ctx = Context(name, cfg, inputs, [str(o) for o in outputs_], dict(shifts or {}))

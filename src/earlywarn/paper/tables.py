@@ -792,13 +792,13 @@ def strength_columns(strength: pd.DataFrame) -> list[str]:
     observation and clock baselines, then the trace scores."""
     cols = list(dict.fromkeys(strength["column"]))
     rank = {k: i for i, k in enumerate(MONITORS)}
-    order = {"activations": 0, "learned": 1, "observation": 2, "clock": 3}
+    order = {"activations": 0, "learned": 1, "observation": 2, "clock": 3, "diagnostic": 4}
 
     def key(c):
         k, _ = column_monitor(c)
         if k in MONITORS:
             return (order[MONITORS[k].role], rank[k])
-        return (4, 0)
+        return (5, 0)
     return sorted(cols, key=key)
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from earlywarn.analysis.monitors.base import register_monitor
 from earlywarn.analysis.monitors.logistic import LogisticProbe
-from earlywarn.analysis.observations import action_features
+from earlywarn.analysis.observations import has_columns, action_features
+from earlywarn.traces.shard import ACTION_COLS
 
 
 @register_monitor
@@ -24,6 +25,10 @@ class ActionProbe(LogisticProbe):
     role = "observation"
     reads = "policy action"
     warning_table = False
+
+    @classmethod
+    def available(cls, traces) -> bool:
+        return has_columns(traces, ACTION_COLS)
 
     def features(self, traces, grows):
         return action_features(traces, grows)

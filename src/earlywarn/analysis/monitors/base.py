@@ -26,11 +26,13 @@ default) or something the trace records without the policy's internals (``"state
 table, the robot state, the time, the action output; ``"image"``: the input frames;
 :mod:`earlywarn.analysis.observations`); a monitor of another source is fitted once per fold (not
 per layer) on the rows its :meth:`~Monitor.features` returns and has one score column named by
-its kind. A layer monitor with ``sweep = False`` is fitted only at the layers ``baselines.layers``
+its kind; :meth:`~Monitor.available` says whether the traces record that source at all (a
+monitor whose source is absent is left out). A layer monitor with ``sweep = False`` is fitted only at the layers ``baselines.layers``
 names (:func:`baseline_layers`), and ``running = "max"`` makes its score column the
 max-so-far of its per-step scores within each episode. :attr:`~Monitor.role` says what it is in
 the tables: ``"activations"`` (a monitor of the policy's internals), ``"learned"`` (a learned
-baseline on one layer), ``"observation"`` (no activations) or ``"clock"`` (time alone).
+baseline on one layer), ``"observation"`` (no activations), ``"clock"`` (time and task alone) or
+``"diagnostic"`` (what a protocol leaks, e.g. the episode's full length: never a baseline).
 
 A new monitor is one file in this package with one class decorated with
 :func:`register_monitor`, and its import in the package's ``__init__`` (the registry entry):
@@ -157,6 +159,14 @@ class Monitor:
     def _score_block(self, block: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    @classmethod
+    def available(cls, traces) -> bool:
+        """Whether ``traces`` record what this monitor reads at all (default: yes). The fit stage
+        leaves out a monitor that is not available (no row in any table: e.g. the robot-state
+        probe on imported traces, which have no robot state); one that is available but lacks
+        some rows is fitted undefined, its scores NaN."""
+        return True
+
     def features(self, traces, grows: np.ndarray) -> np.ndarray:
         """The (n, d) rows an observation monitor (``source != "layer"``) reads at global rows
         ``grows`` of ``traces`` (raises
@@ -198,7 +208,7 @@ MONITORS: dict[str, type[Monitor]] = {}
 #: the rows a monitor may be fitted on (module docstring) and the feature sources it may read
 FIT_ROWS = ("episodes", "labelled", "trajectories", "steps")
 SOURCES = ("layer", "state", "image")
-ROLES = ("activations", "learned", "observation", "clock")
+ROLES = ("activations", "learned", "observation", "clock", "diagnostic")
 
 
 def sweep_kinds(kinds=None) -> list[str]:

@@ -41,5 +41,10 @@ class ImageProbe(LogisticProbe):
     def get_params(self):
         return {**super().get_params(), "size": self.size, "dark": self.dark}
 
+    @classmethod
+    def available(cls, traces) -> bool:
+        # imported traces never store frames; a rollout shard without them is fitted undefined
+        return not any(m.get("trace_kind") == "imported" for m in traces.manifests)
+
     def features(self, traces, grows):
         return image_features(traces, grows, self.size, self.dark)

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from earlywarn.analysis.monitors.base import MonitorMeta, register_monitor
 from earlywarn.analysis.monitors.logistic import LogisticProbe
-from earlywarn.analysis.observations import state_features
+from earlywarn.analysis.observations import has_columns, state_features
+from earlywarn.traces.shard import ROBOT_STATE_COLS
 
 
 @register_monitor
@@ -39,6 +40,10 @@ class StateProbe(LogisticProbe):
 
     def get_params(self):
         return {**super().get_params(), "max_steps": self.max_steps}
+
+    @classmethod
+    def available(cls, traces) -> bool:
+        return has_columns(traces, ROBOT_STATE_COLS)
 
     def features(self, traces, grows):
         return state_features(traces, grows, self.max_steps)
