@@ -23,6 +23,9 @@ Partitions of one fold:
   (``heldout_tasks`` of the fold lists them); the other tasks' episodes, per outcome, ⌊0.7 n⌋ fit
   and the rest calibrate. Folds are replicates: ``aggregate = "mean"`` tells the metrics and
   bootstrap stages to average each number over them (the other protocols pool their folds).
+  Each fold has its own ``tmin`` (from its fit partition); a task without a successful fit
+  episode (an unseen task) reads the median of the fit tasks' T_min: their shortest would let a
+  single one-step success set every unseen task's time scale.
 
 The split also records ``tmin``: per task, the length of its shortest successful episode in
 the fitting collection (any shift), the time scale of the time-matched metrics
@@ -134,6 +137,8 @@ def field_split(protocol: str, spec: Mapping[str, str], episodes: pd.DataFrame, 
                 part["calibrate"] += grp[n_fit:n_fit + n_cal]
                 part["evaluate"] += grp[n_fit + n_cal:]
         tmin, fallback = shortest_successes(eps[eps["episode_id"].astype(str).isin(set(part["fit"]))])
+        if tmin:        # an unseen task reads the fit tasks' median T_min, not their shortest one
+            fallback = int(round(float(np.median(list(tmin.values())))))
         folds.append({"name": f"seed{int(seed)}", "heldout_task": None, "heldout_tasks": held,
                       **{p: sorted(v) for p, v in part.items()}, "tmin": tmin, "tmin_fallback": fallback})
     tmin, fallback = shortest_successes(eps)
