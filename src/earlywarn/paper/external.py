@@ -182,12 +182,13 @@ def time_matched_external(boot: Mapping[str, pd.DataFrame], title: str, outputs:
     qs = np.asarray(QUANTILES)
     protos = [p for p in PROTOCOLS if p in boot]
     with plt.rc_context({"axes.spines.top": False, "axes.spines.right": False, "font.size": 8}):
-        fig, axes = plt.subplots(1, len(protos), figsize=(3.6 * len(protos), 3.6), sharey=True,
+        fig, axes = plt.subplots(1, len(protos), figsize=(3.6 * len(protos), 4.2), sharey=True,
                                  constrained_layout=True, squeeze=False)
         drawn = []
+        rows = monitor_rows(boot)
+        one_site = len({layer for _, layer in rows if layer >= 0}) <= 1
         for ax, p in zip(axes[0], protos):
             b = boot[p][boot[p]["group"] == "episodes"]
-            rows = monitor_rows(boot)
             for kind, layer in sorted(rows, key=lambda kl: kl[0] != "taskrate"):   # the task rate underneath
                 r = b[(b["monitor"] == kind) & (b["layer"] == layer)].set_index("variant")
                 v = np.array([float(r.loc[f"tm{q:.2f}", "auroc"]) if f"tm{q:.2f}" in r.index else np.nan for q in qs])
@@ -195,7 +196,7 @@ def time_matched_external(boot: Mapping[str, pd.DataFrame], title: str, outputs:
                     continue
                 cls = MONITORS.get(kind)
                 role = cls.role if cls is not None else "trace"
-                label = plain_name(kind) + (f" (L{layer})" if layer >= 0 else "")
+                label = plain_name(kind) + (f" (L{layer})" if layer >= 0 and not one_site else "")
                 if kind == "taskrate":
                     lo = np.array([float(r.loc[f"tm{q:.2f}", "auroc_lo"]) for q in qs])
                     hi = np.array([float(r.loc[f"tm{q:.2f}", "auroc_hi"]) for q in qs])
@@ -214,9 +215,12 @@ def time_matched_external(boot: Mapping[str, pd.DataFrame], title: str, outputs:
             ax.set_xlabel("time quantile q (scores up to round((T_min - 1) q))", fontsize=7.5)
             ax.grid(axis="y", color="#e6e6e6", lw=0.8)
             ax.set_title(f"{p} tasks (mean over seeds)", fontsize=8.5)
-            ax.legend(fontsize=6, loc="lower right", frameon=False)
             drawn.append((p, ax.get_legend_handles_labels()[1]))
         axes[0][0].set_ylabel("ROC-AUC, failed vs successful episodes", fontsize=8)
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        if handles:             # one legend for both panels, below them: the curves stay visible
+            fig.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)), fontsize=6.5,
+                       frameon=False)
         fig.suptitle(f"{title}: time-matched ROC-AUC (SAFE's t_q; task rate shaded: its interval)", fontsize=9)
         _save(fig, outputs)
         plt.close(fig)

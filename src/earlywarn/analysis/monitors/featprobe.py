@@ -18,7 +18,7 @@ class FeatureProbe(LogisticProbe):
     short = "Features"
     title = "Feature-probe"
     marker = "P"
-    color = "#2a9d8f"
+    color = "#d4a017"
     fit_rows = "labelled"
     source = "state"
     sweep = False
