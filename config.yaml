@@ -119,7 +119,7 @@ evaluate:
 
 bootstrap:
   draws: 2000
-  resample: tasks             # tasks, then episodes within them | episodes
+  resample: stratified        # episodes within each task, the tasks fixed ("these tasks") | tasks (then episodes: "tasks like these", given beside) | episodes
   seed: 0
   level: 0.95
 

@@ -385,6 +385,29 @@ def bootstrap(input, output, params, log_files):
         _prov(output.paired, input, params, "bootstrap")
 
 
+def added_value(input, output, params, log_files):
+    """Split + labels + fit/evaluate shards → the nested added-value test: Δ of clock + X against
+    the clock for every X (:mod:`earlywarn.analysis.added`)."""
+    with logging_to(log_files[0]):
+        import pandas as pd
+
+        from earlywarn.analysis.added import added_value_table
+        from earlywarn.analysis.splits import load_split
+        from earlywarn.config import resolve_layers
+
+        cfg = _cfg(params)
+        ts = _traces(input.shards)
+        layers = resolve_layers(cfg, ts.layers, "capture")
+        _verify_layers(ts, layers)
+        lab = pd.concat([pd.read_parquet(p) for p in input.labels], ignore_index=True).drop_duplicates(["episode_id", "t"])
+        tab, paired, fits = added_value_table(ts, lab, load_split(input.split), layers, cfg, params.protocol)
+        _write_parquet(tab, output.added)
+        _write_parquet(paired, output.paired)
+        log.info("added value: %d interval rows, %d paired differences; fits %s", len(tab), len(paired), fits)
+        _prov(output.added, input, params, "added_value", {"fits": fits})
+        _prov(output.paired, input, params, "added_value", {"fits": fits})
+
+
 def refit(input, output, params, log_files):
     """Split + labels + fit/evaluate shards → the held-out headline monitors' intervals with the
     fit set resampled and the monitor refitted in every draw (``bootstrap.refit`` draws)."""

@@ -41,18 +41,20 @@ CFG = {
 }
 BOOT = "results/bootstrap/minivla/K5/heldout.parquet"
 PAIRED = "results/bootstrap/minivla/K5/heldout_paired.parquet"
+ADDED = "results/added/minivla/K5/heldout.parquet"
+ADDED_PAIRED = "results/added/minivla/K5/heldout_paired.parquet"
 #: the policy's own monitors (roles activations and learned)
 ACTIVATION = ("direction", "logistic", "safemlp", "taufree")
 
 
-def _study(tmp_path_factory, name, **plant):
+def _study(tmp_path_factory, name, success_p=0.5, **plant):
     work = tmp_path_factory.mktemp(name)
     snakefile = frozen_repo(work / "_workflow")
-    write_shards(work, CFG, success_p=0.5, post_signal=0.0, **plant)
+    write_shards(work, CFG, success_p=success_p, post_signal=0.0, **plant)
     conf = write_config(work, CFG)
-    res = snakemake(work, BOOT, PAIRED, configfile=conf, cores=2, timeout=900, snakefile=snakefile)
+    res = snakemake(work, BOOT, PAIRED, ADDED_PAIRED, configfile=conf, cores=2, timeout=900, snakefile=snakefile)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-4000:]
-    return pd.read_parquet(work / BOOT), pd.read_parquet(work / PAIRED)
+    return pd.read_parquet(work / BOOT), pd.read_parquet(work / PAIRED), pd.read_parquet(work / ADDED_PAIRED)
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +65,20 @@ def clock_only(tmp_path_factory):
 @pytest.fixture(scope="module")
 def pre_failure(tmp_path_factory):
     return _study(tmp_path_factory, "signal", signal={0: 0.0, 1: 3.0, 2: 3.0}, doom=1.5)
+
+
+@pytest.fixture(scope="module")
+def task_only(tmp_path_factory):
+    # only the task carries the outcome: task 0 fails four times in five, task 1 one in five; the
+    # activations are noise (no signal, no clock)
+    return _study(tmp_path_factory, "task", success_p={0: 0.2, 1: 0.8}, signal={0: 0.0, 1: 0.0, 2: 0.0})
+
+
+def _added(added, variant):
+    a = added[(added["shift"] == "occlusion") & (added["variant"] == variant)]
+    layers = {int(m.split("+L")[1]) for m in a["monitor"] if "+L" in m}
+    assert layers == {0, 1, 2} and set(a["baseline"]) == {"clock"}, (layers, set(a["baseline"]))
+    return a.set_index("monitor")
 
 
 def _boot(boot, monitor, variant, layer=None):
@@ -81,7 +97,7 @@ def _versus_prior(paired, variant="failed"):
 
 
 def test_a_clock_only_study_shows_no_activation_monitor_beating_the_prior(clock_only):
-    boot, paired = clock_only
+    boot, paired, _ = clock_only
     # the trap: a probe reading the clock ranks the steps before τ well on failed episodes
     assert _boot(boot, "logistic", "failed", 2)["auroc"] > 0.65
     assert _boot(boot, "taskclock", "failed")["auroc"] > 0.75 and _boot(boot, "stepindex", "failed")["auroc"] > 0.75
@@ -93,7 +109,7 @@ def test_a_clock_only_study_shows_no_activation_monitor_beating_the_prior(clock_
 
 
 def test_a_clock_only_study_is_at_chance_when_time_is_matched(clock_only):
-    boot, _ = clock_only
+    boot, _, _ = clock_only
     qs = [f"tm{q / 10:.2f}" for q in range(1, 11)] + ["early"]
     for kind in ACTIVATION + ("stepindex", "taskclock"):
         layer = 2 if kind in ACTIVATION else -1
@@ -107,7 +123,7 @@ def test_a_clock_only_study_is_at_chance_when_time_is_matched(clock_only):
 
 
 def test_a_pre_failure_signal_beats_the_prior_with_an_interval_above_0(pre_failure):
-    boot, paired = pre_failure
+    boot, paired, _ = pre_failure
     p = _versus_prior(paired)
     for kind in ("direction", "logistic"):
         assert p.loc[kind, "delta"] > 0 and p.loc[kind, "delta_lo"] > 0, (kind, p.loc[kind].to_dict())
@@ -117,3 +133,39 @@ def test_a_pre_failure_signal_beats_the_prior_with_an_interval_above_0(pre_failu
         assert r["auroc"] > 0.5 and r["auroc_lo"] > 0.5, (q, r["auroc"], r["auroc_lo"])
         clock = _boot(boot, "taskclock", f"tm{q:.2f}")
         assert clock["auroc_lo"] <= 0.5 <= clock["auroc_hi"], (q, clock["auroc"])       # time alone: chance
+
+
+def test_a_clock_only_study_adds_nothing_to_the_clock(clock_only):
+    _, _, added = clock_only
+    for variant in ("failed", "wearly", "wtm1.00"):
+        a = _added(added, variant)
+        for m, r in a[a.index.str.contains("+L", regex=False)].iterrows():
+            assert r["delta_lo"] <= 0 <= r["delta_hi"] or r["delta_hi"] <= 0, (variant, m, r["delta"], r["delta_lo"])
+    print("\nclock only, clock + layer - clock (step AUROC):",
+          {m: (round(r["delta"], 3), round(r["delta_lo"], 3), round(r["delta_hi"], 3), round(r["mdd80"], 3))
+           for m, r in _added(added, "failed").iterrows()})
+
+
+def test_a_pre_failure_signal_adds_to_the_clock(pre_failure):
+    _, _, added = pre_failure
+    a = _added(added, "failed")
+    for layer in (1, 2):                     # the planted layers
+        r = a.loc[f"clock+L{layer:02d}"]
+        assert r["delta_lo"] > 0, (layer, r["delta"], r["delta_lo"])
+    assert a.loc["clock+L00", "delta_lo"] <= 0       # the null layer does not
+    assert _added(added, "wtm1.00").loc["clock+L02", "delta_lo"] > 0
+
+
+def test_a_task_only_study_is_won_by_the_task_rate(task_only):
+    boot, paired, added = task_only
+    for variant in ("early", "tm0.50", "tm1.00"):
+        r = _boot(boot, "taskrate", variant)
+        assert r["auroc_lo"] > 0.5, (variant, r["auroc"], r["auroc_lo"])        # the task alone
+        w = _boot(boot, "taskrate", "w" + variant)
+        assert abs(w["auroc"] - 0.5) < 1e-9, w["auroc"]                          # within a task: nothing
+    p = paired[(paired["shift"] == "occlusion") & (paired["baseline"] == "taskrate")]
+    assert set(p["monitor"]) == set(ACTIVATION), set(p["monitor"])              # the baseline is there
+    for _, r in p[p["variant"].isin(["failed", "early", "tm1.00", "wtm1.00"])].iterrows():
+        assert not r["delta_lo"] > 0, (r["monitor"], r["variant"], r["delta"], r["delta_lo"])
+    a = _added(added, "wtm1.00")
+    assert not (a["delta_lo"] > 0).any(), a[["delta", "delta_lo"]]

@@ -60,6 +60,8 @@ METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
 BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
 PAIRED = f"{OFFLINE['bootstrap']}/{{protocol}}_paired.parquet"
 REFIT = f"{OFFLINE['bootstrap']}/{{protocol}}_refit.parquet"
+ADDED = f"{RESULTS}/added/{POLICY}/K{{k}}/{{protocol}}.parquet"
+ADDED_PAIRED = f"{RESULTS}/added/{POLICY}/K{{k}}/{{protocol}}_paired.parquet"
 STRENGTH = f"{RESULTS}/strength/{POLICY}/K{{k}}/{{protocol}}.parquet"
 WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
 ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
@@ -87,7 +89,7 @@ PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
 # `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
 BENCHMARKS = f"{LOGS}/benchmark"
 STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "splits": SPLIT, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
-               "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "strength": STRENGTH, "online": ONLINE, "conformal": CONFORMAL,
+               "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "added": ADDED, "added_paired": ADDED_PAIRED, "strength": STRENGTH, "online": ONLINE, "conformal": CONFORMAL,
                "conformal_traces": CONFORMAL_TRACES}
 
 

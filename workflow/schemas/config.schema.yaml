@@ -677,13 +677,14 @@ properties:
         default: 0.95
       resample:
         description: >-
-          what a draw resamples: tasks (the tasks with replacement, then the episodes of each drawn
-          task with replacement: the design's two levels, "tasks like these"), stratified (the
-          tasks fixed, the episodes of each task with replacement: "these tasks") or episodes
-          (the episodes alone)
+          what a draw resamples for the reported interval: stratified (the tasks fixed, the
+          episodes of each task with replacement: what the interval bounds is "these tasks"),
+          tasks (the tasks with replacement, then the episodes of each drawn task: "tasks like
+          these"; with few tasks its width has a floor) or episodes (the episodes alone). The
+          other task level (stratified or tasks) is drawn too and its interval given beside
         type: string
-        enum: [tasks, episodes, stratified]
-        default: tasks
+        enum: [stratified, tasks, episodes]
+        default: stratified
       refit:
         description: >-
           draws that also resample the fitting episodes and refit the held-out headline monitors
@@ -692,6 +693,31 @@ properties:
         type: integer
         minimum: 0
         default: 0
+  added_value:
+    description: >-
+      the nested added-value test (earlywarn.analysis.added, tab_added_value): one regularised
+      logistic learner fitted on the clock (task one-hot x a time basis) and on clock + X for
+      every X (each layer's activations, robot state, image features, policy action)
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      Cs:
+        description: inverse L2 strengths the grouped cross-validation chooses C from
+        type: array
+        items: {type: number, exclusiveMinimum: 0}
+        minItems: 1
+        default: [0.001, 0.01, 0.1, 1.0, 10.0]
+      folds:
+        description: folds of whole fitting episodes in the cross-validation that chooses C
+        type: integer
+        minimum: 2
+        default: 5
+      degree:
+        description: the time basis per task, 1, s, ..., s^degree with s = t / env.max_steps
+        type: integer
+        minimum: 0
+        default: 3
   warnings:
     description: the warning controller, its offline replay, and rollouts that run it live
     type: object

@@ -105,6 +105,44 @@ def draw_metrics(y: np.ndarray, scores: dict[str, np.ndarray], rows_ep: np.ndarr
     return out
 
 
+def within_task_draws(y: np.ndarray, scores: dict[str, np.ndarray], rows_ep: np.ndarray, counts: np.ndarray,
+                      tasks: np.ndarray, chunk: int = 250) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """:func:`draw_metrics` within each task of ``tasks`` (n,) whose rows hold both classes, and
+    per draw the mean over those tasks of the ones defined in it (a draw that loses a task's
+    only failure leaves that task out of its mean; NaN where none is defined)."""
+    y = np.asarray(y)
+    tasks = np.asarray(tasks)
+    per = {k: ([], []) for k in scores}
+    for t in np.unique(tasks):
+        m = tasks == t
+        if y[m].min(initial=1) == y[m].max(initial=0):
+            continue
+        res = draw_metrics(y[m], {k: np.asarray(v)[m] for k, v in scores.items()}, rows_ep[m], counts, chunk)
+        for k, (au, ap) in res.items():
+            per[k][0].append(au)
+            per[k][1].append(ap)
+    B = counts.shape[0]
+    out = {}
+    with np.errstate(invalid="ignore"):
+        import warnings as _w
+
+        with _w.catch_warnings():
+            _w.simplefilter("ignore", RuntimeWarning)          # all-NaN draws: mean of nothing
+            for k, (aus, aps) in per.items():
+                out[k] = ((np.nanmean(np.vstack(aus), axis=0), np.nanmean(np.vstack(aps), axis=0)) if aus
+                          else (np.full(B, np.nan), np.full(B, np.nan)))
+    return out
+
+
+def _variant_draws(variant: str, r: pd.DataFrame, svec: dict, rows_ep: np.ndarray, counts: np.ndarray) -> dict:
+    """The draws' metrics of ``variant`` (the within-task ones averaged over tasks)."""
+    from earlywarn.analysis.evaluate import WITHIN_VARIANTS
+
+    if variant in WITHIN_VARIANTS:
+        return within_task_draws(r["y"].to_numpy(), svec, rows_ep, counts, r["task_id"].to_numpy())
+    return draw_metrics(r["y"].to_numpy(), svec, rows_ep, counts)
+
+
 def percentile_interval(v: np.ndarray, level: float) -> tuple[float, float]:
     v = v[np.isfinite(v)]
     a = (1.0 - level) / 2.0
@@ -162,157 +200,158 @@ def detectable(se: float, level: float = 0.95, power: float = 0.8) -> float:
     return float((z.inv_cdf(0.5 + float(level) / 2) + z.inv_cdf(float(power))) * se) if np.isfinite(se) else np.nan
 
 
-def _pair_row(a: np.ndarray, b: np.ndarray, point_a: float, point_b: float, level: float) -> dict:
+def _pair_row(a: np.ndarray, b: np.ndarray, point_a: float, point_b: float, level: float,
+              a_alt: np.ndarray | None = None, b_alt: np.ndarray | None = None) -> dict:
     """Δ = a − b on the data and over the draws: interval, one-sided p, its standard error and
-    minimum detectable difference at 80 % power (:func:`detectable`)."""
+    minimum detectable difference at 80 % power (:func:`detectable`); with ``a_alt``/``b_alt``
+    (the other resampling's draws) also that interval (``delta_lo_alt``, ``delta_hi_alt``)."""
     d = a - b
     ok = np.isfinite(d)
     lo, hi = percentile_interval(d, level)
     se = float(np.std(d[ok], ddof=1)) if ok.sum() > 1 else np.nan
-    return {"auroc": point_a, "baseline_auroc": point_b, "delta": point_a - point_b, "delta_lo": lo, "delta_hi": hi,
-            "p_one_sided": float((d[ok] <= 0).mean()) if ok.any() else np.nan, "valid": int(ok.sum()),
-            "se": se, "mdd80": detectable(se, level)}
+    out = {"auroc": point_a, "baseline_auroc": point_b, "delta": point_a - point_b, "delta_lo": lo, "delta_hi": hi,
+           "p_one_sided": float((d[ok] <= 0).mean()) if ok.any() else np.nan, "valid": int(ok.sum()),
+           "se": se, "mdd80": detectable(se, level)}
+    if a_alt is not None:
+        out["delta_lo_alt"], out["delta_hi_alt"] = percentile_interval(a_alt - b_alt, level)
+    return out
 
 
 #: the references every monitor is set beside in a replicate table's paired differences: the task's
 #: failure rate (knows the task, not the time) and the step index (knows the time, not the task)
 REFERENCES = ("taskrate", "stepindex")
+#: the resampling reported beside the table's own (``resample_alt``): the other task level
+BESIDE = {"stratified": "tasks", "tasks": "stratified", "episodes": None}
 
 
-def replicate_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0, protocol: str = "",
-                    resample: str = "stratified") -> tuple[pd.DataFrame, pd.DataFrame]:
-    """:func:`bootstrap_table` for a split whose folds are replicates (``aggregate = "mean"``:
-    the seen / unseen protocols' seeds, :mod:`earlywarn.analysis.splits`): every number is the
-    mean over the folds of the fold's metric on its own evaluate episodes. A draw resamples the
-    evaluated episodes of all folds once (:func:`design_counts`, by default ``stratified``: the
-    tasks fixed) and every fold reads its episodes' counts from it, so the folds, the monitors
-    and the variants share the draws; the mean of a draw is undefined where a fold's is.
+def interval_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0, protocol: str = "",
+                   resample: str = "stratified", aggregate: str = "pool", columns=None, pairs=None,
+                   variants=None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The bootstrap stage's engine: intervals of every score column's metrics on the evaluate
+    partition and paired differences, per shift, every column, variant and pair on the *same*
+    draws.
 
-    Returns ``(table, paired)``: ``table`` has ``group = "episodes"`` rows (the mean, its interval,
-    ``n_episodes`` the distinct evaluated episodes) and ``group = "fold"`` rows (each fold's point
-    estimate); ``paired`` gives every monitor column against each of :data:`REFERENCES` present
-    (Δ of the means, interval, one-sided p, standard error and minimum detectable difference)."""
-    from earlywarn.analysis.evaluate import ALL_VARIANTS, variant_rows
+    Parameters
+    ----------
+    scores : a score table (:func:`earlywarn.analysis.evaluate.score_split`).
+    resample : the draws of the reported interval (:func:`design_counts`); the other task-level
+        resampling (:data:`BESIDE`: ``stratified`` ↔ ``tasks``) is drawn too and its interval
+        given beside (``*_alt`` columns, ``resample_alt``).
+    aggregate : ``pool`` (the folds' evaluate rows pooled: one estimate, with task and seed
+        point rows) or ``mean`` (the folds are replicates: each fold's metric on its own episodes,
+        averaged; a draw resamples the distinct evaluated episodes once and every fold reads its
+        counts; ``group = "fold"`` point rows).
+    columns : [(monitor, layer, column)] (default :func:`monitor_columns`).
+    pairs : [((monitor, layer, column), (baseline, layer, column))] (default: the headline
+        monitors against every baseline, :func:`paired_columns`; with ``aggregate = "mean"`` every
+        column against each of :data:`REFERENCES`).
+    variants : default every variant (:data:`earlywarn.analysis.evaluate.ALL_VARIANTS`).
+
+    Returns ``(table, paired)``: ``table``'s ``group = "episodes"`` rows hold the estimate and its
+    intervals; ``paired`` per (shift, variant, pair) Δ on the data, its interval(s), one-sided
+    p = P(Δ ≤ 0) over the draws (H1: the monitor beats the baseline), standard error and
+    minimum detectable difference at 80 % power."""
+    from earlywarn.analysis.evaluate import ALL_VARIANTS, variant_metrics, variant_rows
 
     ev = scores[scores["partition"] == "evaluate"]
-    cols = monitor_columns(scores)
+    cols = list(columns) if columns is not None else monitor_columns(scores)
     names = [c for _, _, c in cols]
-    refs = [c for c in cols if c[0] in REFERENCES]
-    folds = list(dict.fromkeys(ev["fold"]))
-    rows, pairs = [], []
+    if pairs is None:
+        if aggregate == "mean":
+            refs = [c for c in cols if c[0] in REFERENCES]
+            pairs = [(c, r) for c in cols for r in refs if r[2] != c[2]]
+        else:
+            head, base = paired_columns(cols)
+            pairs = [(h, b) for h in head for b in base]
+    alt = BESIDE.get(resample)
     nan = np.full(draws, np.nan)
+    rows, out_pairs = [], []
     for si, shift in enumerate(sorted(set(ev["shift"]))):
         sub = ev[ev["shift"] == shift]
         eps = sub.drop_duplicates("episode_id")[["episode_id", "task_id"]]
         counts = design_counts(eps["task_id"].to_numpy(), draws, np.random.default_rng([seed, si]), resample)
+        counts_alt = (design_counts(eps["task_id"].to_numpy(), draws, np.random.default_rng([seed, si, 1]), alt)
+                      if alt else None)
         pos = {e: i for i, e in enumerate(eps["episode_id"])}
-        for variant in ALL_VARIANTS:
+        groups = ([(str(f), sub[sub["fold"] == f]) for f in dict.fromkeys(sub["fold"])] if aggregate == "mean"
+                  else [("pooled", sub)])
+        for variant in (variants or ALL_VARIANTS):
             point = {c: [] for c in names}
             drawn = {c: [] for c in names}
-            n_eps = []
-            for fold in folds:
-                r = variant_rows(sub[sub["fold"] == fold], variant, names)
-                y = r["y"].to_numpy()
+            drawn_alt = {c: [] for c in names}
+            n_group = []
+            for gname, g in groups:
+                r = variant_rows(g, variant, names)
+                n_group.append(r["episode_id"].nunique())
                 svec = {c: r[c].to_numpy(float) for c in names}
-                res = draw_metrics(y, svec, r["episode_id"].map(pos).to_numpy(np.int64), counts) if len(r) else {}
-                n_eps.append(r["episode_id"].nunique())
+                idx = r["episode_id"].map(pos).to_numpy(np.int64)
+                res = _variant_draws(variant, r, svec, idx, counts) if len(r) else {}
+                res_alt = _variant_draws(variant, r, svec, idx, counts_alt) if len(r) and alt else {}
                 for kind, layer, c in cols:
-                    m = binary_metrics(y, svec[c]) if len(r) else {"auroc": np.nan, "auprc": np.nan,
-                                                                   "prevalence": np.nan, "n_pos": 0, "n_neg": 0}
+                    m = variant_metrics(variant, r, c) if len(r) else {"auroc": np.nan, "auprc": np.nan,
+                                                                       "prevalence": np.nan, "n_pos": 0, "n_neg": 0}
                     point[c].append(m)
                     drawn[c].append(res.get(c, (nan, nan)))
-                    rows.append({"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift,
-                                 "variant": variant, "level": level, "draws": draws, "resample": resample,
-                                 "group": "fold", "group_value": str(fold), "n_episodes": n_eps[-1], **m})
+                    drawn_alt[c].append(res_alt.get(c, (nan, nan)))
+                    base_row = {"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift,
+                                "variant": variant, "level": level, "draws": draws, "resample": resample}
+                    if aggregate == "mean":
+                        rows.append({**base_row, "group": "fold", "group_value": gname,
+                                     "n_episodes": r["episode_id"].nunique(), **m})
+                    else:
+                        for gn, gcol in (("task", "task_id"), ("seed", "seed")):
+                            for gv, gg in r.groupby(gcol):
+                                rows.append({**base_row, "group": gn, "group_value": str(gv),
+                                             "n_episodes": gg["episode_id"].nunique(),
+                                             **variant_metrics(variant, gg, c)})
+            n_eval = eps["episode_id"].nunique() if aggregate == "mean" else n_group[0]
             mean = {}
             for kind, layer, c in cols:
                 au = np.mean([d[0] for d in drawn[c]], axis=0)
                 ap = np.mean([d[1] for d in drawn[c]], axis=0)
+                au_alt = np.mean([d[0] for d in drawn_alt[c]], axis=0)
                 pm = {k: float(np.mean([m[k] for m in point[c]])) for k in ("auroc", "auprc", "prevalence")}
                 pm.update({k: int(sum(m[k] for m in point[c])) for k in ("n_pos", "n_neg")})
-                mean[c] = (au, pm["auroc"])
+                for k in ("n_tasks", "n_tasks_excluded"):
+                    if k in point[c][0]:
+                        pm[k] = float(np.mean([m[k] for m in point[c]]))
+                mean[c] = (au, pm["auroc"], au_alt)
                 lo, hi = percentile_interval(au, level)
                 plo, phi = percentile_interval(ap, level)
+                alo, ahi = percentile_interval(au_alt, level) if alt else (np.nan, np.nan)
                 rows.append({"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift, "variant": variant,
                              "level": level, "draws": draws, "resample": resample, "group": "episodes",
-                             "group_value": "mean", "n_episodes": len(eps), "n_folds": len(folds), **pm,
-                             "auroc_lo": lo, "auroc_hi": hi, "auprc_lo": plo, "auprc_hi": phi,
-                             "valid": int(np.isfinite(au).sum())})
-            for kind, layer, c in cols:
-                for bk, bl, bc in refs:
-                    if bc == c:
-                        continue
-                    pairs.append({"protocol": protocol, "shift": shift, "variant": variant, "monitor": kind,
-                                  "layer": layer, "baseline": bk, "baseline_layer": bl,
-                                  **_pair_row(mean[c][0], mean[bc][0], mean[c][1], mean[bc][1], level),
-                                  "n_episodes": len(eps), "level": level, "draws": draws, "resample": resample})
-    return pd.DataFrame(rows), pd.DataFrame(pairs)
+                             "group_value": "mean" if aggregate == "mean" else "all", "n_episodes": n_eval,
+                             "n_folds": len(groups), **pm, "auroc_lo": lo, "auroc_hi": hi, "auprc_lo": plo,
+                             "auprc_hi": phi, "valid": int(np.isfinite(au).sum()), "resample_alt": alt or "",
+                             "auroc_lo_alt": alo, "auroc_hi_alt": ahi})
+            for (hk, hl, hc), (bk, bl, bc) in pairs:
+                a, pa, a_alt = mean[hc]
+                b, pb, b_alt = mean[bc]
+                out_pairs.append({"protocol": protocol, "shift": shift, "variant": variant, "monitor": hk, "layer": hl,
+                                  "baseline": bk, "baseline_layer": bl,
+                                  **_pair_row(a, b, pa, pb, level, a_alt if alt else None, b_alt if alt else None),
+                                  "n_episodes": n_eval, "level": level, "draws": draws, "resample": resample,
+                                  "resample_alt": alt or ""})
+    return pd.DataFrame(rows), pd.DataFrame(out_pairs)
+
+
+def replicate_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0, protocol: str = "",
+                    resample: str = "stratified", **kw) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """:func:`interval_table` for a split whose folds are replicates (``aggregate = "mean"``: the
+    seen / unseen protocols' seeds, :mod:`earlywarn.analysis.splits`): every number is the mean
+    over the folds of the fold's metric on its own evaluate episodes; the paired differences set
+    every column beside each of :data:`REFERENCES`."""
+    return interval_table(scores, draws, level, seed, protocol, resample, "mean", **kw)
 
 
 def bootstrap_table(scores: pd.DataFrame, draws: int = 2000, level: float = 0.95, seed: int = 0,
-                    protocol: str = "", resample: str = "tasks", aggregate: str = "pool") -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Intervals and task/seed summaries for every monitor column on the evaluate partition,
-    and the paired differences of the headline monitors against every baseline.
-
-    Returns ``(table, paired)``. ``table``: ``group = "episodes"`` rows (point estimate +
-    bootstrap interval), ``group = "task"`` and ``group = "seed"`` rows (point estimate within
-    each task / seed, ``group_value``), for every variant of
-    :data:`earlywarn.analysis.evaluate.ALL_VARIANTS`. Folds are pooled. Within one shift every
-    variant and every monitor is computed on the *same* draws (:func:`design_counts` over its
-    evaluate episodes: tasks, then episodes within them, by default), so ``paired`` can give,
-    per (shift, variant, headline monitor, baseline), Δ = metric(monitor) − metric(baseline)
-    on the data, the percentile interval of Δ over the draws where both are defined, and the
-    one-sided p-value P(Δ ≤ 0) over those draws (H1: the monitor beats the baseline), its standard
-    error over the draws and the minimum detectable difference at 80 % power (:func:`detectable`).
-    ``aggregate = "mean"`` (folds that are replicates): :func:`replicate_table`."""
-    from earlywarn.analysis.evaluate import ALL_VARIANTS, variant_rows
-
-    if aggregate == "mean":
-        return replicate_table(scores, draws, level, seed, protocol, resample)
-    ev = scores[scores["partition"] == "evaluate"]
-    cols = monitor_columns(scores)
-    names = [c for _, _, c in cols]
-    head, base = paired_columns(cols)
-    rows, pairs = [], []
-    for si, shift in enumerate(sorted(set(ev["shift"]))):
-        sub = ev[ev["shift"] == shift]
-        eps = sub.drop_duplicates("episode_id")[["episode_id", "task_id"]]
-        ep_ids = eps["episode_id"].to_numpy()
-        counts = design_counts(eps["task_id"].to_numpy(), draws, np.random.default_rng([seed, si]), resample)
-        pos = {e: i for i, e in enumerate(ep_ids)}
-        for variant in ALL_VARIANTS:
-            r = variant_rows(sub, variant, names)
-            y = r["y"].to_numpy()
-            svec = {col: r[col].to_numpy(float) for col in names}
-            res = draw_metrics(y, svec, r["episode_id"].map(pos).to_numpy(np.int64), counts) if len(r) else {}
-            point = {}
-            for kind, layer, col in cols:
-                base_row = {"protocol": protocol, "monitor": kind, "layer": layer, "shift": shift,
-                            "variant": variant, "level": level, "draws": draws, "resample": resample}
-                m = binary_metrics(y, svec[col]) if len(r) else {"auroc": np.nan, "auprc": np.nan,
-                                                                 "prevalence": np.nan, "n_pos": 0, "n_neg": 0}
-                point[col] = m
-                au, ap = res.get(col, (np.full(draws, np.nan), np.full(draws, np.nan)))
-                lo, hi = percentile_interval(au, level)
-                plo, phi = percentile_interval(ap, level)
-                rows.append({**base_row, "group": "episodes", "group_value": "all",
-                             "n_episodes": r["episode_id"].nunique(), **m, "auroc_lo": lo, "auroc_hi": hi,
-                             "auprc_lo": plo, "auprc_hi": phi, "valid": int(np.isfinite(au).sum())})
-                for gname, gcol in (("task", "task_id"), ("seed", "seed")):
-                    for gv, g in r.groupby(gcol):
-                        mg = binary_metrics(g["y"].to_numpy(), g[col].to_numpy(float))
-                        rows.append({**base_row, "group": gname, "group_value": str(gv),
-                                     "n_episodes": g["episode_id"].nunique(), **mg})
-            for hk, hl, hc in head:
-                for bk, bl, bc in base:
-                    a = res.get(hc, (np.full(draws, np.nan),))[0]
-                    b = res.get(bc, (np.full(draws, np.nan),))[0]
-                    pairs.append({"protocol": protocol, "shift": shift, "variant": variant, "monitor": hk,
-                                  "layer": hl, "baseline": bk, "baseline_layer": bl,
-                                  **_pair_row(a, b, point[hc]["auroc"], point[bc]["auroc"], level),
-                                  "n_episodes": r["episode_id"].nunique(),
-                                  "level": level, "draws": draws, "resample": resample})
-    return pd.DataFrame(rows), pd.DataFrame(pairs)
+                    protocol: str = "", resample: str = "stratified", aggregate: str = "pool",
+                    **kw) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The bootstrap stage's call (:func:`interval_table`): the folds pooled (``aggregate =
+    "pool"``, with task and seed point rows and the headline monitors paired with every baseline)
+    or averaged as replicates (``"mean"``, :func:`replicate_table`)."""
+    return interval_table(scores, draws, level, seed, protocol, resample, aggregate, **kw)
 
 
 def refit_bootstrap(traces, labels: pd.DataFrame, split, layer: int, cfg, kinds=("logistic", "direction"),

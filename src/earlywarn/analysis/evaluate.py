@@ -19,7 +19,12 @@ Variants
 * ``actprobe`` (ActProbe's early-detection ROC-AUC, its code's ``taskmax`` cutoff): every episode
   scored by the maximum of its step scores at t < c = min(⌈0.25 · L_task⌉, its own length),
   L_task the longest episode of its task among the rows evaluated (the test split); labelled 1
-  iff it failed. The cutoff reads the evaluated episodes' lengths, as ActProbe's does.
+  iff it failed. The cutoff reads the evaluated episodes' lengths, as ActProbe's does;
+* ``wtm0.10`` … ``wtm1.00``, ``wearly`` (**within-task** time-matched): the same episode rows,
+  but the ROC-AUC is computed within each task that has failed and successful episodes and
+  averaged over those tasks (:func:`within_task_metrics`; the tasks left out are counted). A
+  score that only knows the task (its failure rate) is at 0.5 here; the pooled variants reward it
+  wherever tasks differ in difficulty.
 
 Score columns: ``{kind}_L{layer}`` for a layer monitor, ``{kind}`` for an observation monitor
 (``source`` ``state``/``image``, layer -1), ``disagreement`` from the trace. A monitor with
@@ -55,8 +60,11 @@ TIME_VARIANTS = {**{f"tm{q:.2f}": q for q in QUANTILES}, EARLY: 0.25}
 #: ActProbe's early-detection variant (rows = episodes, score = max over its first quarter)
 ACTPROBE = "actprobe"
 ACTPROBE_Q = 0.25
+#: the within-task versions of the time-matched variants (``w`` + the variant): the ROC-AUC within
+#: each task that has failed and successful episodes, averaged over those tasks
+WITHIN_VARIANTS = {f"w{v}": v for v in TIME_VARIANTS}
 #: every variant, in table order
-ALL_VARIANTS = VARIANTS + (EPISODE,) + tuple(TIME_VARIANTS) + (ACTPROBE,)
+ALL_VARIANTS = VARIANTS + (EPISODE,) + tuple(TIME_VARIANTS) + (ACTPROBE,) + tuple(WITHIN_VARIANTS)
 #: scores read from the trace itself (not fitted), with their display names; layer -1
 TRACE_SCORES = {"disagreement": "Action disagreement"}
 META_COLS = ["fold", "partition", "episode_id", "shard", "row", "shift", "task_id", "seed",
@@ -122,6 +130,8 @@ def variant_rows(rows: pd.DataFrame, variant: str, cols: Sequence[str]) -> pd.Da
         return episode_rows(eval_rows(rows, with_successes=True), cols)
     if variant in TIME_VARIANTS:
         return time_matched_rows(rows, cols, TIME_VARIANTS[variant])
+    if variant in WITHIN_VARIANTS:
+        return time_matched_rows(rows, cols, TIME_VARIANTS[WITHIN_VARIANTS[variant]])
     if variant == ACTPROBE:
         return actprobe_rows(rows, cols)
     raise ValueError(f"evaluate: variant {variant!r} is not known (allowed: {', '.join(ALL_VARIANTS)})")
@@ -149,6 +159,37 @@ def binary_metrics(y: np.ndarray, s: np.ndarray) -> dict:
     out["auroc"] = float(roc_auc_score(y, s))
     out["auprc"] = float(average_precision_score(y, s))
     return out
+
+
+def within_task_metrics(y: np.ndarray, s: np.ndarray, tasks: np.ndarray) -> dict:
+    """AUROC and AUPRC within each task of ``tasks`` (n,) whose rows hold both classes, averaged
+    over those tasks; ``n_tasks`` (averaged over) and ``n_tasks_excluded`` (one class only),
+    ``n_pos``/``n_neg``/``prevalence`` over all rows. NaN where no task qualifies or a score
+    is not finite."""
+    y = np.asarray(y).astype(int)
+    s = np.asarray(s, dtype=float)
+    tasks = np.asarray(tasks)
+    au, ap, excluded = [], [], 0
+    for t in np.unique(tasks):
+        m = tasks == t
+        r = binary_metrics(y[m], s[m])
+        if r["n_pos"] == 0 or r["n_neg"] == 0:
+            excluded += 1
+            continue
+        au.append(r["auroc"])
+        ap.append(r["auprc"])
+    n_pos = int(y.sum())
+    ok = bool(au) and all(np.isfinite(au))
+    return {"n_pos": n_pos, "n_neg": int(len(y) - n_pos), "prevalence": n_pos / len(y) if len(y) else np.nan,
+            "auroc": float(np.mean(au)) if ok else np.nan, "auprc": float(np.mean(ap)) if ok else np.nan,
+            "n_tasks": len(au), "n_tasks_excluded": excluded}
+
+
+def variant_metrics(variant: str, r: pd.DataFrame, col: str) -> dict:
+    """The metrics of ``variant`` on its rows ``r`` (:func:`variant_rows`) for score column ``col``."""
+    if variant in WITHIN_VARIANTS:
+        return within_task_metrics(r["y"].to_numpy(), r[col].to_numpy(), r["task_id"].to_numpy())
+    return binary_metrics(r["y"].to_numpy(), r[col].to_numpy())
 
 
 def score_rows(traces, layer: int, grows: np.ndarray, monitors: Sequence[Monitor],
@@ -284,7 +325,7 @@ def metrics_table(scores: pd.DataFrame, protocol: str = "", aggregate: str = "po
                 n_eps = r["episode_id"].nunique()
                 n_failed = r.loc[~r["success"].astype(bool), "episode_id"].nunique()
                 for kind, layer, col in cols:
-                    m = binary_metrics(r["y"].to_numpy(), r[col].to_numpy())
+                    m = variant_metrics(variant, r, col)
                     rows.append({"protocol": protocol, "fold": fold, "monitor": kind, "layer": layer,
                                  "shift": shift, "variant": variant, "n_episodes": n_eps,
                                  "n_failed": n_failed, **m})

@@ -462,6 +462,22 @@ register_output("fig_layer_performance", _layer_figure,
                  "heldout_labels": Input("labels", "heldout", optional=True)},
                 keys=("bootstrap",), exts=("pdf", "png"))
 HELDOUT = lambda cfg: "heldout" in cfg["protocols"]      # noqa: E731
+
+
+def _added_value(ctx: Context) -> str:
+    from earlywarn.paper.added import tab_added_value
+
+    spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
+    ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), spec["evaluate"], [ctx.fit_shift])
+    return tab_added_value(ctx.frame("added"), ctx.frame("added_paired"), ctx.fit_shift, spec, ctx.K, b["level"],
+                           b["draws"], b["resample"], int(ctx.cfg["added_value"]["degree"]),
+                           tables.shift_label(ctx.shifts, ctx.fit_shift).lower())
+
+
+register_output("tab_added_value", _added_value,
+                {"added": Input("added", "heldout"), "added_paired": Input("added_paired", "heldout"),
+                 "labels": Input("labels", "heldout")},
+                keys=("bootstrap", "added_value"), when=HELDOUT)
 # the conformal stage's own settings reach these through its sidecar; the keys here are those the
 # writers read (conformal.monitor and figure_alpha reach only the figure, not the stage)
 register_output("tab_conformal", _conformal,

@@ -50,7 +50,7 @@ DEFAULT_SUCCESS = {"clean": 0.6, "occlusion": 0.2, "jitter": 0.4, "color": 1.0}
 def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[int],
                layers: Sequence[int] = (0, 1, 2), d: int = 16,
                signal: Mapping[int, float] | None = None, post_signal: float = 2.0,
-               success_p: float | None = None, steps_range: tuple[int, int] = (40, 70),
+               success_p: float | Mapping[int, float] | None = None, steps_range: tuple[int, int] = (40, 70),
                ramp_steps: int = 15, disagreement: bool = True, strength: float = 0.35,
                shift_offset: float = 0.0, state_signal: float = 0.0, clock: float = 0.0, doom: float = 0.0):
     """→ (episodes, steps, activations, world) DataFrames/arrays for one shard. ``shift_offset`` adds
@@ -58,6 +58,8 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
     the activations, the same in failed and successful episodes); ``state_signal`` plants the
     failure signal in the robot state's ``eef_z`` (module docstring)."""
     signal = dict(signal) if signal is not None else {l: (0.0 if i == 0 else 1.5 * i) for i, l in enumerate(layers)}
+    if isinstance(success_p, Mapping):              # per task: only the task says how likely failure is
+        success_p = success_p.get(int(task), success_p.get(str(task)))
     p = DEFAULT_SUCCESS.get(shift, 0.5) if success_p is None else success_p
     vrng = np.random.default_rng(12345)
     v = vrng.standard_normal(d)
