@@ -181,3 +181,19 @@ def test_real_libero_two_envs_equal_the_serial_path(pol, tmp_path):
     for c in STEP_COLS:
         assert a.steps[c].equals(s.steps[c]), c
     assert a.episodes["n_steps"].tolist() == s.episodes["n_steps"].tolist() == [6, 6]
+
+
+def test_shards_of_different_n_are_not_mixed(runs):
+    """A batched study is a different run from a serial one (bf16 batch numerics can change
+    greedy tokens): the offline TraceSet refuses shards of different rollout.envs in one line
+    naming both."""
+    from earlywarn.traces.traceset import TraceSet, envs
+
+    (pa, sa), (ps, ss) = runs["a"], runs["serial"]
+    assert envs(sa.manifest) == 2 and envs(ss.manifest) == 1 and envs({}) == 1
+    with pytest.raises(trace.TraceError) as err:
+        TraceSet([ps, pa])
+    msg = str(err.value)
+    assert "\n" not in msg and str(pa) in msg and str(ps) in msg
+    assert "rollout.envs = 2" in msg and "with 1" in msg
+    assert TraceSet([pa]).n_rows == len(sa.steps)

@@ -245,6 +245,24 @@ def _setup_logging(log_path) -> None:
     log.propagate = False
 
 
+class EpisodeSink:
+    """Stamps a finished episode with its id and saves it in the shard's
+    :class:`~earlywarn.traces.writer.ShardWriter` (its per-episode files): picklable, so a vector
+    rollout's env worker writes its own episodes (:class:`earlywarn.collect.vector.VectorRollout`'s
+    ``sink``) instead of sending their activations to the policy process; the serial path calls
+    it in-process. Same files either way."""
+
+    def __init__(self, writer, policy_id: str, shift: str, task: int, seed: int):
+        self.writer, self.policy_id = writer, policy_id
+        self.shift, self.task, self.seed = shift, int(task), int(seed)
+
+    def __call__(self, reset_id: int, res) -> None:
+        eid = trace.episode_id(self.policy_id, self.shift, self.task, self.seed, reset_id)
+        res.row.update({"episode_id": eid, "policy": self.policy_id})
+        res.steps["episode_id"] = eid
+        self.writer.add_episode(reset_id, res.row, res.steps, res.acts, res.world, res.frames)
+
+
 def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, partial_dir,
               log_path=None, policy=None, progress: bool = True, env_factory=None) -> Path:
     """Collect the episodes ``resets`` of one (policy, shift, task, seed) shard.
@@ -311,13 +329,10 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
 
     eid_policy = policy.policy_id
     envs = n_envs(cfg)
+    sink = EpisodeSink(writer, eid_policy, shift, task, seed)
 
-    def record(r, res, t0):
+    def record(r, res, t0):       # the episode's files are written (by sink) before this
         nonlocal successes
-        eid = trace.episode_id(eid_policy, shift, task, seed, r)
-        res.row.update({"episode_id": eid, "policy": eid_policy})
-        res.steps["episode_id"] = eid
-        writer.add_episode(r, res.row, res.steps, res.acts, res.world, res.frames)
         successes += int(res.row["success"])
         bar.update(1)
         bar.set_postfix(steps_s=f"{n_steps_run / max(time.time() - t_loop, 1e-9):.1f}", succ=successes)
@@ -328,7 +343,7 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
         with ActivationCapture(policy.decoder_layers(), layers, cfg["capture"]["site"]) as cap:
             vec = VectorRollout(cfg, policy, sh, cap, task=task, seed=seed, resets=todo, n_envs=envs,
                                 shift_name=shift, env_factory=env_factory,
-                                on_step=lambda k: on_step(None, k))
+                                on_step=lambda k: on_step(None, k), sink=sink)
             t0 = time.time()
             for r, res in vec:
                 record(r, res, t0)
@@ -344,6 +359,7 @@ def run_shard(cfg: dict, shift: str, task: int, seed: int, resets, out_dir, part
                                   disagreement=cfg.get("disagreement"), warnings=warnings,
                                   frames=bool(cfg["capture"].get("frames")),
                                   shift_name=shift, on_step=on_step)
+                sink(r, res)
                 record(r, res, t0)
     else:                          # every episode was finished before: the env only for its world spec
         with (env_factory or LiberoEnv)(cfg, task) as env:

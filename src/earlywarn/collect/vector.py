@@ -56,13 +56,112 @@ log = logging.getLogger("earlywarn.collect.vector")
 
 
 # ---------------------------------------------------------------------------------------
+# transport: the large arrays of a message travel through shared memory
+# ---------------------------------------------------------------------------------------
+#: arrays of at least this many bytes travel through shared memory, smaller ones in the pickle
+SHM_MIN_BYTES = 1 << 14
+_ALIGN = 64
+
+
+@dataclass(frozen=True)
+class _Ref:
+    """Where :func:`_pack` put one array in a shared-memory segment."""
+
+    offset: int
+    shape: tuple
+    dtype: str
+
+
+def _walk(obj, leaf):
+    """``obj`` (nested dicts, lists and tuples) with ``leaf`` applied to every other value."""
+    if isinstance(obj, dict):
+        return {k: _walk(v, leaf) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_walk(v, leaf) for v in obj]
+    if type(obj) is tuple:
+        return tuple(_walk(v, leaf) for v in obj)
+    return leaf(obj)
+
+
+def _big(x) -> bool:
+    return isinstance(x, np.ndarray) and x.nbytes >= SHM_MIN_BYTES and not x.dtype.hasobject
+
+
+def _nbytes(obj) -> int:
+    """Bytes :func:`_pack` needs for ``obj``'s large arrays (each aligned to 64 bytes)."""
+    total = [0]
+
+    def leaf(x):
+        if _big(x):
+            total[0] += -(-x.nbytes // _ALIGN) * _ALIGN
+        return x
+    _walk(obj, leaf)
+    return total[0]
+
+
+def _pack(obj, arena: np.ndarray):
+    """``obj`` with every large array copied into ``arena`` (uint8, a shared-memory segment)
+    and replaced by its :class:`_Ref`; the caller checked ``_nbytes(obj) <= arena.size``."""
+    pos = [0]
+
+    def leaf(x):
+        if not _big(x):
+            return x
+        x = np.ascontiguousarray(x)
+        off = pos[0]
+        arena[off:off + x.nbytes].view(x.dtype).reshape(x.shape)[...] = x
+        pos[0] = off + -(-x.nbytes // _ALIGN) * _ALIGN
+        return _Ref(off, tuple(x.shape), x.dtype.str)
+    return _walk(obj, leaf)
+
+
+def _unpack(obj, arena: np.ndarray):
+    """The arrays of a :func:`_pack` ed ``obj`` as views into ``arena`` (valid until the sender
+    packs its next message: the worker waits for the reply first)."""
+    def leaf(x):
+        if not isinstance(x, _Ref):
+            return x
+        dt = np.dtype(x.dtype)
+        n = int(np.prod(x.shape, dtype=np.int64)) * dt.itemsize
+        return arena[x.offset:x.offset + n].view(dt).reshape(x.shape)
+    return _walk(obj, leaf)
+
+
+def _shm(name: Optional[str] = None, size: int = 0):
+    """A created (``size`` bytes) or attached (``name``) segment and a uint8 array over it."""
+    from multiprocessing import shared_memory
+
+    seg = shared_memory.SharedMemory(name=name, create=name is None, size=max(int(size), 1) if name is None else 0)
+    return seg, np.ndarray((seg.size,), dtype=np.uint8, buffer=seg.buf)
+
+
+def _release(seg, unlink: bool) -> None:
+    try:
+        seg.close()
+    except BufferError:          # a view into it is still alive: the mapping goes with it
+        pass
+    if unlink:
+        try:
+            seg.unlink()
+        except FileNotFoundError:
+            pass
+
+
+#: thread-count variables set to 1 in the env workers unless the environment sets them: one
+#: worker is one process on one core, and N workers each running a BLAS (numpy's lanczos
+#: resize) or OpenMP pool as wide as the machine oversubscribe its cores
+WORKER_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+# ---------------------------------------------------------------------------------------
 # worker side: proxies of the policy and the capture
 # ---------------------------------------------------------------------------------------
 class RemoteCapture:
     """Stands in for an entered :class:`~earlywarn.policies.capture.ActivationCapture` inside a
     worker: ``collect`` returns the (n_layers, d) float16 row the policy process captured for
     this worker's last policy call (for ``act_batch``: of its first image, as ``collect``
-    after a batched call reads batch element 0)."""
+    after a batched call reads batch element 0), read from this worker's row of the shared
+    reply block."""
 
     def __init__(self, layers, d: int):
         self.layers = list(layers)
@@ -84,16 +183,38 @@ class RemoteCapture:
 class RemotePolicy(Policy):
     """The policy as a worker sees it: ``prepare`` / ``state_from_obs`` run here (the
     policy's :class:`~earlywarn.policies.base.Frontend`), ``act`` / ``act_batch`` are requests
-    to the policy process over ``conn``, answered once per round."""
+    to the policy process over ``conn``, answered once per round.
 
-    def __init__(self, conn, frontend: Frontend, capture: RemoteCapture):
+    A request's large arrays (the encoded pixels, images) go through this worker's request
+    segment (shared memory, made by the policy process after the worker's first request, which
+    travels pickled), the captured row comes back in the worker's row of the reply block
+    ``reply_row``; the pipe carries only small messages. Each request also carries this
+    worker's timings since the last reply (``work_s``: env step, world state, records and the
+    next image; ``prepare_s``, ``encode_s``, ``pack_s``: the parts spent in the frontend and in
+    packing the request; ``t_sent``: ``time.perf_counter()`` at the send, on Linux the same
+    monotonic clock in every process), which :class:`VectorStats` keeps per batch."""
+
+    def __init__(self, conn, frontend: Frontend, capture: RemoteCapture, reply_row: Optional[np.ndarray] = None):
         self.conn, self.fe, self.capture = conn, frontend, capture
+        self.reply_row = reply_row
         self.policy_id = frontend.policy_id
         self.image_size = frontend.image_size
         self.uses_state = frontend.uses_state
+        self._seg, self._arena = None, None          # the request segment (after the first reply)
+        self._t_reply = None
+        self._prepare_s = 0.0
+
+    def close(self) -> None:
+        if self._seg is not None:
+            self._arena = None
+            _release(self._seg, unlink=False)
+            self._seg = None
 
     def prepare(self, raw):
-        return self.fe.prepare(raw)
+        t = time.perf_counter()
+        out = self.fe.prepare(raw)
+        self._prepare_s += time.perf_counter() - t
+        return out
 
     def state_from_obs(self, obs):
         return self.fe.state_from_obs(obs)
@@ -101,17 +222,35 @@ class RemotePolicy(Policy):
     def _call(self, kind, images, instruction, state):
         """One request of ``len(images)`` rows; with the frontend's ``encode_fn`` the rows are
         the encoded model inputs (openvla: crop + processor run here, not in the policy)."""
+        t0 = time.perf_counter()
         if self.fe.encode_fn is not None:
             rows = [{"encoded": self.fe.encode_fn(im, instruction, state)} for im in images]
         else:
             rows = [{"image": np.ascontiguousarray(im), "instruction": instruction, "state": state}
                     for im in images]
-        self.conn.send((kind, rows))
+        t1 = time.perf_counter()
+        shm = self._arena is not None and _nbytes(rows) <= self._arena.size
+        if shm:
+            rows = _pack(rows, self._arena)
+        t2 = time.perf_counter()
+        info = {"shm": shm, "work_s": None if self._t_reply is None else t2 - self._t_reply,
+                "prepare_s": self._prepare_s, "encode_s": t1 - t0, "pack_s": t2 - t1, "t_sent": t2}
+        self.conn.send((kind, rows, info))
         reply = self.conn.recv()
+        self._t_reply = time.perf_counter()
+        self._prepare_s = 0.0
         if reply[0] != "ok":
             raise RuntimeError(f"vector: the policy process answered {reply[0]!r}: {reply[1:]}")
-        self.capture.row = reply[2]
+        name = reply[2].get("arena")
+        if name is not None:                # a (larger) request segment from the policy process
+            self.close()
+            self._seg, self._arena = _shm(name)
+        self.capture.row = self.reply_row
         return reply[1]
+
+    def reset(self) -> None:
+        self._t_reply = None                # the first request of an episode follows env.reset
+        self._prepare_s = 0.0
 
     def act(self, image, instruction, state=None):
         return self._call("act", [image], instruction, state)[0]
@@ -135,7 +274,7 @@ def _worker_main(conn, spec: dict) -> None:
     """Entry point of one environment worker process (spawned)."""
     from earlywarn.collect.rollout import RolloutError, run_episode
 
-    env = None
+    env = pol = reply = None
     w = spec["worker"]
     try:
         try:
@@ -154,7 +293,11 @@ def _worker_main(conn, spec: dict) -> None:
             from earlywarn.analysis.online import OnlineWarnings
             warnings = OnlineWarnings.from_config(cfg, spec["layers"])
         cap = RemoteCapture(spec["layers"], spec["d"])
-        pol = RemotePolicy(conn, spec["frontend"], cap)
+        reply, block = _shm(spec["reply"])
+        L, d = len(cap.layers), cap.d
+        row = block[w * L * d * 2:(w + 1) * L * d * 2].view(np.float16).reshape(L, d)
+        pol = RemotePolicy(conn, spec["frontend"], cap, row)
+        sink = spec.get("sink")
         from earlywarn.collect.rollout import task_info
         conn.send(("ready", task_info(env)))
         while True:
@@ -165,6 +308,9 @@ def _worker_main(conn, spec: dict) -> None:
             res = run_episode(env, pol, sh, cap, reset_id=r, seed=spec["seed"], max_steps=spec["max_steps"],
                               disagreement=spec["disagreement"], warnings=warnings,
                               frames=bool(cfg["capture"].get("frames")), shift_name=spec["shift_name"])
+            if sink is not None:           # the episode's files are written here, not sent
+                sink(r, res)
+                res.acts, res.frames = None, None
             conn.send(("episode", r, res))
     except RolloutError as err:
         _send_error(conn, str(err))
@@ -176,6 +322,12 @@ def _worker_main(conn, spec: dict) -> None:
                 env.close()
             except Exception:
                 pass
+        if pol is not None:
+            pol.close()
+            pol.reply_row = cap.row = None
+        if reply is not None:
+            row = block = None
+            _release(reply, unlink=False)
         conn.close()
 
 
@@ -192,9 +344,30 @@ def _send_error(conn, msg: str) -> None:
 @dataclass
 class VectorStats:
     """What the policy process did: per served batch ``(kind, rows, t_start, t_end)`` (wall
-    clock, ``time.perf_counter``); ``env_steps`` = rows of ``act`` batches (one per env step)."""
+    clock, ``time.perf_counter``); ``env_steps`` = rows of ``act`` batches (one per env step).
+
+    ``profile`` holds one dict per served batch (same order as ``batches``), the path between
+    batches in parts, in seconds:
+
+    * ``gap_s``: from the end of the previous batch (its replies sent) to the last request of
+      this one in: what the policy process waited (None for the first batch);
+    * ``work_s``, ``prepare_s``, ``encode_s``, ``pack_s``: of the worker that sent its request
+      last, the time from its reply to this request (env step, world state, records, the next
+      image), and the parts of it in ``prepare`` (rotation, JPEG, resize), in the frontend's
+      ``encode`` (openvla: centre crop + processor), in packing the request, and ``env_s``,
+      the rest (env step, world state, records; None when every request of the batch follows
+      an env reset);
+    * ``transport_s``: from that worker's send to the last request in (the pipe, unpickling,
+      the policy process's loop over the workers);
+    * ``unpack_s``: the requests' shared-memory views made; ``decode_s``: the policy's batched
+      call (inputs to the device, vision, decode, capture split, actions); ``reply_s``: the
+      captured rows written to the reply block and the replies sent;
+    * ``pickled``: requests of this batch that travelled pickled (a worker's first request, or
+      one larger than its segment).
+    """
 
     batches: list = field(default_factory=list)
+    profile: list = field(default_factory=list)
     env_steps: int = 0
     t_start: float = 0.0
 
@@ -215,7 +388,8 @@ class VectorRollout:
 
     Parameters
     ----------
-    cfg : validated config (``env``, ``disagreement``, ``warnings`` are read; the workers get it).
+    cfg : validated config (``env``, ``capture``, ``disagreement``, ``warnings`` are read; the
+        workers get it).
     policy : a built :class:`~earlywarn.policies.base.Policy` with ``frontend()`` and
         ``act_envs`` (minivla, openvla).
     shift : the shard's :class:`~earlywarn.collect.shifts.Shift` (rebuilt in each worker).
@@ -228,15 +402,23 @@ class VectorRollout:
         :class:`earlywarn.collect.env.LiberoEnv`; :class:`StandInEnv` for benchmarks).
     on_step : called with the number of env steps after each ``act`` batch (progress).
     on_batch : called as ``on_batch(kind, workers, actions, acts)`` after each served batch.
+    sink : picklable ``sink(reset_id, EpisodeResult)`` run in the worker when an episode ends
+        (``run_shard``: stamp the episode id and write the episode's files); the result then
+        travels back without its ``acts`` and ``frames`` (None), so an episode's activations
+        (n_steps x n_layers x d float16: ~0.2 GB for 300 steps of a 7B model's 32 layers) never
+        cross the pipe. None: the whole result comes back.
 
-    After iteration, ``task_info`` holds the first worker's :func:`earlywarn.collect.rollout.task_info` and
-    ``stats`` a :class:`VectorStats`. Any worker error ends all workers and raises
-    :class:`~earlywarn.collect.rollout.RolloutError` with its one line.
+    Workers start with :data:`WORKER_THREAD_VARS` set to 1 where the environment leaves them
+    unset. After iteration, ``task_info`` holds the first worker's
+    :func:`earlywarn.collect.rollout.task_info` and ``stats`` a :class:`VectorStats`. Any
+    worker error ends all workers and raises :class:`~earlywarn.collect.rollout.RolloutError`
+    with its one line.
     """
 
     def __init__(self, cfg: Mapping, policy: Policy, shift, capture, *, task: int, seed: int, resets,
                  n_envs: int, shift_name: Optional[str] = None, env_factory: Optional[Callable] = None,
-                 on_step: Optional[Callable] = None, on_batch: Optional[Callable] = None):
+                 on_step: Optional[Callable] = None, on_batch: Optional[Callable] = None,
+                 sink: Optional[Callable] = None):
         if int(n_envs) < 1:
             raise ValueError(f"rollout.envs = {n_envs} must be >= 1")
         self.cfg, self.policy, self.shift, self.capture = cfg, policy, shift, capture
@@ -248,21 +430,23 @@ class VectorRollout:
             from earlywarn.collect.env import LiberoEnv
             env_factory = LiberoEnv
         self.env_factory = env_factory
-        self.on_step, self.on_batch = on_step, on_batch
+        self.on_step, self.on_batch, self.sink = on_step, on_batch, sink
         self.task_info: Optional[dict] = None
         self.stats = VectorStats()
 
-    def _spec(self, w: int) -> dict:
+    def _spec(self, w: int, reply: str) -> dict:
         sh = self.shift
         return {"worker": w, "cfg": dict(self.cfg), "task": self.task, "seed": self.seed,
                 "shift": {"name": sh.name, "strength": sh.strength, "seed": sh.seed, "task": sh.task,
                           "resample": sh.resample},
                 "shift_name": self.shift_name, "max_steps": int(self.cfg["env"]["max_steps"]),
                 "disagreement": self.cfg.get("disagreement"), "layers": list(self.capture.layers),
-                "d": int(self.capture.d), "frontend": self.policy.frontend(), "env_factory": self.env_factory}
+                "d": int(self.capture.d), "frontend": self.policy.frontend(), "env_factory": self.env_factory,
+                "reply": reply, "sink": self.sink}
 
     def __iter__(self) -> Iterator:
         import multiprocessing as mp
+        import os
 
         from earlywarn.collect.rollout import RolloutError
 
@@ -272,19 +456,32 @@ class VectorRollout:
             return
         ctx = mp.get_context("spawn")
         procs, conns = [], []
+        L, d = len(self.capture.layers), int(self.capture.d)
+        reply_seg, reply_arena = _shm(size=n * L * d * 2)      # row w: worker w's captured row
+        self._reply = reply_arena[:n * L * d * 2].view(np.float16).reshape(n, L, d)
+        self._req = [None] * n                                  # (segment, arena) per worker
         try:
-            for w in range(n):
-                parent, child = ctx.Pipe(duplex=True)
-                p = ctx.Process(target=_worker_main, args=(child, self._spec(w)), daemon=True,
-                                name=f"earlywarn-env-{w}")
-                p.start()
-                child.close()
-                procs.append(p)
-                conns.append(parent)
+            saved = {k: os.environ.get(k) for k in WORKER_THREAD_VARS}
+            try:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ[k] = "1"
+                for w in range(n):
+                    parent, child = ctx.Pipe(duplex=True)
+                    p = ctx.Process(target=_worker_main, args=(child, self._spec(w, reply_seg.name)), daemon=True,
+                                    name=f"earlywarn-env-{w}")
+                    p.start()
+                    child.close()
+                    procs.append(p)
+                    conns.append(parent)
+            finally:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
             live = list(range(n))
             self.stats.t_start = time.perf_counter()
             while live:
-                requests = []
+                requests, arrived = [], []
                 for w in list(live):
                     while True:
                         msg = self._recv(w, conns[w], procs[w], RolloutError)
@@ -306,8 +503,10 @@ class VectorRollout:
                         if kind not in ("act", "act_batch"):
                             raise RolloutError(f"rollout: env worker {w} sent an unknown message {kind!r}")
                         requests.append((w, msg))
+                        arrived.append(time.perf_counter())
                         break
-                self._serve(requests, conns)
+                self._serve(requests, arrived, conns)
+                requests = None            # (drops the views into the request segments)
         finally:
             for c in conns:
                 try:
@@ -319,6 +518,13 @@ class VectorRollout:
                 if p.is_alive():
                     p.terminate()
                     p.join(timeout=5)
+            self._reply = None
+            reply_arena = None
+            _release(reply_seg, unlink=True)
+            for r in self._req:
+                if r is not None:
+                    _release(r[0], unlink=True)
+            self._req = [None] * n
 
     @staticmethod
     def _recv(w, conn, proc, err_cls):
@@ -328,33 +534,77 @@ class VectorRollout:
             proc.join(timeout=5)
             raise err_cls(f"rollout: env worker {w} died (exit code {proc.exitcode})") from None
 
-    def _serve(self, requests, conns) -> None:
+    def _rows(self, w: int, msg) -> tuple[list, Optional[str]]:
+        """The rows of worker ``w``'s request (views into its segment, or as pickled) and the
+        name of a new, larger segment for it when this request travelled pickled."""
+        rows, info = msg[1], msg[2]
+        if info.get("shm"):
+            return _unpack(rows, self._req[w][1]), None
+        need = _nbytes(rows)
+        if need == 0 or (self._req[w] is not None and need <= self._req[w][1].size):
+            return rows, None
+        if self._req[w] is not None:          # the worker attaches the new one before its next request
+            _release(self._req[w][0], unlink=True)
+        self._req[w] = _shm(size=need)
+        return rows, self._req[w][0].name
+
+    def _serve(self, requests, arrived, conns) -> None:
         """One batched ``act_envs`` for the round's ``act`` rows, one for its ``act_batch`` rows
-        (each worker's images in order), replies in worker order."""
+        (each worker's images in order), replies in worker order; the round's parts go to
+        :attr:`stats` ``.profile``."""
+        t_prev = self.stats.batches[-1][3] if self.stats.batches else None
+        t_in = max(arrived) if arrived else time.perf_counter()
         for kind in ("act", "act_batch"):
-            reqs = [(w, m) for w, m in requests if m[0] == kind]
-            if not reqs:
+            sel = [i for i, (_, m) in enumerate(requests) if m[0] == kind]
+            if not sel:
                 continue
+            reqs = [requests[i] for i in sel]
             t0 = time.perf_counter()
-            counts = [len(m[1]) for _, m in reqs]
-            rows = [r for _, m in reqs for r in m[1]]
+            unpacked = [self._rows(w, m) for w, m in reqs]
+            counts = [len(r) for r, _ in unpacked]
+            rows = [r for rs, _ in unpacked for r in rs]
+            names = [nm for _, nm in unpacked]
+            t1 = time.perf_counter()
             if "encoded" in rows[0]:
                 actions, acts = self.policy.act_encoded([r["encoded"] for r in rows], capture=self.capture)
             else:
                 actions, acts = self.policy.act_envs(np.stack([r["image"] for r in rows]),
                                                      [r["instruction"] for r in rows],
                                                      [r["state"] for r in rows], capture=self.capture)
+            rows = unpacked = None
+            t2 = time.perf_counter()
             start = np.cumsum([0] + counts)
+            ws = [w for w, _ in reqs]
+            if acts is not None:
+                self._reply[ws] = acts[start[:-1]]
             for k, (w, _) in enumerate(reqs):
-                conns[w].send(("ok", actions[start[k]:start[k + 1]], acts[start[k]]))
-            t1 = time.perf_counter()
-            self.stats.batches.append((kind, len(rows), t0, t1))
+                conns[w].send(("ok", actions[start[k]:start[k + 1]], {"arena": names[k]}))
+            t3 = time.perf_counter()
+            self.stats.batches.append((kind, int(start[-1]), t0, t3))
+            self.stats.profile.append(self._profile(kind, reqs, [arrived[i] for i in sel], t_prev, t_in,
+                                                    t0, t1, t2, t3))
             if kind == "act":
-                self.stats.env_steps += len(rows)
+                self.stats.env_steps += int(start[-1])
                 if self.on_step:
-                    self.on_step(len(rows))
+                    self.on_step(int(start[-1]))
             if self.on_batch:
-                self.on_batch(kind, [w for w, _ in reqs], actions, acts)
+                self.on_batch(kind, ws, actions, acts)
+            t_prev = t_in = t3
+
+    @staticmethod
+    def _profile(kind, reqs, arrived, t_prev, t_in, t0, t1, t2, t3) -> dict:
+        infos = [m[2] for _, m in reqs]
+        known = [i for i, x in enumerate(infos) if x.get("work_s") is not None]
+        last = max(known, key=lambda i: infos[i]["t_sent"]) if known else None
+        pick = infos[last] if last is not None else {}
+        return {"kind": kind, "rows": len(reqs), "gap_s": None if t_prev is None else t_in - t_prev,
+                "work_s": pick.get("work_s"),
+                "env_s": None if last is None else pick["work_s"] - pick["prepare_s"] - pick["encode_s"] - pick["pack_s"],
+                "prepare_s": pick.get("prepare_s"),
+                "encode_s": pick.get("encode_s"), "pack_s": pick.get("pack_s"),
+                "transport_s": None if last is None else max(arrived) - pick["t_sent"],
+                "unpack_s": t1 - t0, "decode_s": t2 - t1, "reply_s": t3 - t2,
+                "pickled": sum(not x.get("shm") for x in infos)}
 
 
 # ---------------------------------------------------------------------------------------

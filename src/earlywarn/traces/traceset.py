@@ -30,8 +30,15 @@ def chunk_rows(d: int, chunk: int | None = None) -> int:
     return int(min(rows, chunk if chunk else DEFAULT_CHUNK))
 
 
+def envs(manifest) -> int:
+    """The environments decoded together per step when the shard was collected (its manifest's
+    ``envs``, ``rollout.envs``; 1 for shards from before it was recorded, all serial)."""
+    return int(manifest.get("envs") or 1)
+
+
 class TraceSet:
-    """Shards of one policy/site read together.
+    """Shards of one policy/site read together; shards of different ``rollout.envs`` (:func:`envs`)
+    are refused with a one-line :class:`TraceError` naming both.
 
     Parameters
     ----------
@@ -59,6 +66,10 @@ class TraceSet:
                                ("site", s.site, first.site), ("policy", s.policy, first.policy)):
                 if a != b:
                     raise TraceError(f"trace: {s.path} records {what} {a}, but {first.path} records {b}")
+            n, n0 = envs(s.manifest), envs(first.manifest)
+            if n != n0:
+                raise TraceError(f"trace: {s.path} was collected with rollout.envs = {n}, but {first.path} with "
+                                 f"{n0} (batched decoding is a different run; shards of different N are not mixed)")
         self.layers: list[int] = list(first.layers)
         self.d: int = first.d
         self.site: str = first.site

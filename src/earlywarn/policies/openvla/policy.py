@@ -434,6 +434,7 @@ class OpenVLA(Policy):
         self._sha256: Optional[str] = None
         self._fast = None
         self._fast_batch = None      # FastActionDecoder of act_envs (batch_size rows)
+        self._pinned: dict = {}      # page-locked staging buffers of act_encoded's pixels, by shape
         self._warned_size = False
         self.last_model_image: Optional[np.ndarray] = None
         self.last_tokens: Optional[np.ndarray] = None      # (B, 7) greedy tokens of the last act_envs
@@ -582,20 +583,32 @@ class OpenVLA(Policy):
     def act_tokens_encoded(self, rows, capture=None):
         """:meth:`act_tokens_envs` from rows already encoded: each row :func:`encode_row`'s
         dict (numpy; what a vector rollout's env workers send) or :meth:`inputs`' (on the
-        device)."""
+        device). Per batch, not per row: the pixels go to the device in one copy (numpy rows:
+        through a reused page-locked buffer on CUDA), the vision backbone and projector run
+        once, and each group of rows of one prompt length gets its token embeddings and
+        prefixes in one call (the same gather and concatenation as
+        :func:`~earlywarn.policies.openvla.fastdecode.prismatic_prefix_embeds` per row)."""
         import torch
 
-        from earlywarn.policies.batching import left_pad
-        from earlywarn.policies.openvla.fastdecode import prismatic_prefix_embeds, reproducible_attention
+        from earlywarn.policies.batching import left_pad, length_groups
+        from earlywarn.policies.openvla.fastdecode import reproducible_attention
 
-        xs = [x if isinstance(x["input_ids"], torch.Tensor) else self._on_device(x) for x in rows]
         with torch.no_grad(), reproducible_attention():
-            patches = self.vla.projector(self.vla.vision_backbone(torch.cat([x["pixel_values"] for x in xs])))
-            rows = [prismatic_prefix_embeds(self.vla, x["input_ids"], None, patches=patches[i:i + 1])
-                    for i, x in enumerate(xs)]
+            pixels, ids = self._batch_inputs(rows)
+            patches = self.vla.projector(self.vla.vision_backbone(pixels))
+            embed = self.vla.get_input_embeddings()
+            groups = []                      # (row indices, (b, L, H) prefixes), one per prompt length
+            for _, idx in length_groups([int(t.shape[1]) for t in ids]):
+                g = ids[idx[0]] if len(idx) == 1 else torch.cat([ids[i] for i in idx])
+                emb = embed(g)
+                groups.append((idx, torch.cat([emb[:, :1, :], patches[idx], emb[:, 1:, :]], dim=1)))
             if self.decode == "fast":
-                return self._fast_generate_rows(rows, capture)
-            x, mask = left_pad(rows)
+                return self._fast_generate_rows(groups, len(rows), capture)
+            prefix = [None] * len(rows)
+            for idx, x in groups:
+                for j, i in enumerate(idx):
+                    prefix[i] = x[j:j + 1]
+            x, mask = left_pad(prefix)
             if mask is None:
                 mask = torch.ones(x.shape[:2], dtype=torch.long, device=x.device)
             lm = self.vla.language_model
@@ -610,19 +623,39 @@ class OpenVLA(Policy):
             toks = out[:, -N_ACTION:].to("cpu").numpy().astype(np.int64)
             return toks, (capture.collect_rows() if capture is not None else None)
 
-    def _fast_generate_rows(self, rows, capture):
-        """Rows grouped by prefix length, one batched fast decode per group (see
+    def _batch_inputs(self, rows):
+        """Rows → ``(pixels (B, C, H, W) in the model dtype on the device, [input_ids (1, T_b)
+        on the device per row])``; numpy pixels are concatenated on the host and copied once."""
+        import torch
+
+        if all(isinstance(r["pixel_values"], torch.Tensor) for r in rows):
+            pix = torch.cat([r["pixel_values"] for r in rows]).to(self.device, dtype=self.dtype)
+        else:
+            arrs = [np.asarray(r["pixel_values"].cpu() if isinstance(r["pixel_values"], torch.Tensor)
+                               else r["pixel_values"], dtype=np.float32) for r in rows]
+            shape = (sum(a.shape[0] for a in arrs),) + arrs[0].shape[1:]
+            if self.device.type == "cuda":
+                host = self._pinned.get(shape)
+                if host is None:
+                    host = self._pinned[shape] = torch.empty(shape, dtype=torch.float32, pin_memory=True)
+                torch.cuda.current_stream(self.device).synchronize()   # the last copy out of it is done
+                np.concatenate(arrs, out=host.numpy())
+                pix = host.to(self.device, non_blocking=True).to(self.dtype)
+            else:
+                pix = torch.from_numpy(np.concatenate(arrs)).to(self.dtype)
+        ids = [r["input_ids"].to(self.device) if isinstance(r["input_ids"], torch.Tensor)
+               else torch.from_numpy(np.asarray(r["input_ids"], dtype=np.int64)).to(self.device) for r in rows]
+        return pix, ids
+
+    def _fast_generate_rows(self, groups, n_rows: int, capture):
+        """Each group of rows of one prefix length one batched fast decode (see
         :meth:`act_tokens_envs`). The decoder keeps the largest batch seen (smaller groups
         fill the rest with copies of their row 0), rebuilt when a call needs more rows or a
         longer prefix."""
-        import torch
-
-        from earlywarn.policies.batching import length_groups
         from earlywarn.policies.openvla.fastdecode import FastActionDecoder
 
-        groups = length_groups([r.shape[1] for r in rows])
-        need_b = max(len(idx) for _, idx in groups)
-        need_L = max(L for L, _ in groups)
+        need_b = max(len(idx) for idx, _ in groups)
+        need_L = max(int(x.shape[1]) for _, x in groups)
         dec = self._fast_batch
         if dec is None or dec.batch_size < need_b or dec.max_prefix_len < need_L:
             b = max(need_b, dec.batch_size if dec is not None else 1)
@@ -630,16 +663,16 @@ class OpenVLA(Policy):
             self._fast_batch = dec = None          # free the old cache and graphs first
             dec = self._fast_batch = FastActionDecoder(self.vla.language_model, n_action_tokens=N_ACTION,
                                                        max_prefix_len=L + 64, batch_size=b)
-        toks = np.zeros((len(rows), N_ACTION), dtype=np.int64)
+        toks = np.zeros((n_rows, N_ACTION), dtype=np.int64)
         acts = None
-        for L, idx in groups:
+        for idx, x in groups:
             if capture is not None:
                 capture.reset()
-            toks[idx] = dec.generate(torch.cat([rows[i] for i in idx])).to("cpu").numpy()
+            toks[idx] = dec.generate(x).to("cpu").numpy()
             if capture is not None:
                 got = capture.collect_rows(range(len(idx)))
                 if acts is None:
-                    acts = np.zeros((len(rows),) + got.shape[1:], dtype=np.float16)
+                    acts = np.zeros((n_rows,) + got.shape[1:], dtype=np.float16)
                 acts[idx] = got
         return toks, acts
 
@@ -657,7 +690,7 @@ class OpenVLA(Policy):
         the env workers): ``(actions (B, 7), acts or None)``; sets ``last_tokens``."""
         toks, acts = self.act_tokens_encoded(rows, capture)
         self.last_tokens = toks
-        return np.stack([self.tokens_to_action(t) for t in toks]), acts
+        return self.tokens_to_action(toks), acts
 
     def frontend(self):
         """Picklable observation half for env worker processes: ``prepare`` =
@@ -672,7 +705,8 @@ class OpenVLA(Policy):
                         encode_fn=enc)
 
     def tokens_to_action(self, ids) -> np.ndarray:
-        """(7,) token ids → env action (7,) float64 (un-normalised, gripper post-processed)."""
+        """(7,) token ids → env action (7,) float64 (un-normalised, gripper post-processed); (B, 7)
+        ids → (B, 7) actions, each row the same arithmetic as its own call."""
         norm = tokens_to_normalized(ids, self.vocab_end, self.n_action_bins)
         return postprocess_gripper(unnormalize(norm, self.stats))
 
