@@ -241,3 +241,28 @@ def test_openvla_act_envs_equals_per_row_act_and_capture(ovla_ckpt, decode):
     a2, _ = pol.act_encoded(enc)
     np.testing.assert_array_equal(pol.last_tokens, toks)
     np.testing.assert_array_equal(a2, actions)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("decode", ["eager", "fast"])
+def test_cuda_encoded_rows_equal_device_rows_bit_for_bit(ovla_ckpt, decode):
+    """bf16 on the GPU: rows encoded by the frontend (numpy, what env workers send; their pixels
+    are staged in one reused page-locked buffer and copied once) give the same tokens and
+    bit-identical captured rows as the same rows moved to the device one by one
+    (:meth:`OpenVLA.inputs`), batch after batch (the staging buffer is reused)."""
+    from earlywarn.policies.openvla.policy import OpenVLA
+
+    pol = OpenVLA.load(ovla_ckpt, device="cuda", dtype="bfloat16", decode=decode)
+    fe = pol.frontend()
+    with ActivationCapture(pol.decoder_layers(), "all") as cap:
+        got, ref = [], []
+        batches = [_rows(seed, 224) for seed in (20, 21, 22)]
+        for images, instrs in batches:        # back to back through the staging buffer
+            got.append(pol.act_tokens_encoded([fe.encode_fn(images[i], instrs[i], None) for i in range(B)], cap))
+        for images, instrs in batches:
+            ref.append(pol.act_tokens_envs(images, instrs, cap))
+    assert len(pol._pinned) == 1
+    for (tg, ag), (tr, ar) in zip(got, ref):
+        np.testing.assert_array_equal(tg, tr)
+        np.testing.assert_array_equal(ag, ar)
+    assert not np.array_equal(got[0][1], got[1][1])
