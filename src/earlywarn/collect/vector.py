@@ -9,11 +9,13 @@ their observations as one batch per step (``rollout.envs: N``; issue 16).
       img   = frontend.prepare(obs[...])  (+ shift)      take one message from every live worker:
       state = frontend.state_from_obs(obs)                 "ready"/"episode" → hand out the next
       [row = frontend.encode(img, instr, state)]             reset of the shard (or "stop")
-      RemotePolicy.act(img, instr, state) ── pipe ──►
-                                                           "act" / "act_batch" → a request
-      ◄── (action, captured row) ─────────────────────   policy.act_envs(all "act" rows, capture)
-      capture.collect(out=acts[t])  (the row sent)        policy.act_envs(all "act_batch" rows)
-      env.step(action), world state, records             send each worker its rows back
+      RemotePolicy.act(img, instr, state):                 "act" / "act_batch" → a request
+        row's arrays → w's request segment (shm)
+        small message ── pipe ──────────────────►       policy.act_envs(all "act" rows, capture)
+      ◄── action ── pipe; captured row: reply block[w]    policy.act_envs(all "act_batch" rows)
+      capture.collect(out=acts[t])  (the row sent)        rows → reply block, actions → pipes
+      env.step(action), world state, records
+    [sink(reset, EpisodeResult): its files written here]
     → ("episode", reset, EpisodeResult)
 
 Each worker runs the serial path's own :func:`earlywarn.collect.rollout.run_episode` unchanged;
@@ -26,13 +28,26 @@ capture split back per row. The images and states are made in the workers
 + processor), the model inputs too (decoded by :meth:`Policy.act_encoded`), so the per-env CPU
 work is spread over the worker processes and the policy process only decodes.
 
+Between batches the pipes carry small messages only: a request's arrays of at least
+:data:`SHM_MIN_BYTES` travel through the worker's request segment (shared memory the policy
+process makes after the worker's first request, which travels pickled), the captured rows
+through one reply block (row ``w`` for worker ``w``); a ``sink`` (``run_shard``:
+:class:`earlywarn.collect.job.EpisodeSink`) writes each finished episode in its worker, so its
+activations never cross a pipe. Workers start with :data:`WORKER_THREAD_VARS` at 1 (N workers
+each with a BLAS pool as wide as the machine made the wait between batches grow ~45 ms per
+environment on a 16-core H100 box, ``benchmarks/results/vector_decode.md``).
+:attr:`VectorRollout.stats` ``.profile`` times every part of that path per batch.
+
 Determinism. A round takes exactly one request from every live worker, in worker order, and
 the next reset of the shard goes to whichever worker asks first in that order; so which rows
 share a batch is a function of the episodes themselves (their lengths), never of timing. For a
 fixed N two runs give identical tokens, actions and shard bytes. Batching may change float bits
-of the activations against the serial path (a row's matmul runs in a batch of B rows), so N is
-part of the shard's config subset and fingerprint (:func:`earlywarn.collect.job.shard_config`)
-whenever it is not 1. A resumed shard (``results/rollouts/.partial``) batches its remaining
+of the activations against the serial path (a row's matmul runs in a batch of B rows), and in
+bf16 on a GPU near-tied greedy tokens too (5 of 8 rows kept their single-row tokens in a batch
+of 8 on an H100), so N is part of the shard's config subset and fingerprint
+(:func:`earlywarn.collect.job.shard_config`) whenever it is not 1, and the offline
+:class:`~earlywarn.traces.traceset.TraceSet` refuses shards of different N. A resumed shard
+(``results/rollouts/.partial``) batches its remaining
 episodes differently from an uninterrupted run, so with N > 1 its activations may differ in
 float rounding from an uninterrupted run's (the serial path, N = 1, stays byte-identical).
 
