@@ -165,7 +165,9 @@ def test_a_task_only_study_is_won_by_the_task_rate(task_only):
         assert abs(w["auroc"] - 0.5) < 1e-9, w["auroc"]                          # within a task: nothing
     p = paired[(paired["shift"] == "occlusion") & (paired["baseline"] == "taskrate")]
     assert set(p["monitor"]) == set(ACTIVATION), set(p["monitor"])              # the baseline is there
-    for _, r in p[p["variant"].isin(["failed", "early", "tm1.00", "wtm1.00"])].iterrows():
+    # compared at the same step (the task rate is constant in time, so in step AUROC any score
+    # rising with t, e.g. the MLP's running max of noise, beats it: the clocks' trap, not the task's)
+    for _, r in p[p["variant"].isin(["early", "tm0.50", "tm1.00", "wtm1.00"])].iterrows():
         assert not r["delta_lo"] > 0, (r["monitor"], r["variant"], r["delta"], r["delta_lo"])
     a = _added(added, "wtm1.00")
     assert not (a["delta_lo"] > 0).any(), a[["delta", "delta_lo"]]

@@ -88,7 +88,7 @@ PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
 # one Snakemake benchmark TSV per job, logs/benchmark/<rule>/<job>.tsv (wall s, CPU s, max RSS);
 # `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
 BENCHMARKS = f"{LOGS}/benchmark"
-STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "splits": SPLIT, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
+STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "splits": SPLIT, "scores": SCORES, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
                "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "added": ADDED, "added_paired": ADDED_PAIRED, "strength": STRENGTH, "online": ONLINE, "conformal": CONFORMAL,
                "conformal_traces": CONFORMAL_TRACES}
 

@@ -146,7 +146,8 @@ def tab_external(boot: Mapping[str, pd.DataFrame], paired: Mapping[str, pd.DataF
             if len(m):
                 mdd.append(f"{p} {m['mdd80'].min():.2f}--{m['mdd80'].max():.2f}")
     cap = (f"{title}: released rollouts ({n_eps} episodes, {n_fail} failed, {n_tasks} tasks) through this project's "
-           f"evaluation. Seen: per seed, per task and outcome 70\\,\\% fit / 15\\,\\% calibrate / 15\\,\\% evaluate; "
+           f"evaluation, held out (every number on a split's evaluate episodes, never those it was fitted or calibrated "
+           f"on). Seen: per seed, per task and outcome 70\\,\\% fit / 15\\,\\% calibrate / 15\\,\\% evaluate; "
            f"unseen: {splits.get('unseen', {}).get('heldout_tasks', '--')} tasks held out per seed{held}, evaluated whole, "
            f"the other tasks' episodes 70\\,\\% fit / 30\\,\\% calibrate. Every number is the mean over seeds "
            f"{', '.join(map(str, seeds))}. Early ROC-AUC: ActProbe's (each episode's maximum score over steps "

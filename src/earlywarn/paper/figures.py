@@ -142,6 +142,12 @@ def layer_figure(metrics: pd.DataFrame, layers: Sequence[int], shift: str, K: in
                 clock_name = plain_name("taskclock")
                 ax.axhline(v, color="#7a7a7a", lw=1.1, zorder=1, label=f"{clock_name}, {_proto(boot_protocol)}")
                 bounds += [np.array([v])]
+        own = m[(m["monitor"] == "taskclock") & (m["layer"] == -1)]
+        if len(own) and np.isfinite(own[metric].iloc[0]):     # the prior of the filled points' own protocol
+            v = float(own[metric].iloc[0])
+            ax.axhline(v, ls="-.", color="#7a7a7a", lw=1.1, zorder=1,
+                       label=f"{plain_name('taskclock')}, {_proto(protocol)}")
+            bounds += [np.array([v])]
         allv = np.concatenate(bounds)
         if len(dis) and np.isfinite(dis[metric].iloc[0]):
             v = float(dis[metric].iloc[0])
@@ -458,3 +464,112 @@ def strength_figure(strength: pd.DataFrame, columns: Sequence[str], shift: str, 
         ax.grid(axis="y", color="#e6e6e6", lw=0.8)
     _save(fig, outputs)
     plt.close(fig)
+
+
+#: the monitors of the aligned-score figure: the policy's own (deepest layer), then the clocks
+ALIGNED_CLOCKS = ("stepindex", "taskclock", "taskrate")
+
+
+@_styled(**{"font.size": 8})
+def aligned_figure(scores: pd.DataFrame, columns: Sequence[tuple[str, int, str]], shift: str,
+                   outputs: Sequence[str], span: int = 100) -> list[str]:
+    """The mean score against τ − t over the failed evaluate episodes of ``shift``, aligned at
+    their failure (t − τ from −``span`` to 0), one panel per (monitor, layer, column) of
+    ``columns``; beside it, dashed, the successful episodes' mean score at the same t (for each
+    failed episode and offset, the successes' mean at its t; then averaged like the failed
+    curve), so a curve that rises only with t rises in both. Shaded: ± one standard error over the
+    failed episodes. Returns the panel titles drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ev = scores[(scores["partition"] == "evaluate") & (scores["shift"] == shift)]
+    ok = ev[ev["success"].astype(bool)]
+    fail = ev[~ev["success"].astype(bool) & pd.to_numeric(ev["tau"], errors="coerce").notna()]
+    x = (fail["t"].to_numpy(float) - fail["tau"].to_numpy(float))
+    fail = fail[(x >= -span) & (x <= 0)].assign(x=x[(x >= -span) & (x <= 0)].astype(int))
+    drawn = [c for c in columns if c[2] in ev.columns and np.isfinite(ev[c[2]].to_numpy(float)).any()]
+    n = max(len(drawn), 1)
+    ncol = min(4, n)
+    nrow = int(np.ceil(n / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(2.6 * ncol, 2.2 * nrow + 0.5), constrained_layout=True,
+                             squeeze=False)
+    titles = []
+    for ax, (kind, layer, col) in zip(axes.ravel(), drawn):
+        cls = MONITORS.get(kind)
+        color = cls.color if cls is not None else DISAGREEMENT_COLOR
+        per = fail.groupby(["x", "episode_id"])[col].mean().groupby("x")
+        mean, se, cnt = per.mean(), per.sem(), per.count()
+        keep = cnt >= 3
+        xs = mean.index.to_numpy()[keep.to_numpy()]
+        ax.plot(xs, mean[keep], "-", lw=1.4, color=color, label="failed, aligned at τ")
+        band = se[keep].fillna(0).to_numpy()
+        ax.fill_between(xs, mean[keep] - band, mean[keep] + band, color=color, alpha=0.15, lw=0)
+        succ_at_t = ok.groupby("t")[col].mean()
+        ref = fail.assign(ref=fail["t"].map(succ_at_t)).groupby(["x", "episode_id"])["ref"].mean().groupby("x").mean()
+        ref = ref.reindex(mean.index)[keep]
+        ax.plot(xs, ref, "--", lw=1.1, color="#777777", label="successes at the same t")
+        ax.axvline(0, ls=":", lw=0.9, color="#999999")
+        title = plain_name(kind) + (f" (L{layer})" if layer >= 0 else "")
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("t − τ (steps)", fontsize=7.5)
+        ax.grid(axis="y", color="#eeeeee", lw=0.8)
+        titles.append(title)
+    for ax in axes.ravel()[len(drawn):]:
+        ax.axis("off")
+    if drawn:
+        h, lab = axes.ravel()[0].get_legend_handles_labels()
+        fig.legend(h, lab, loc="outside lower center", ncol=2, frameon=False, fontsize=7)
+    else:
+        axes[0][0].text(0.5, 0.5, "no failed episode with a failure time", ha="center", va="center",
+                        transform=axes[0][0].transAxes, fontsize=8, color="#777777")
+    fig.suptitle(f"Mean score before the failure, held-out failed {shift} episodes "
+                 f"({fail['episode_id'].nunique()}) against the successes at the same step", fontsize=9)
+    _save(fig, outputs)
+    plt.close(fig)
+    return titles
+
+
+@_styled(**{"font.size": 8})
+def paired_forest(paired: pd.DataFrame, shift: str, variants: Sequence[tuple[str, str]],
+                  outputs: Sequence[str]) -> int:
+    """A forest plot of the paired differences (``tab_paired``): one row per (monitor, layer,
+    baseline), one panel per variant, the point and its interval, the 0 line; an interval above
+    0 drawn dark (the monitor beats the baseline), the others grey. Returns the rows drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    p = paired[paired["shift"] == shift]
+    keys = list(dict.fromkeys(zip(p["monitor"], p["layer"], p["baseline"])))
+    fig, axes = plt.subplots(1, len(variants), figsize=(2.3 * len(variants) + 2.2, 0.22 * len(keys) + 1.2),
+                             sharey=True, constrained_layout=True, squeeze=False)
+    y = np.arange(len(keys))[::-1]
+    for ax, (variant, title) in zip(axes[0], variants):
+        q = p[p["variant"] == variant].set_index(["monitor", "layer", "baseline"])
+        for yi, k in zip(y, keys):
+            if k not in q.index:
+                continue
+            r = q.loc[k]
+            d, lo, hi = (float(r[c]) for c in ("delta", "delta_lo", "delta_hi"))
+            if not np.isfinite(d):
+                continue
+            above = np.isfinite(lo) and lo > 0
+            color = "#b5172e" if above else "#8a8a8a"
+            if np.isfinite(lo) and np.isfinite(hi):
+                ax.plot([lo, hi], [yi, yi], "-", lw=1.4, color=color)
+            ax.plot([d], [yi], "o", ms=3.5, color=color)
+        ax.axvline(0, color="#333333", lw=0.9)
+        ax.set_title(title.replace("$q{=}", "q=").replace("$", ""), fontsize=8)
+        ax.set_xlabel("Δ = monitor − baseline", fontsize=7.5)
+        ax.grid(axis="x", color="#eeeeee", lw=0.8)
+    labels = [f"{plain_name(m)}{f' (L{l})' if l >= 0 else ''} − {plain_name(b)}" for m, l, b in keys]
+    axes[0][0].set_yticks(y)
+    axes[0][0].set_yticklabels(labels, fontsize=6.5)
+    fig.suptitle(f"Paired differences on shared bootstrap draws, held out, {shift} (red: interval above 0)",
+                 fontsize=9)
+    _save(fig, outputs)
+    plt.close(fig)
+    return len(keys)

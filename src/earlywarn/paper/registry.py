@@ -230,7 +230,7 @@ def _layer_performance(ctx: Context) -> str:
     m, labels = ctx.frame("metrics"), ctx.frame("labels")
     ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec()["evaluate"], [ctx.fit_shift])
     return tables.tab_layer_performance(m, ctx.layers(m), ctx.fit_shift, ctx.K, ctx.protocol(), shifts=ctx.shifts,
-                                        cosines=ctx.offset_cosines())
+                                        cosines=ctx.offset_cosines(), spec=ctx.spec())
 
 
 def _layer_performance_heldout(ctx: Context) -> str:
@@ -238,9 +238,8 @@ def _layer_performance_heldout(ctx: Context) -> str:
     spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
     ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
     cap = (f"Held-out ranking on failed {tables.shift_label(ctx.shifts, ctx.fit_shift).lower()} "
-           f"episodes: fit on collection {spec['fit']}, threshold calibration on {spec['calibrate']}, "
-           f"evaluation on {spec['evaluate']} (disjoint resets and seeds; $K={ctx.K}$). Brackets: "
-           f"{100 * b['level']:.0f}\\% episode-bootstrap intervals ({b['draws']} draws).")
+           f"episodes ($K={ctx.K}$). {tables.split_note('heldout', spec)} "
+           f"{tables.interval_note(b['level'], b['draws'], b['resample'])}")
     cap += tables.offset_note(ctx.offset_cosines(), ctx.layers(boot), ctx.fit_shift, ctx.shifts)
     return tables.tab_layer_performance(None, ctx.layers(boot), ctx.fit_shift, ctx.K, "heldout", boot=boot,
                                         label="tab:layer_performance_heldout", caption=cap, shifts=ctx.shifts)
@@ -253,7 +252,8 @@ def _transfer(ctx: Context) -> str:
     for s in [ctx.fit_shift] + others:
         ctx.sources[tables.shift_label(ctx.shifts, s)] = tables.shards_of(labels, spec["evaluate"], [s])
     return tables.tab_transfer(m, ctx.transfer_layer(ctx.layers(m)), ctx.fit_shift, others, ctx.K, ctx.shifts,
-                               evaluate=f"{spec['evaluate']} ({ctx.protocol('sweep').replace('_', '-')})")
+                               evaluate=f"{spec['evaluate']} ({ctx.protocol('sweep').replace('_', '-')})",
+                               protocol=ctx.protocol("sweep"), spec=spec)
 
 
 def _clean_warning(ctx: Context) -> str:
@@ -275,8 +275,12 @@ def _warnings_writer(kind: str):
         if len(online):
             for resp, g in online[online["monitor"] == kind].groupby("response"):
                 ctx.sources[resp] = sorted({p for ps in g["shards"] for p in ps})
+        r = ctx.cfg.get("responses") or {}
+        live = (f"held out: live rollouts of their own scenes and seeds, the monitors of protocol "
+                f"{r['protocol'].replace('_', '-')}" if r.get("collections") else "")
         return tables.tab_warnings(kind, m, ctx.frame("warnings"), ctx.layers(m), ctx.fit_shift, ctx.K,
-                                   ctx.cfg["warnings"]["window_factor"], online, ctx.shifts)
+                                   ctx.cfg["warnings"]["window_factor"], online, ctx.shifts, ctx.protocol(),
+                                   ctx.spec(), live)
     return write
 
 
@@ -285,7 +289,8 @@ def _k_sweep(ctx: Context) -> str:
     proto = ctx.protocol("sweep")
     ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec("sweep")["evaluate"], [ctx.fit_shift])
     layers = ctx.layers(next(iter(by_k.values())))
-    return tables.tab_k_sweep(by_k, ctx.transfer_layer(layers), ctx.fit_shift, proto, ctx.K, ctx.shifts)
+    return tables.tab_k_sweep(by_k, ctx.transfer_layer(layers), ctx.fit_shift, proto, ctx.K, ctx.shifts,
+                              ctx.spec("sweep"))
 
 
 def _baselines(ctx: Context) -> str:
@@ -298,7 +303,7 @@ def _baselines(ctx: Context) -> str:
     running = [MONITORS[k].name for k in MONITORS if k == "safemlp" and
                (ctx.cfg.get("baselines") or {}).get("mlp", {}).get("running", "max") == "max"]
     return tables.tab_baselines(boot, layers, ctx.fit_shift, ctx.K, spec, b["level"], b["draws"], ctx.shifts,
-                                running_max=running)
+                                running_max=running, resample=b["resample"])
 
 
 def _paired(ctx: Context) -> str:
@@ -313,7 +318,8 @@ def _time_matched(ctx: Context) -> str:
     spec, b = ctx.spec("heldout"), ctx.cfg["bootstrap"]
     ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
     layer = ctx.transfer_layer(ctx.layers(boot))
-    return tables.tab_time_matched(boot, layer, ctx.fit_shift, spec, b["level"], b["draws"], ctx.shifts)
+    return tables.tab_time_matched(boot, layer, ctx.fit_shift, spec, b["level"], b["draws"], ctx.shifts,
+                                   b["resample"])
 
 
 def _time_matched_figure(ctx: Context) -> None:
@@ -474,6 +480,32 @@ def _added_value(ctx: Context) -> str:
                            tables.shift_label(ctx.shifts, ctx.fit_shift).lower())
 
 
+def _aligned_figure(ctx: Context) -> None:
+    from earlywarn.analysis.evaluate import monitor_columns
+    from earlywarn.paper.figures import ALIGNED_CLOCKS, aligned_figure
+
+    scores, labels = ctx.frame("scores"), ctx.frame("labels")
+    ctx.sources["all rows"] = tables.shards_of(labels, ctx.spec("heldout")["evaluate"], [ctx.fit_shift])
+    cols = monitor_columns(scores)
+    deepest = max((l for k, l, _ in cols if l >= 0), default=-1)
+    pick = [c for c in cols if c[0] in MONITORS and MONITORS[c[0]].role in ("activations", "learned")
+            and c[1] == deepest] + [c for k in ALIGNED_CLOCKS for c in cols if c[0] == k]
+    aligned_figure(scores, pick, tables.shift_label(ctx.shifts, ctx.fit_shift).lower(), ctx.outputs)
+
+
+def _paired_figure(ctx: Context) -> None:
+    from earlywarn.paper.figures import paired_forest
+
+    ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), ctx.spec("heldout")["evaluate"], [ctx.fit_shift])
+    paired_forest(ctx.frame("paired"), ctx.fit_shift, tables.PAIRED_VARIANTS, ctx.outputs)
+
+
+register_output("fig_aligned", _aligned_figure,
+                {"scores": Input("scores", "heldout"), "labels": Input("labels", "heldout")},
+                exts=("pdf", "png"), when=HELDOUT)
+register_output("fig_paired", _paired_figure,
+                {"paired": Input("paired", "heldout"), "labels": Input("labels", "heldout")},
+                keys=("bootstrap",), exts=("pdf", "png"), when=HELDOUT)
 register_output("tab_added_value", _added_value,
                 {"added": Input("added", "heldout"), "added_paired": Input("added_paired", "heldout"),
                  "labels": Input("labels", "heldout")},

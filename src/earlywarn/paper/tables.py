@@ -29,6 +29,39 @@ from earlywarn.paper.latex import finite, first_fold, fmt, interval, main_fold, 
 #: above this many layers, layer tables put layers in rows instead of columns
 MAX_LAYER_COLUMNS = 6
 DISAGREEMENT = "disagreement"
+#: what every caption names (a test reads them all): the fit / evaluation split, and the interval
+SPLIT_WORDS = ("In-sample", "Held out", "No monitor is fitted")
+INTERVAL_WORDS = ("bootstrap intervals", "No intervals")
+
+
+def split_note(protocol: str, spec: Mapping[str, str] | None) -> str:
+    """The caption sentence naming where the monitors were fitted and evaluated: in-sample
+    (matched resets: the same episodes) or held out (and how)."""
+    if not spec:
+        return f"Protocol {protocol.replace('_', '-')}."
+    if protocol == "matched_reset" or spec["fit"] == spec["evaluate"] and protocol not in ("seen", "unseen"):
+        return (f"In-sample: fitted and evaluated on the same episodes of collection {spec['evaluate']} (matched "
+                "resets), not a held-out estimate.")
+    if protocol == "task_holdout":
+        return (f"Held out by task: each task's episodes of {spec['evaluate']} scored by monitors fitted on the "
+                f"other tasks of {spec['fit']}.")
+    if protocol in ("seen", "unseen"):
+        return f"Held out: the {protocol}-task protocol's evaluate split of {spec['evaluate']}."
+    return (f"Held out: fitted on {spec['fit']}, calibrated on the clean episodes of {spec['calibrate']}, evaluated on "
+            f"{spec['evaluate']} (disjoint seeds and scenes).")
+
+
+def interval_note(level: float, draws: int, resample: str) -> str:
+    """The caption sentence naming the interval: its level, draws and what a draw resamples."""
+    from earlywarn.analysis.bootstrap import BESIDE, RESAMPLE_WORDS
+
+    alt = BESIDE.get(resample)
+    return (f"Brackets: {100 * level:.0f}\\,\\% bootstrap intervals ({draws} draws; "
+            f"{RESAMPLE_WORDS.get(resample, resample)}" + (f"; the {alt}-resampled interval is in the data files"
+                                                           if alt else "") + ").")
+
+
+NO_INTERVALS = "No intervals: point estimates."
 
 
 def shift_label(shifts: Mapping[str, str] | None, name: str) -> str:
@@ -134,7 +167,8 @@ def tab_success(events: pd.DataFrame, collections: Sequence[str], sources: dict,
     note = (" Scenes: LIBERO benchmark init states, or fresh placements drawn by LIBERO's sampler from those "
             "placement seeds (no demonstration used them).") if fresh else " Scenes: LIBERO benchmark init states."
     return table(f"Task success per collection and condition ({n_tasks} LIBERO-10 tasks; "
-                 "each collection has its own seed and reset range)." + note + audit_note(audit), "tab:success",
+                 "each collection has its own seed and reset range)." + note + audit_note(audit)
+                 + " No monitor is fitted here (counts of the rollouts themselves); no intervals.", "tab:success",
                  "@{}llllcc@{}", body)
 
 
@@ -220,7 +254,8 @@ def tab_detectors(events: pd.DataFrame, params, tau: str, sources: dict,
            f"lies within 5 steps of the earliest step its detector can fire (a timeout counted by its onset; "
            f"with labels.tau = confirm, whose timeouts are confirmed at the last step, aside). Reviewed: episodes a "
            f"person looked at; precision: share of the reviewed failed episodes whose failure event was right; "
-           f"$|\\Delta\\tau|$: median distance (steps) between the detected onset and the one the reviewer saw.")
+           f"$|\\Delta\\tau|$: median distance (steps) between the detected onset and the one the reviewer saw."
+           " No monitor is fitted here (the label stage's detectors); no intervals.")
     if not audit_file:
         cap += " No audit file: nothing reviewed."
     else:
@@ -265,7 +300,8 @@ def offset_note(cosines: Mapping[int, float] | None, layers: Sequence[int], shif
 def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], shift: str, K: int,
                           protocol: str, caption: str | None = None, boot: pd.DataFrame | None = None,
                           label: str = "tab:layer_performance",
-                          shifts: Mapping[str, str] | None = None, cosines: Mapping[int, float] | None = None) -> str:
+                          shifts: Mapping[str, str] | None = None, cosines: Mapping[int, float] | None = None,
+                          spec: Mapping[str, str] | None = None) -> str:
     """AUROC/AUPRC per monitor and layer on failed episodes of ``shift`` (main variant).
     With ``boot`` (bootstrap table) each entry carries its 95% interval; ``cosines`` ({layer:
     cosine of the mean direction with the shift-vs-clean offset}) adds a caption sentence."""
@@ -299,7 +335,8 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
     if caption is None:
         caption = (f"Ranking over steps from failed {shift_label(shifts, shift).lower()} episodes "
                    f"(protocol {protocol.replace('_', '-')}; one horizon $K={K}$ for fitting and evaluation; "
-                   f"{n_fail if n_fail is not None else '--'} failed episodes). Prevalence is AUPRC's chance level.")
+                   f"{n_fail if n_fail is not None else '--'} failed episodes). {split_note(protocol, spec)} "
+                   f"Prevalence is AUPRC's chance level. {NO_INTERVALS}")
     if clocks:
         caption += (" The clocks (" + ", ".join(MONITORS[k].name for k in clocks) + ") read no observation: a "
                     "monitor that does not beat them ranks by when failures happen, not by what it sees.")
@@ -342,7 +379,8 @@ def tab_layer_performance(metrics: pd.DataFrame | None, layers: Sequence[int], s
 
 
 def tab_transfer(metrics: pd.DataFrame, layer: int, fit_shift: str, others: Sequence[str], K: int,
-                 shifts: Mapping[str, str] | None = None, evaluate: str | None = None) -> str:
+                 shifts: Mapping[str, str] | None = None, evaluate: str | None = None, protocol: str = "",
+                 spec: Mapping[str, str] | None = None) -> str:
     """Fit-shift and transfer-shift AUROC/AUPRC of the ``layer`` monitors, failed episodes
     (main) and with successful episodes added (second variant)."""
     fold = main_fold(metrics)
@@ -360,8 +398,8 @@ def tab_transfer(metrics: pd.DataFrame, layer: int, fit_shift: str, others: Sequ
             body.append(f"{name} & {prev} & {cells} \\\\")
     cap = (f"Transfer of the layer-{layer} monitors fitted on {shift_label(shifts, fit_shift).lower()} "
            f"to other shifts without refitting ($K={K}$){', evaluated on ' + evaluate if evaluate else ''}, beside "
-           "the clocks fitted on the same episodes. A dash marks an undefined metric "
-           "(no failed episode, or only one class).")
+           "the clocks fitted on the same episodes. " + (split_note(protocol, spec) + " " if spec else "")
+           + "A dash marks an undefined metric (no failed episode, or only one class). " + NO_INTERVALS)
     return table(cap, "tab:transfer", "@{}l" + "c" * (ncol - 1) + "@{}", body, size="\\footnotesize",
                  tabcolsep="2.6pt")
 
@@ -402,8 +440,11 @@ def tab_clean_warning(warnings: pd.DataFrame, layers: Sequence[int], protocol: s
             body.append(f"No-op L{l} & " + " & ".join(cells) + " \\\\")
     same = "the threshold uses these same rollouts, so the values are calibration checks" if protocol == "matched_reset" \
         else "the threshold uses these calibration rollouts"
+    where = ("In-sample: the monitors were fitted, and the threshold calibrated, on the same collection's episodes"
+             if protocol == "matched_reset" else "Held out: the monitors were fitted on another collection")
     cap = ("Warnings replayed on clean calibration rollouts. ``Onsets/ep'' counts warning onsets per episode; "
-           f"``Active'' gives the percentage of warned steps; {same}.")
+           f"``Active'' gives the percentage of warned steps; {same}. {where} (protocol "
+           f"{protocol.replace('_', '-')}). {NO_INTERVALS}")
     if live_layers:
         cap += (" No-op rows: clean rollouts that ran the controller live with the no-op response (zero arm "
                 "motion, gripper unchanged) on scenes and seeds of their own; a dash: that monitor did not run live.")
@@ -413,8 +454,10 @@ def tab_clean_warning(warnings: pd.DataFrame, layers: Sequence[int], protocol: s
 
 def tab_warnings(kind: str, metrics: pd.DataFrame, warnings: pd.DataFrame, layers: Sequence[int],
                  shift: str, K: int, window_factor: float, online: pd.DataFrame | None = None,
-                 shifts: Mapping[str, str] | None = None) -> str:
-    """Response-policy grid of one monitor kind.
+                 shifts: Mapping[str, str] | None = None, protocol: str = "matched_reset",
+                 spec: Mapping[str, str] | None = None, live: str = "") -> str:
+    """Response-policy grid of one monitor kind. ``protocol``/``spec``: where the Baseline and
+    Replay rows' monitors were fitted and evaluated; ``live``: where the online rows ran.
 
     ``online``: the ``online`` stage's table (rows per response, monitor, layer); responses or
     layers without a row print ``--``.
@@ -452,12 +495,14 @@ def tab_warnings(kind: str, metrics: pd.DataFrame, warnings: pd.DataFrame, layer
            f"ranking on failed episodes. Replay: the controller replayed offline on the same rollouts. Lead time: mean "
            f"$\\tau-t$ of the first onset inside $[\\tau-{W:g},\\tau]$ over detected failed episodes (``Detected''); "
            f"onsets outside that window are false alarms (``False/ep''). No-op/Abort/Hold-last rows need online "
-           f"rollouts; a dash marks a missing value. $^\\dagger$Abort metrics are descriptive only.")
+           f"rollouts; a dash marks a missing value. $^\\dagger$Abort metrics are descriptive only. Baseline and "
+           f"Replay rows: {split_note(protocol, spec)} Online rows: "
+           + (live or "held out: live rollouts on scenes and seeds of their own") + f". {NO_INTERVALS}")
     return table(cap, f"tab:{kind}_warnings", "@{}llcccccc@{}", body, size="\\scriptsize", tabcolsep="3.2pt")
 
 
 def tab_k_sweep(metrics_by_k: Mapping[int, pd.DataFrame], layer: int, shift: str, protocol: str,
-                main_k: int, shifts: Mapping[str, str] | None = None) -> str:
+                main_k: int, shifts: Mapping[str, str] | None = None, spec: Mapping[str, str] | None = None) -> str:
     """Sensitivity to the horizon: one row per K (fit and evaluation both at that K), the
     ``layer`` monitors and action disagreement on failed ``shift`` episodes."""
     kinds = kinds_in(next(iter(metrics_by_k.values()))) if metrics_by_k else []
@@ -474,14 +519,15 @@ def tab_k_sweep(metrics_by_k: Mapping[int, pd.DataFrame], layer: int, shift: str
         body.append(f"{name} & {prev} & {cells} \\\\")
     cap = (f"Sensitivity to the horizon $K$ (protocol {protocol.replace('_', '-')}; layer {layer}; failed "
            f"{shift_label(shifts, shift).lower()} episodes). Each row labels, fits and evaluates with the same $K$; "
-           f"bold: the study's fixed $K={main_k}$. Prevalence is AUPRC's chance level.")
+           f"bold: the study's fixed $K={main_k}$. Prevalence is AUPRC's chance level. "
+           + (split_note(protocol, spec) + " " if spec else "") + NO_INTERVALS)
     return table(cap, "tab:k_sweep", "@{}l" + "c" * (1 + 2 * len(titles)) + "@{}", body, size="\\footnotesize",
                  tabcolsep="2.6pt")
 
 
 def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int, spec: Mapping[str, str],
                   level: float, draws: int, shifts: Mapping[str, str] | None = None,
-                  running_max: Sequence[str] = ()) -> str:
+                  running_max: Sequence[str] = (), resample: str = "stratified") -> str:
     """Every monitor and baseline held out, on ``shift`` episodes: step-level AUROC and AUPRC
     (labelled steps of failed episodes, the main variant) and the time-matched ROC-AUC at q = 0.25
     (early) and q = 1 (failed and successful episodes scored at the same step), each with its
@@ -522,8 +568,8 @@ def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int,
     first = row(src, shift=shift, variant="failed")
     ep = row(src, shift=shift, variant="tm1.00")
     n_fail, n_eps = val(first, "n_episodes"), val(ep, "n_episodes")
-    cap = (f"Every monitor and baseline held out on {shift_label(shifts, shift).lower()} episodes: fit on collection "
-           f"{spec['fit']}, evaluation on {spec['evaluate']} (disjoint resets and seeds; $K={K}$). AUROC and "
+    cap = (f"Every monitor and baseline held out on {shift_label(shifts, shift).lower()} episodes ($K={K}$). "
+           f"{split_note('heldout', spec)} AUROC and "
            f"AUPRC rank the labelled steps of the {n_fail if n_fail is not None else '--'} failed episodes; the "
            f"time-matched ROC-AUC ranks all {n_eps if n_eps is not None else '--'} episodes (failed vs successful), "
            "each scored by its running maximum up to $t_q = \\mathrm{round}((T_{\\min}-1)\\,q)$ (early: $q = 0.25$; "
@@ -533,8 +579,7 @@ def tab_baselines(boot: pd.DataFrame, layers: Sequence[int], shift: str, K: int,
     if running_max:
         cap += (f" {', '.join(running_max)} {'is' if len(running_max) == 1 else 'are'} scored max-so-far, which "
                 "can only rise within an episode and so favours late steps in step-level AUROC.")
-    cap += (" Brackets: "
-           f"{100 * level:.0f}\\% bootstrap intervals ({draws} draws, tasks then episodes); a dash marks an undefined value.")
+    cap += " " + interval_note(level, draws, resample) + " A dash marks an undefined value."
     return table(cap, "tab:baselines", "@{}lllcccc@{}", body, size="\\scriptsize", tabcolsep="2.5pt")
 
 
@@ -600,8 +645,11 @@ def tab_conformal(conformal: pd.DataFrame, layer: int, fit_shift: str, K: int, s
            "first warning onset); TNR: successful episodes never flagged; bACC: their mean; Det.: mean $t_1/\\tau$ "
            "over detected episodes. Clean TNR: the band on the clean evaluation episodes, at least $1-\\alpha$ for "
            "successes exchangeable with the calibration ones. Hide-and-Seek reports bACC 0.852 (seen) and 0.834 "
-           "(unseen tasks) for OpenVLA on LIBERO-10, another policy. Every $\\alpha$ of conformal.alphas is in "
-           "results/conformal/.")
+           "(unseen tasks) for OpenVLA on LIBERO-10, another policy, counting a flag anywhere in the rollout and "
+           "dividing the detection time by the rollout length (EVALUATION's counting; here, where only the steps "
+           "before the failure are scored, it gives the same TPR: tpr\\_any, det\\_time\\_len in the data files). "
+           "Held out: fit, calibration and evaluation collections are disjoint. " + NO_INTERVALS + " Every $\\alpha$ "
+           "of conformal.alphas is in results/conformal/.")
     return table(cap, "tab:conformal", "@{}l" + "c" * 10 + "@{}", body, size="\\scriptsize", tabcolsep="2.2pt")
 
 
@@ -610,7 +658,7 @@ def tab_conformal(conformal: pd.DataFrame, layer: int, fit_shift: str, K: int, s
 # ---------------------------------------------------------------------------------------------
 #: the variants the clock-controlled tables show: the step-level AUROC and the time-matched ones
 PAIRED_VARIANTS = (("failed", "Step AUROC"), ("early", "Early ROC-AUC"), ("tm0.50", "ROC-AUC $q{=}0.5$"),
-                   ("tm1.00", "ROC-AUC $q{=}1$"))
+                   ("tm1.00", "ROC-AUC $q{=}1$"), ("wtm1.00", "Within-task $q{=}1$"))
 
 
 def _name(kind: str) -> str:
@@ -618,13 +666,15 @@ def _name(kind: str) -> str:
 
 
 def delta_cell(r) -> str:
-    """``Δ [lo, hi] (p)`` of a paired-difference row, ``--`` when undefined; bold when the
-    interval excludes 0 on the monitor's side."""
+    """``Δ [lo, hi] (p; MDD)`` of a paired-difference row, ``--`` when undefined; bold when the
+    interval excludes 0 on the monitor's side. MDD: the minimum detectable difference at 80 %
+    power from Δ's standard error (``mdd80``)."""
     if r is None or not finite(r.get("delta")):
         return "--"
     txt = f"{float(r['delta']):+.3f} [{fmt(r['delta_lo'])}, {fmt(r['delta_hi'])}]"
     p = r.get("p_one_sided")
-    txt += f" ({'$<$0.001' if finite(p) and float(p) < 0.001 else fmt(p, 3)})"
+    mdd = f"; {fmt(r.get('mdd80'), 2)}" if finite(r.get("mdd80")) else ""
+    txt += f" ({'$<$0.001' if finite(p) and float(p) < 0.001 else fmt(p, 3)}{mdd})"
     return f"\\textbf{{{txt}}}" if finite(r.get("delta_lo")) and float(r["delta_lo"]) > 0 else txt
 
 
@@ -652,15 +702,16 @@ def tab_paired(paired: pd.DataFrame, shift: str, K: int, spec: Mapping[str, str]
     n = p.loc[p["variant"] == "failed", "n_episodes"]
     nep = p.loc[p["variant"] == "tm1.00", "n_episodes"]
     cap = (f"Does a monitor beat a baseline? Paired differences $\\Delta$ = monitor $-$ baseline of each metric, "
-           f"held out on {shift_label(shifts, shift).lower()} episodes (fit on {spec['fit']}, evaluation on "
-           f"{spec['evaluate']}; $K={K}$), with the {100 * level:.0f}\\% interval of $\\Delta$ over {draws} bootstrap "
-           f"draws shared by both ({'tasks, then episodes within them' if resample == 'tasks' else 'episodes'}) and "
-           f"the one-sided $p$ = P($\\Delta \\le 0$) over the draws. Step AUROC: the labelled steps of the "
+           f"held out on {shift_label(shifts, shift).lower()} episodes ($K={K}$). {split_note('heldout', spec)} "
+           f"{interval_note(level, draws, resample)} Each cell: $\\Delta$ [interval] over draws shared by both, "
+           f"(the one-sided $p$ = P($\\Delta \\le 0$) over the draws; the minimum detectable difference at 80\\,\\% "
+           f"power from $\\Delta$'s standard error: where no advantage is shown, any is below about this). Step AUROC: "
+           f"the labelled steps of the "
            f"{int(n.iloc[0]) if len(n) else '--'} failed episodes; early and time-matched ROC-AUC: all "
            f"{int(nep.iloc[0]) if len(nep) else '--'} episodes, each scored by its running maximum up to "
            "$t_q = \\mathrm{round}((T_{\\min} - 1)\\,q)$, $T_{\\min}$ its task's shortest successful fitting episode "
-           "(early: $q = 0.25$). Bold: the interval lies above 0, the monitor beats the baseline; otherwise the "
-           "data do not show it.")
+           "(early: $q = 0.25$); within-task: the same per task, averaged. Bold: the interval lies above 0, the "
+           "monitor beats the baseline; otherwise the data do not show it.")
     return table(cap, "tab:paired", "@{}ll" + "c" * len(PAIRED_VARIANTS) + "@{}", body, size="\\scriptsize",
                  tabcolsep="2.5pt")
 
@@ -677,12 +728,16 @@ def time_matched_kinds(boot: pd.DataFrame, layer: int) -> list[tuple[str, int]]:
 
 
 def tab_time_matched(boot: pd.DataFrame, layer: int, shift: str, spec: Mapping[str, str], level: float,
-                     draws: int, shifts: Mapping[str, str] | None = None) -> str:
+                     draws: int, shifts: Mapping[str, str] | None = None, resample: str = "stratified") -> str:
     """Time-matched, episode-level ROC-AUC of every monitor held out on ``shift``, with intervals:
-    early detection (q = 0.25) and q = 0.5, 0.75, 1 (``fig_time_matched`` draws every q)."""
+    early detection (q = 0.25), q = 0.5 and q = 1 pooled over the tasks, and early and q = 1
+    within each task, averaged (``fig_time_matched`` draws every q)."""
     src = boot[boot["group"] == "episodes"]
-    cols = (("early", "Early ($q{=}0.25$)"), ("tm0.50", "$q{=}0.5$"), ("tm0.80", "$q{=}0.8$"), ("tm1.00", "$q{=}1$"))
-    body = ["Monitor & Reads & " + " & ".join(t for _, t in cols) + " \\\\", "\\midrule"]
+    cols = (("early", "Early ($q{=}0.25$)"), ("tm0.50", "$q{=}0.5$"), ("tm1.00", "$q{=}1$"),
+            ("wearly", "Early"), ("wtm1.00", "$q{=}1$"))
+    body = ["& & \\multicolumn{3}{c}{Pooled over tasks} & \\multicolumn{2}{c}{Within each task} \\\\",
+            "\\cmidrule(lr){3-5} \\cmidrule(lr){6-7}",
+            "Monitor & Reads & " + " & ".join(t for _, t in cols) + " \\\\", "\\midrule"]
     last_role = None
     for kind, l in time_matched_kinds(boot, layer):
         role = MONITORS[kind].role if kind in MONITORS else "trace"
@@ -697,13 +752,18 @@ def tab_time_matched(boot: pd.DataFrame, layer: int, shift: str, spec: Mapping[s
         body.append(f"{_name(kind)} & {reads} & " + " & ".join(cells) + " \\\\")
     r = row(src, shift=shift, variant="tm1.00")
     n, nf = val(r, "n_episodes"), val(r, "n_pos")
-    cap = (f"Time-matched ROC-AUC held out on {shift_label(shifts, shift).lower()} episodes (fit on {spec['fit']}, "
-           f"evaluation on {spec['evaluate']}): all {n if n is not None else '--'} episodes, failed "
+    w = row(src, shift=shift, variant="wtm1.00")
+    nt, nx = val(w, "n_tasks"), val(w, "n_tasks_excluded")
+    within = (f" Within each task: the ROC-AUC per task with failed and successful episodes "
+              f"({fmt(nt, 0)} tasks; {fmt(nx, 0)} without both left out), averaged: a score that knows only the task "
+              "(its failure rate) is at 0.5 there." if finite(nt) else "")
+    cap = (f"Time-matched ROC-AUC held out on {shift_label(shifts, shift).lower()} episodes. {split_note('heldout', spec)} "
+           f"All {n if n is not None else '--'} episodes, failed "
            f"({nf if nf is not None else '--'}) and successful, each scored by the running maximum of its score up to "
            "$t_q = \\mathrm{round}((T_{\\min} - 1)\\,q)$, $T_{\\min}$ its task's shortest successful episode in the "
-           "fitting collection (SAFE's time quantiles; early: $q = 0.25$, ActProbe's early-detection ROC-AUC). Failed "
-           "and successful episodes are compared at the same step, so elapsed time alone scores 0.5. Brackets: "
-           f"{100 * level:.0f}\\% bootstrap intervals ({draws} draws, tasks then episodes).")
+           "fitting collection (SAFE's time quantiles; early: $q = 0.25$). Failed and successful episodes of a task are "
+           "compared at the same step; elapsed time alone is not at 0.5 when pooled over tasks, because $T_{\\min}$, "
+           "and so $t_q$, differs by task (the step index's row)." + within + " " + interval_note(level, draws, resample))
     return table(cap, "tab:time_matched", "@{}ll" + "c" * len(cols) + "@{}", body, size="\\scriptsize",
                  tabcolsep="3pt")
 
@@ -756,7 +816,8 @@ def tab_task_holdout(metrics: pd.DataFrame, conformal: pd.DataFrame | None, laye
            f"{spec['evaluate']} (as SAFE's unseen-task split). AUROC: labelled steps of failed episodes; Early: "
            "the early-detection ROC-AUC over failed and successful episodes ($q = 0.25$ of $T_{\\min}$)"
            + (f"; bACC: balanced accuracy of the functional conformal band at $\\alpha = {alpha:g}$" if len(sub) == 3 else "")
-           + ". Ep. (F): episodes (failed). The task x time prior here is the pooled prior of the other tasks.")
+           + ". Ep. (F): episodes (failed). The task x time prior here is the pooled prior of the other tasks, and the "
+           "task's failure rate the other tasks' pooled rate (a constant: chance). Held out by task. " + NO_INTERVALS)
     return table(cap, "tab:task_holdout", "@{}ll" + "c" * (len(kinds) * len(sub)) + "@{}", body,
                  size="\\scriptsize", tabcolsep="2pt")
 
@@ -773,10 +834,10 @@ def tab_refit(refit: pd.DataFrame, boot: pd.DataFrame, shift: str, spec: Mapping
         ev = f"[{fmt(val(b, 'auroc_lo'))}, {fmt(val(b, 'auroc_hi'))}]"
         body.append(f"{_name(r.monitor)} (L{r.layer}) & {fmt(r.auroc)} & {ev} & [{fmt(r.refit_lo)}, {fmt(r.refit_hi)}] & "
                     f"{r.valid}/{r.draws} & {fmt(r.seconds_per_draw, 2)} \\\\")
-    cap = (f"Fit-set variability, held out on {shift_label(shifts, shift).lower()} episodes (fit on {spec['fit']}, "
-           f"evaluation on {spec['evaluate']}): the step AUROC of the failed episodes with its {100 * level:.0f}\\% "
-           "interval when only the evaluation episodes are resampled (the monitor fixed) and when every draw also "
-           "resamples the fitting episodes (tasks, then episodes) and refits the monitor on them.")
+    cap = (f"Fit-set variability, held out on {shift_label(shifts, shift).lower()} episodes. {split_note('heldout', spec)} "
+           f"The step AUROC of the failed episodes with its {100 * level:.0f}\\% bootstrap intervals when only the "
+           "evaluation episodes are resampled (the monitor fixed; the bootstrap stage's resampling) and when every draw "
+           "also resamples the fitting episodes (as bootstrap.resample says) and refits the monitor on them.")
     return table(cap, "tab:refit", "@{}lccccc@{}", body, size="\\scriptsize")
 
 
@@ -834,5 +895,6 @@ def tab_strength(strength: pd.DataFrame, shift: str, protocol: str, level: float
            "A monitor of failure should not drift with $s$ on episodes that succeed. "
            + ("$^\\dagger$: not recorded on the clean calibration episodes, so its raw mean score on the "
               "successful episodes is given instead of $z$. " if raw_rows else "")
-           + f"Brackets: {100 * level:.0f}\\% bootstrap intervals over episodes.")
+           + f"Held out: scenes no monitor was fitted on. Brackets: {100 * level:.0f}\\% bootstrap intervals over "
+           f"episodes.")
     return table(cap, "tab:strength", "@{}l" + "c" * len(levels) + "@{}", body, size="\\scriptsize", tabcolsep="3pt")
