@@ -90,7 +90,9 @@ def _scores(rng, n_eps=20, gap=2.0):
 def test_bootstrap_table_rows():
     tab, paired = bootstrap_table(_scores(np.random.default_rng(6)), draws=100, seed=0, protocol="heldout")
     r = tab[(tab["group"] == "episodes") & (tab["monitor"] == "direction") & (tab["variant"] == "failed")].iloc[0]
-    assert r["auroc_lo"] <= r["auroc"] <= r["auroc_hi"] and r["valid"] == 100 and r["resample"] == "tasks"
+    assert r["auroc_lo"] <= r["auroc"] <= r["auroc_hi"] and r["valid"] == 100 and r["resample"] == "stratified"
+    # the other task level's interval beside it (tasks, then episodes: wider)
+    assert r["resample_alt"] == "tasks" and r["auroc_lo_alt"] <= r["auroc"] <= r["auroc_hi_alt"]
     assert set(tab["group"]) == {"episodes", "task", "seed"}
     assert {"failed", "with_successes", "episode", "early", "tm0.10", "tm1.00"} <= set(tab["variant"])
     d = tab[(tab["group"] == "episodes") & (tab["monitor"] == "disagreement")].iloc[0]

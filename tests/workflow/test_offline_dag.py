@@ -13,8 +13,9 @@ from offline_fixtures import _BUILT, built_study, snakemake
 
 TARGETS = ["tab_success", "tab_detectors", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
            "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_k_sweep",
-           "tab_baselines", "tab_conformal", "tab_paired", "tab_time_matched", "tab_task_holdout"]
-FIGURES = ["fig_layer_performance", "fig_score_traces", "fig_time_matched"]
+           "tab_baselines", "tab_conformal", "tab_paired", "tab_time_matched", "tab_task_holdout",
+           "tab_added_value"]
+FIGURES = ["fig_layer_performance", "fig_score_traces", "fig_time_matched", "fig_aligned", "fig_paired"]
 
 
 @pytest.fixture(scope="module")

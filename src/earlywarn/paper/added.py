@@ -71,8 +71,8 @@ def tab_added_value(tab: pd.DataFrame, paired: pd.DataFrame, shift: str, spec: M
            f"{spec['evaluate']} ({n_eps} {shift_label} episodes; fit and evaluation disjoint). One learner for every row: "
            f"L2 logistic regression, C chosen by 5-fold grouped cross-validation over fitting episodes; the clock is the "
            f"task (one-hot) $\\times$ a degree-{degree} polynomial in $t$, clock + X adds X's columns. $\\Delta$ = clock + X "
-           f"$-$ clock on the same {draws} bootstrap draws ({RESAMPLE_WORDS.get(resample, resample)}); "
-           f"{100 * level:.0f}\\,\\% intervals; bold and \\emph{{adds}} only where the interval lies above 0. MDD: the "
+           f"$-$ clock on the same {draws} bootstrap draws ({RESAMPLE_WORDS.get(resample, resample)}): "
+           f"{100 * level:.0f}\\,\\% bootstrap intervals; bold and \\emph{{adds}} only where the interval lies above 0. MDD: the "
            f"smallest $\\Delta$ detectable at 80\\,\\% power from $\\Delta$'s standard error: where no advantage is shown, "
            f"any is below about this." + ntask)
     return table(cap, "tab:added_value", "@{}lccccccl@{}", body, size="\\scriptsize", tabcolsep="3pt")

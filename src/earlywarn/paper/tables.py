@@ -39,7 +39,7 @@ def split_note(protocol: str, spec: Mapping[str, str] | None) -> str:
     (matched resets: the same episodes) or held out (and how)."""
     if not spec:
         return f"Protocol {protocol.replace('_', '-')}."
-    if protocol == "matched_reset" or spec["fit"] == spec["evaluate"] and protocol not in ("seen", "unseen"):
+    if protocol == "matched_reset" or spec.get("fit") == spec.get("evaluate") and protocol not in ("seen", "unseen"):
         return (f"In-sample: fitted and evaluated on the same episodes of collection {spec['evaluate']} (matched "
                 "resets), not a held-out estimate.")
     if protocol == "task_holdout":
@@ -47,8 +47,8 @@ def split_note(protocol: str, spec: Mapping[str, str] | None) -> str:
                 f"other tasks of {spec['fit']}.")
     if protocol in ("seen", "unseen"):
         return f"Held out: the {protocol}-task protocol's evaluate split of {spec['evaluate']}."
-    return (f"Held out: fitted on {spec['fit']}, calibrated on the clean episodes of {spec['calibrate']}, evaluated on "
-            f"{spec['evaluate']} (disjoint seeds and scenes).")
+    cal = f", calibrated on the clean episodes of {spec['calibrate']}" if spec.get("calibrate") else ""
+    return f"Held out: fitted on {spec['fit']}{cal}, evaluated on {spec['evaluate']} (disjoint seeds and scenes)."
 
 
 def interval_note(level: float, draws: int, resample: str) -> str:
