@@ -6,8 +6,9 @@
 (``<name>.tex.prov.json``), checks that the output itself and every input file still have the
 recorded sha256, follows inputs that have their own sidecar (``<file>.prov.json``, written by
 every offline stage) back to the trace shards, checks each shard's ``manifest.json`` and (with
-``--shards``) every file of the shard against the manifest's checksums, and prints which trace
-shards the numbers (and, for tables, each row) came from. Exit status 0 when everything
+``--shards``) every file of the shard against the manifest's checksums and the trace contract
+(:func:`earlywarn.traces.contract.shard_problems`: every column of every file, one line per
+problem), and prints which trace shards the numbers (and, for tables, each row) came from. Exit status 0 when everything
 matches, 1 when something changed or is missing, 2 when there is no provenance record.
 
 ``earlywarn runtimes`` reads the rules' benchmark files (``logs/benchmark/<rule>/<job>.tsv``) of a
@@ -71,16 +72,18 @@ class Audit:
             self.say("ok", label)
 
     def shard(self, shard_dir: Path, label: str) -> None:
-        from earlywarn.traces.shard import TraceError, read_shard
+        """With ``--shards``: every file of the shard against its manifest's checksums and the
+        trace contract (:func:`earlywarn.traces.contract.shard_problems`), one line per problem."""
+        from earlywarn.traces.contract import shard_problems
 
         self.shards.add(label)
         if not self.check_shards:
             return
-        try:
-            read_shard(shard_dir, verify=True)
-            self.say("ok", f"{label}/* (every file matches manifest.json)")
-        except TraceError as err:
-            self.say("CHANGED", f"{label}: {err}")
+        problems = list(shard_problems(shard_dir))
+        for p in problems:
+            self.say("CHANGED" if "checksum" in p else "INVALID", f"{label}: {p}")
+        if not problems:
+            self.say("ok", f"{label}/* (every file matches manifest.json and the trace contract)")
 
     def output(self, out_path: Path, depth: int = 0) -> dict | None:
         prov = _prov_of(out_path)
@@ -154,7 +157,8 @@ def main(argv=None) -> int:
     a = sub.add_parser("audit", help="check a paper output's inputs against its provenance record")
     a.add_argument("output", help="e.g. paper_outputs/tab_layer_performance.tex")
     a.add_argument("--shards", action="store_true",
-                   help="also check every file of each trace shard against its manifest (reads activations)")
+                   help="also check every file of each trace shard against its manifest and the trace "
+                        "contract (reads activations)")
     r = sub.add_parser("runtimes", help="wall time per stage of a study run, from the rules' benchmark files")
     r.add_argument("--logs", default="logs", help="the study's logs/ (benchmark files under logs/benchmark)")
     r.add_argument("--results", default="results", help="the study's results/ (rollout shards: steps per job)")

@@ -38,56 +38,27 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-#: 2: steps record the robot state (ROBOT_STATE_COLS) and shards may store frames.parquet;
-#: 3: world.parquet (the detectors' world state) and no failure times in the shard
-TRACE_VERSION = 3
-ACTION_DIM = 7
+from earlywarn.traces import contract
+from earlywarn.traces.contract import (ACTION_COLS, ACTION_DIM, EXECUTED_COLS, FRAMES, IMPORTED, ROBOT_STATE_COLS,
+                                       ROLLOUT, TERM_FIELDS, TRACE_VERSION, WORLD, WORLD_BASE, TraceError, Where,
+                                       layer_file, open_layer, sha256_file, world_columns)
 
-#: episodes.parquet columns (in order) and their pyarrow types
-EPISODE_SCHEMA = pa.schema([
-    ("episode_id", pa.string()),
-    ("policy", pa.string()),
-    ("shift", pa.string()),
-    ("strength", pa.float64()),
-    ("task_id", pa.int32()),
-    ("instruction", pa.string()),
-    ("seed", pa.int64()),
-    ("reset_id", pa.int32()),
-    ("success", pa.bool_()),
-    ("n_steps", pa.int32()),
-])
-
-ACTION_COLS = [f"action_{i}" for i in range(ACTION_DIM)]
-EXECUTED_COLS = [f"executed_{i}" for i in range(ACTION_DIM)]
-
-#: steps.parquet required columns; ``disagreement`` and ``warning_active`` are optional
-STEP_SCHEMA = pa.schema(
-    [("episode_id", pa.string()), ("t", pa.int32()), ("row", pa.int64())]
-    + [(c, pa.float32()) for c in ACTION_COLS]
-    + [(c, pa.float32()) for c in EXECUTED_COLS]
-    + [("reward", pa.float32()), ("done", pa.bool_())]
-)
-#: the robot state the policy saw at each step (observation before its action): end-effector
-#: position (m), orientation quaternion (x, y, z, w; robosuite's robot0_eef_quat) and the two
-#: finger joints (m) -- what the observation-only baselines read
-ROBOT_STATE_COLS = ["eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw", "finger_0", "finger_1"]
-OPTIONAL_STEP_FIELDS = {"disagreement": pa.float32(), "warning_active": pa.bool_(),
-                        **{c: pa.float32() for c in ROBOT_STATE_COLS}}
+# The schemas below are derived from the one declaration of the contract (:mod:`.contract`).
+#: episodes.parquet columns (in order) and their pyarrow types (a rollout shard's required ones)
+EPISODE_SCHEMA = contract.schema(contract.EPISODES)
+#: steps.parquet required columns of a rollout shard
+STEP_SCHEMA = contract.schema(contract.STEPS)
+#: its optional columns (the robot state, ``disagreement``, the online monitor's ``warning_*``)
+OPTIONAL_STEP_FIELDS = {f.name: f.type for f in contract.schema(contract.STEPS, required=False)
+                        if f.name not in STEP_SCHEMA.names}
 #: frames.parquet: the policy's input image (after the shift) of each row, JPEG-encoded, and
 #: ``scene``: the same image before the shift (null where the shift left it unchanged: clean)
-FRAMES_FILE = "frames.parquet"
-FRAME_SCHEMA = pa.schema([("row", pa.int64()), ("jpeg", pa.binary()), ("scene", pa.binary())])
+FRAMES_FILE = FRAMES
+FRAME_SCHEMA = contract.schema(FRAMES)
 FRAME_QUALITY = 90
 
 #: world.parquet: the privileged world state after each step's action (v3), one row per step row
-WORLD_FILE = "world.parquet"
-#: its fixed columns: end effector (m), mean |finger joint| (m), the movable objects touched by
-#: both finger pads (``grasp``) and by either (``touch``), comma-separated in object order
-WORLD_BASE = ["eef_x", "eef_y", "eef_z", "finger", "grasp", "touch"]
-#: per goal term i (the manifest's ``world.terms``): LIBERO's own predicate check, the
-#: continuous distance left to satisfy it (m, or rad for a hinge) and the hand's distance to
-#: what it must move (m)
-TERM_FIELDS = ("sat", "dist", "reach")
+WORLD_FILE = WORLD
 
 
 def pos_columns(obj: str) -> list[str]:
@@ -100,23 +71,8 @@ def term_column(i: int, field: str) -> str:
     return f"g{int(i)}_{field}"
 
 
-def world_columns(spec: Mapping) -> list[str]:
-    """Every world.parquet column (besides ``row``) that a world ``spec`` (``{"objects",
-    "targets", "terms"}``, the manifest's ``world``) implies, in file order."""
-    cols = list(WORLD_BASE)
-    for o in spec.get("objects", []):
-        cols += pos_columns(o)
-    for term in spec.get("terms", []):
-        cols += [term_column(term["i"], f) for f in TERM_FIELDS]
-    return cols
-
-
 def world_schema(spec: Mapping) -> pa.Schema:
-    fields = [pa.field("row", pa.int64())]
-    for c in world_columns(spec):
-        typ = pa.string() if c in ("grasp", "touch") else pa.bool_() if c.endswith("_sat") else pa.float32()
-        fields.append(pa.field(c, typ))
-    return pa.schema(fields)
+    return contract.schema(WORLD, {"world": spec})
 
 
 def encode_frame(img: np.ndarray, quality: int = FRAME_QUALITY) -> bytes:
@@ -139,32 +95,13 @@ def decode_frame(data: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
 
 
-class TraceError(ValueError):
-    """A shard is missing, incomplete, or does not match its manifest."""
-
-
 def shard_dir(root: str | Path, policy: str, shift: str, task: int, seed: int) -> Path:
     return Path(root) / str(policy) / str(shift) / f"task{int(task)}" / f"seed{int(seed)}"
-
-
-def layer_file(layer: int) -> str:
-    return f"activations/L{int(layer):02d}.npy"
 
 
 def episode_id(policy: str, shift: str, task: int, seed: int, reset: int) -> str:
     """Study-wide unique episode id."""
     return f"{policy}/{shift}/t{int(task)}/s{int(seed)}/r{int(reset):02d}"
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while True:
-            b = fh.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 def _table(df: pd.DataFrame, schema: pa.Schema, optional: Mapping[str, pa.DataType] = {}) -> pa.Table:
@@ -287,13 +224,19 @@ def write_shard(path: str | Path, episodes: pd.DataFrame, steps: pd.DataFrame,
 
 @dataclass
 class Shard:
-    """A shard read back. ``activations(layer)`` is a memory map of shape (rows, d)."""
+    """A shard read back (a rollout or an imported one: :attr:`kind`). ``activations(layer)`` is a
+    memory map of shape (rows, d)."""
 
     path: Path
     manifest: dict
     episodes: pd.DataFrame
     steps: pd.DataFrame
     _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def kind(self) -> str:
+        """``rollout`` or ``imported`` (the manifest's ``trace_kind``)."""
+        return contract.kind_of(self.manifest)
 
     @property
     def layers(self) -> list[int]:
@@ -325,116 +268,72 @@ class Shard:
     def has_frames(self) -> bool:
         return bool(self.manifest.get("frames")) and (self.path / FRAMES_FILE).is_file()
 
+    def _where(self) -> Where:
+        return Where(self.path, self.steps if len(self.steps) else None, self.episodes if len(self.episodes) else None)
+
     def frames(self, rows, scene: bool = False) -> list[np.ndarray]:
-        """The policy's input images (S, S, 3) uint8 of shard rows ``rows`` (checksum-verified);
-        ``scene=True``: the rendered scene before the shift (the input image itself where the
-        shift left it unchanged)."""
+        """The policy's input images (S, S, 3) uint8 of shard rows ``rows`` (checksum-verified and
+        checked against the contract when first read); ``scene=True``: the rendered scene before
+        the shift (the input image itself where the shift left it unchanged)."""
         if not self.has_frames:
             raise TraceError(f"trace: {self.path} stores no frames (it was collected with capture.frames false)")
         if "_frames" not in self._cache:
             self.verify([FRAMES_FILE])
-            tab = pq.read_table(self.path / FRAMES_FILE)
+            tab = contract.read_table(self.path, FRAMES_FILE)
+            contract.raise_first(contract.table_problems(self._where(), FRAMES_FILE, tab, self.manifest))
             self._cache["_frames"] = tab.column("jpeg").to_pylist()
             self._cache["_scene"] = tab.column("scene").to_pylist()
         data, before = self._cache["_frames"], self._cache["_scene"]
         return [decode_frame(before[int(r)] if scene and before[int(r)] is not None else data[int(r)]) for r in rows]
+
+    def _refuse_imported(self) -> None:
+        if self.kind == IMPORTED:
+            raise TraceError(f"trace: {self.path} is an imported shard (trace_kind imported): it has no world state "
+                             f"({WORLD_FILE}); its failure times come from its source (episodes.parquet failure_t)")
 
     @property
     def world_spec(self) -> dict:
         """The manifest's world spec: ``objects`` (movable, in order), ``targets`` (what the goal
         places) and ``terms`` (one per goal predicate: ``i``, ``pred``, ``kind``, ``object``,
         ``unit``, ...)."""
+        self._refuse_imported()
         return dict(self.manifest["world"])
 
     def world(self) -> pd.DataFrame:
-        """world.parquet (checksum-verified): one row per step row, in row order."""
+        """world.parquet (checksum-verified, every column checked against the contract): one row
+        per step row, in row order. An imported shard has none (a one-line TraceError)."""
+        self._refuse_imported()
         if "_world" not in self._cache:
             self.verify([WORLD_FILE])
-            w = pq.read_table(self.path / WORLD_FILE).to_pandas()
-            missing = [c for c in ["row"] + world_columns(self.world_spec) if c not in w.columns]
-            if missing:
-                raise TraceError(f"trace: {self.path}/{WORLD_FILE} misses the world columns {missing} "
-                                 f"that its manifest's world spec names")
-            if len(w) != self.n_rows or not np.array_equal(w["row"].to_numpy(), np.arange(len(w))):
-                raise TraceError(f"trace: {self.path}/{WORLD_FILE} has {len(w)} rows, the steps have {self.n_rows}")
-            self._cache["_world"] = w
+            tab = contract.read_table(self.path, WORLD_FILE)
+            contract.raise_first(contract.table_problems(self._where(), WORLD_FILE, tab, self.manifest))
+            self._cache["_world"] = tab.to_pandas()
         return self._cache["_world"]
 
     def verify(self, files: Iterable[str] | None = None) -> None:
         """Check the sha256 of ``files`` (default: all) against the manifest."""
-        recorded = self.manifest.get("files", {})
-        for rel in (files if files is not None else recorded):
-            if rel not in recorded:
-                raise TraceError(f"trace: {self.path}: {rel} is not in the manifest")
-            got = sha256_file(self.path / rel)
-            if got != recorded[rel]:
-                raise TraceError(f"trace: {self.path / rel} does not match its manifest checksum")
-
-
-def open_layer(path: Path, n_rows: int, d: int, mmap: bool = True) -> np.ndarray:
-    """The activation file ``path`` (memory-mapped by default), refused with a one-line
-    :class:`TraceError` naming it when it cannot be read as an array or its shape is not the
-    manifest's (n_rows, d)."""
-    try:
-        arr = np.load(path, mmap_mode="r" if mmap else None)
-    except (ValueError, OSError, EOFError) as err:
-        raise TraceError(f"trace: {path} cannot be read as an activation array ({err})") from None
-    if arr.ndim != 2 or arr.shape != (int(n_rows), int(d)):
-        raise TraceError(f"trace: {path} has shape {tuple(arr.shape)}, its manifest says ({n_rows}, {d})")
-    return arr
-
-
-def check_tables(path: Path, manifest: Mapping, episodes: pd.DataFrame, steps: pd.DataFrame) -> None:
-    """Refuse (one-line :class:`TraceError` naming the shard and the episode or row) a step table
-    whose rows are not ``0..n_rows-1`` of the activations, episodes whose steps are not
-    ``t = 0..n_steps-1``, or a repeated episode id."""
-    n = int(manifest.get("n_rows", len(steps)))
-    if len(steps) != n or not np.array_equal(steps["row"].to_numpy(), np.arange(len(steps))):
-        raise TraceError(f"trace: {path}/steps.parquet has {len(steps)} rows numbered "
-                         f"{steps['row'].min() if len(steps) else '-'}..{steps['row'].max() if len(steps) else '-'}, "
-                         f"the activations have {n} rows (0..{n - 1})")
-    dup = episodes["episode_id"].duplicated()
-    if dup.any():
-        raise TraceError(f"trace: {path}/episodes.parquet lists episode {episodes['episode_id'][dup].iloc[0]!r} twice")
-    counts = steps.groupby("episode_id", sort=False)["t"].agg(["size", "min", "max"])
-    for e in episodes.itertuples():
-        c = counts.loc[e.episode_id] if e.episode_id in counts.index else None
-        if c is None or int(c["size"]) != int(e.n_steps) or int(c["min"]) != 0 or int(c["max"]) != int(e.n_steps) - 1:
-            raise TraceError(f"trace: {path}: episode {e.episode_id!r} has n_steps = {e.n_steps} but its steps "
-                             f"are not t = 0..{int(e.n_steps) - 1} in steps.parquet")
-
-
-def _refuse_old(path: Path, manifest: Mapping) -> None:
-    """A one-line :class:`TraceError` for a shard of another trace version, naming what it
-    lacks (a version-2 shard has no world state, so the label stage cannot detect its failures)."""
-    v = manifest.get("trace_version")
-    if v == TRACE_VERSION:
-        return
-    if v == 2:
-        raise TraceError(f"trace: {path} is a trace_version 2 shard: it has no {WORLD_FILE} (the world columns "
-                         f"{', '.join(WORLD_BASE)}, pos_<object>_x/y/z, g<i>_sat/dist/reach that the label stage's "
-                         f"detectors read; failure times were fixed in the rollout then); this code reads "
-                         f"version {TRACE_VERSION}: rerun its rollout (remove the shard)")
-    raise TraceError(f"trace: {path} has trace_version {v}, this code reads {TRACE_VERSION}: rerun its rollout "
-                     f"(remove the shard)")
+        contract.raise_first(contract.checksum_problems(self.path, self.manifest, files))
 
 
 def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
-    """Read a shard. ``verify=True`` checks every file's checksum; a list checks those files.
-    The tables are always checked for consistency (:func:`check_tables`)."""
+    """Read a shard (rollout or imported). ``verify=True`` checks every file's checksum; a list
+    checks those files. The manifest, ``episodes.parquet`` and ``steps.parquet`` are always
+    checked against the trace contract (:mod:`.contract`: every column's type, nulls, NaN/inf
+    and range, each episode's steps, the rows), and so are the headers of the other files (their
+    rows, the activations' shape and dtype); a problem is a one-line :class:`TraceError`."""
     path = Path(path)
-    mpath = path / "manifest.json"
-    if not mpath.is_file():
-        raise TraceError(f"trace: {path} is not a complete shard (no manifest.json)")
-    with open(mpath) as fh:
-        manifest = json.load(fh)
-    _refuse_old(path, manifest)
+    manifest = contract.read_manifest(path)
+    contract.raise_first(contract.manifest_problems(path, manifest))
     shard = Shard(path, manifest, pd.DataFrame(), pd.DataFrame())
     if verify is True:
         shard.verify()
     elif verify:
         shard.verify(list(verify))
-    shard.episodes = pq.read_table(path / "episodes.parquet").to_pandas()
-    shard.steps = pq.read_table(path / "steps.parquet").to_pandas()
-    check_tables(path, manifest, shard.episodes, shard.steps)
+    tabs = {"episodes": contract.read_table(path, contract.EPISODES), "steps": contract.read_table(path, contract.STEPS)}
+    where = Where(path, tabs["steps"], tabs["episodes"])
+    for f, key in ((contract.EPISODES, "episodes"), (contract.STEPS, "steps")):
+        contract.raise_first(contract.table_problems(where, f, tabs[key], manifest, tabs))
+    contract.raise_first(contract.header_problems(path, manifest, where))
+    shard.episodes = tabs["episodes"].to_pandas()
+    shard.steps = tabs["steps"].to_pandas()
     return shard

@@ -13,9 +13,12 @@ failed episode before τ (a pre-failure signal present from the first step, what
 
 The world state (``world.parquet``, trace version 3) is made so that the label stage's detectors
 (:mod:`earlywarn.analysis.detectors`) find exactly the planted τ as the failure's onset: one goal
-term (the block onto the plate) whose distance falls 2 cm a step (an improvement every step); a
+term (the block onto the plate) whose distance falls 2 cm a step (an improvement every step; in an
+episode longer than 100 steps 2 m over the episode, so the block stays inside the contract's
+workspace, :data:`~earlywarn.traces.contract.WORKSPACE`); a
 successful episode satisfies it at its last step; a failed one either lets the block go at τ
-(it falls 10 cm, 30 cm from the hand, and stays: an unrecovered drop, confirmed 3 steps later)
+(it falls 10 cm, 30 cm from the hand, and stays: an unrecovered drop, confirmed 3 steps later; the
+hand rises 50 cm and stays)
 or keeps improving to the step limit (a timeout, τ = the last step). Each episode's planted τ is
 kept in the extra ``planted_tau`` column of its episodes row.
 
@@ -37,6 +40,9 @@ import pandas as pd
 
 from earlywarn.traces.shard import (ACTION_COLS, EXECUTED_COLS, ROBOT_STATE_COLS, episode_id, pos_columns, shard_dir,
                                     term_column, write_shard)
+
+#: the step features of a synthetic imported shard (:func:`write_imported`)
+IMPORTED_FEATURES = ("gripper_width", "speed")
 
 SHIFT_INDEX = {"clean": 0, "occlusion": 1, "jitter": 2, "color": 3}
 #: the world spec of every synthetic shard (the manifest's ``world``)
@@ -124,10 +130,12 @@ def make_shard(policy: str, shift: str, task: int, seed: int, resets: Sequence[i
 
 def _world(n: int, success: bool, drop_at: int | None) -> pd.DataFrame:
     """World rows of one synthetic episode (module docstring): the held block moves 2 cm a step
-    toward the plate; ``drop_at``: it is let go there, falls 10 cm and stays, the hand rising."""
+    toward the plate; ``drop_at``: it is let go there, falls 10 cm and stays, the hand rising 10 cm a
+    step for 5 steps."""
     t = np.arange(n, dtype=np.float64)
     plate = np.array([0.5, 0.0, 1.0])
-    x = plate[0] - 0.02 * ((n - 1) - t) - (0.0 if success else 0.1)   # at the plate at the end (success)
+    speed = 0.02 if n <= 100 else 2.0 / (n - 1)                      # long episodes: stay in the workspace
+    x = plate[0] - speed * ((n - 1) - t) - (0.0 if success else 0.1)  # at the plate at the end (success)
     block = np.stack([x, np.zeros(n), np.full(n, plate[2])], axis=1)
     eef = block + [0.0, 0.0, 0.01]
     held = np.ones(n, bool)
@@ -136,7 +144,7 @@ def _world(n: int, success: bool, drop_at: int | None) -> pd.DataFrame:
         block[drop_at:, 0] = block[drop_at, 0]                          # no progress once let go
         block[drop_at:, 2] = plate[2] - 0.05 * np.clip(k[drop_at:], 0, 2)
         eef[drop_at:] = block[drop_at] + [0.0, 0.0, 0.01]
-        eef[drop_at:, 2] += 0.1 * k[drop_at:]
+        eef[drop_at:, 2] += 0.1 * np.minimum(k[drop_at:], 5)           # 50 cm up, then still (in the workspace)
         held[drop_at:] = False
     if success:
         held[-1] = False                                                 # placed and let go
@@ -239,6 +247,64 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                           if cfg.get("capture", {}).get("frames") else None)
                 out.append(write_shard(path, e, s, a, manifest, w, frames=frames))
     return out
+
+
+def write_imported(path: str | Path, policy: str = "released_vla", task: int = 0, n_episodes: int = 4,
+                   features: Sequence[str] = IMPORTED_FEATURES, layers: Sequence[int] = (0,), d: int = 8,
+                   failure_times: bool = True, steps_range: tuple[int, int] = (12, 20), seed: int = 0) -> Path:
+    """A synthetic *imported* shard (manifest ``trace_kind: imported``; ``docs/trace_contract.md``):
+    what an importer of released rollouts writes, for the contract's tests. Episodes alternate
+    success and failure; a failure's ``failure_t`` is drawn in the episode (null for the last
+    failure, as a source without that episode's time; null everywhere without ``failure_times``).
+    Steps hold ``feat_<name>`` per feature (float32), activations are Gaussian float16."""
+    import json
+
+    import pyarrow as pa
+
+    from earlywarn.traces import contract
+    from earlywarn.traces.shard import _write_parquet, atomic_dir, layer_file, sha256_file
+
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(task), 77]))
+    n = rng.integers(steps_range[0], steps_range[1] + 1, n_episodes).astype(np.int32)
+    success = np.arange(n_episodes) % 2 == 0
+    fails = np.flatnonzero(~success)
+    ft = [None] * n_episodes
+    for k in fails[:-1] if len(fails) > 1 else fails[:0]:
+        ft[k] = int(rng.integers(0, n[k]))
+    if not failure_times:
+        ft = [None] * n_episodes
+    ids = [f"{policy}/imported/t{int(task)}/e{i:03d}" for i in range(n_episodes)]
+    eps = {"episode_id": ids, "policy": [policy] * n_episodes, "shift": ["clean"] * n_episodes,
+           "strength": [0.0] * n_episodes, "task_id": [int(task)] * n_episodes,
+           "instruction": [f"released task {task}"] * n_episodes, "seed": [int(seed)] * n_episodes,
+           "reset_id": list(range(n_episodes)), "success": success.tolist(), "n_steps": n.tolist(),
+           "failure_t": ft, "failure_kind": [None if s else "unknown" for s in success],
+           "source_episode": [f"episode_{i:05d}" for i in range(n_episodes)]}
+    rows = int(n.sum())
+    steps = {"episode_id": np.repeat(ids, n).tolist(),
+             "t": np.concatenate([np.arange(k) for k in n]).astype(np.int32) if rows else np.zeros(0, np.int32),
+             "row": np.arange(rows, dtype=np.int64)}
+    for f in features:
+        steps[f"feat_{f}"] = rng.standard_normal(rows).astype(np.float32)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_dir(path, f".{path.name}.tmp-") as tmp:
+        for name, data, file in ((contract.EPISODES, eps, contract.EPISODES), (contract.STEPS, steps, contract.STEPS)):
+            sch = contract.schema(file, {"features": list(features)}, contract.IMPORTED)
+            _write_parquet(pa.Table.from_pydict({k: data[k] for k in sch.names}, schema=sch), tmp / name)
+        if layers:
+            (tmp / "activations").mkdir()
+        for layer in layers:
+            np.save(tmp / layer_file(layer), rng.standard_normal((rows, d)).astype(np.float16))
+        files = {f.relative_to(tmp).as_posix(): sha256_file(f) for f in sorted(tmp.rglob("*")) if f.is_file()}
+        man = {"trace_version": contract.TRACE_VERSION, "trace_kind": contract.IMPORTED, "policy": policy,
+               "site": "hidden" if layers else "", "layers": sorted(int(x) for x in layers), "d": int(d) if layers else 0,
+               "dtype": "float16", "n_episodes": int(n_episodes), "n_rows": rows, "frames": False,
+               "features": list(features), "failure_times": bool(failure_times),
+               "source": {"format": "synthetic", "path": "", "files": {}}, "synthetic": True,
+               "created": "1970-01-01T00:00:00+00:00", "files": files}
+        (tmp / "manifest.json").write_text(json.dumps(man, indent=2, sort_keys=True))
+    return path
 
 
 def main(argv=None) -> None:

@@ -16,7 +16,8 @@ from typing import Iterable, Iterator, Sequence
 import numpy as np
 import pandas as pd
 
-from earlywarn.traces.shard import TraceError, layer_file, open_layer, read_shard
+from earlywarn.traces.contract import activation_nonfinite
+from earlywarn.traces.shard import Shard, TraceError, layer_file, open_layer, read_shard
 
 #: rows read per chunk when streaming activations: at most this many rows, and at most
 #: CHUNK_BYTES of float32 per chunk (≈ 760 rows at d = 11008), so memory use does not grow with d
@@ -31,7 +32,8 @@ def chunk_rows(d: int, chunk: int | None = None) -> int:
 
 
 class TraceSet:
-    """Shards of one policy/site read together.
+    """Shards of one policy/site (and one kind: rollout or imported) read together; every shard is
+    checked against the trace contract as it is read (:func:`~earlywarn.traces.shard.read_shard`).
 
     Parameters
     ----------
@@ -55,10 +57,11 @@ class TraceSet:
         self.manifests = [s.manifest for s in shards]
         first = shards[0]
         for s in shards[1:]:                # every shard like the first, or a line naming the odd one
-            for what, a, b in (("layers", s.layers, first.layers), ("d", s.d, first.d),
+            for what, a, b in (("trace_kind", s.kind, first.kind), ("layers", s.layers, first.layers), ("d", s.d, first.d),
                                ("site", s.site, first.site), ("policy", s.policy, first.policy)):
                 if a != b:
                     raise TraceError(f"trace: {s.path} records {what} {a}, but {first.path} records {b}")
+        self.kind: str = first.kind
         self.layers: list[int] = list(first.layers)
         self.d: int = first.d
         self.site: str = first.site
@@ -92,11 +95,13 @@ class TraceSet:
         return "disagreement" in self.steps.columns and self.steps["disagreement"].notna().any()
 
     def world(self, shard: int) -> pd.DataFrame:
-        """Shard ``shard``'s world.parquet (checksum-verified; one row per shard row), the
-        world state its detectors read (:mod:`earlywarn.analysis.detectors`)."""
-        from earlywarn.traces.shard import Shard
-
-        return Shard(self.paths[shard], self.manifests[shard], pd.DataFrame(), pd.DataFrame()).world()
+        """Shard ``shard``'s world.parquet (checksum-verified and checked against the contract; one
+        row per shard row), the world state its detectors read (:mod:`earlywarn.analysis.detectors`).
+        An imported shard has none: a one-line TraceError."""
+        lo, hi = int(self.offsets[shard]), int(self.offsets[shard + 1])
+        steps = self.steps.iloc[lo:hi]
+        eps = self.episodes[self.episodes["shard"] == shard]
+        return Shard(self.paths[shard], self.manifests[shard], eps, steps).world()
 
     def _check_layer(self, layer: int) -> None:
         if int(layer) not in self.layers:
@@ -114,11 +119,12 @@ class TraceSet:
     def _refuse_nonfinite(self, shard: int, layer: int, local: np.ndarray, block: np.ndarray) -> None:
         """A one-line TraceError naming the file, layer, row and episode of the first row of
         ``block`` (rows ``local`` of ``shard``) that holds NaN or ±inf."""
-        bad = int(np.flatnonzero(~np.isfinite(block).all(axis=1))[0])
+        fin = np.isfinite(block)
+        bad = int(np.flatnonzero(~fin.all(axis=1))[0])
         row = int(local[bad])
         st = self.steps.iloc[int(self.offsets[shard]) + row]
-        raise TraceError(f"trace: {self.paths[shard] / layer_file(layer)} row {row} (layer {layer}, episode "
-                         f"{st['episode_id']!r}, t = {int(st['t'])}) holds NaN or inf")
+        raise TraceError(activation_nonfinite(self.paths[shard], layer, row, int(np.flatnonzero(~fin[bad])[0]),
+                                              st["episode_id"], st["t"]))
 
     def gather(self, layer: int, grows: np.ndarray, dtype=np.float32,
                chunk: int = DEFAULT_CHUNK) -> np.ndarray:
