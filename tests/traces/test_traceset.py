@@ -136,8 +136,9 @@ def test_activation_shape_must_match_the_manifest(tmp_path):
     a = np.load(sh / layer_file(0))
     np.save(sh / layer_file(0), a[:-2])                      # two rows short, still a valid .npy
     _rehash(sh, layer_file(0))
-    with pytest.raises(TraceError) as e:          # on load: the npy header, not the content
-        TraceSet([sh])
+    ts = TraceSet([sh])
+    with pytest.raises(TraceError) as e:
+        ts.gather(0, np.arange(3))
     assert f"{sh / layer_file(0)} has shape ({len(a) - 2}, 8), its manifest says ({len(a)}, 8)" in _one_line(e)
 
 

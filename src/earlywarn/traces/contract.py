@@ -262,12 +262,14 @@ FRAME_COLUMNS = (
 FILES = {
     EPISODES: File(EPISODES, "one row per episode", EPISODE_COLUMNS),
     STEPS: File(STEPS, "one row per control step after the warm-up", STEP_COLUMNS),
-    WORLD: File(WORLD, "the privileged world state after each step's action, one row per step row "
-                "(columns from the manifest's world spec)", WORLD_COLUMNS, (ROLLOUT,)),
+    WORLD: File(WORLD, "the privileged world state after each step's action (the abort step: the state the "
+                "episode stopped in), one row per step row (columns from the manifest's world spec)",
+                WORLD_COLUMNS, (ROLLOUT,)),
     FRAMES: File(FRAMES, "the policy's input image of every row", FRAME_COLUMNS, (ROLLOUT,),
                  present="manifest frames: true"),
     ACTIVATIONS: File(ACTIVATIONS, "float16 (n_rows, d), finite, row order of steps.parquet, one file per "
-                      "manifest layer", (), BOTH, present="one per manifest layer"),
+                      "manifest layer, read with `np.load(..., mmap_mode=\"r\")`", (), BOTH,
+                      present="one per manifest layer"),
 }
 
 RULES = (
@@ -415,11 +417,12 @@ def _null_mask(arr: pa.ChunkedArray) -> np.ndarray | None:
     return np.asarray(arr.is_null().to_numpy(zero_copy_only=False), bool)
 
 
+_TYPE_NAMES = {str(v): k for k, v in TYPES.items()}
+
+
 def _type_name(t: pa.DataType) -> str:
-    for k, v in TYPES.items():
-        if t.equals(v):
-            return k
-    return str(t)
+    s = str(t)
+    return _TYPE_NAMES.get(s, s)
 
 
 def _abort_rows(tables: Mapping) -> np.ndarray | None:
@@ -444,9 +447,30 @@ def _abort_rows(tables: Mapping) -> np.ndarray | None:
 NULL_RULES: dict[str, Callable] = {"abort": _abort_rows}
 
 
+def _distinct_ok(rule: str, distinct: list, manifest: Mapping, kind: str) -> bool:
+    """Whether a column's distinct values all satisfy its value rule."""
+    if rule == "nonempty":
+        return "" not in distinct
+    if rule == "policy":
+        return manifest.get("policy") in (None, "") or all(x == str(manifest["policy"]) for x in distinct)
+    if rule in ("shift", "strength"):
+        return kind != IMPORTED or all(x == ("clean" if rule == "shift" else 0.0) for x in distinct)
+    if rule == "objects":
+        objects = {str(o) for o in (manifest.get("world") or {}).get("objects", [])} | {""}
+        return all(part in objects for x in distinct for part in x.split(","))
+    return False
+
+
 def _values_problem(where: Where, file: str, name: str, col: Column, arr: pa.ChunkedArray, nulls,
                     manifest: Mapping, kind: str) -> str | None:
+    """The first row breaking the column's value rule, or None."""
     v = col.values
+    if v in ("shift", "strength") and kind != IMPORTED:
+        return None
+    if v in ("nonempty", "policy", "shift", "strength", "objects") and len(arr):
+        # the few distinct values decide (in Python); only a bad one is looked for row by row
+        if _distinct_ok(v, pc.unique(arr).drop_null().to_pylist(), manifest, kind):
+            return None
     if v == "nonempty":
         bad = np.asarray(pc.equal(pc.utf8_length(arr), 0).fill_null(False).to_numpy(zero_copy_only=False), bool)
         r = _first(bad)
@@ -529,6 +553,10 @@ def column_problem(where: Where, file: str, name: str, col: Column, arr: pa.Chun
         r = _first(allowed(nulls, nulls))
         if r is not None:
             return f"{where.row(file, r)} column {name} is null (the contract: {col.describe()})"
+    if x is None and nulls is None and not col.integral and (col.lo is not None or col.hi is not None) and len(arr):
+        mm = pc.min_max(arr).as_py()            # an integer column: its extremes decide
+        if (col.lo is None or mm["min"] >= col.lo) and (col.hi is None or mm["max"] <= col.hi):
+            return _unique_values(where, file, name, col, arr, nulls, manifest, kind)
     if col.lo is not None or col.hi is not None or col.integral:
         if x is None:
             x = np.asarray(pc.cast(arr, pa.float64()).to_numpy(), np.float64)
@@ -548,7 +576,13 @@ def column_problem(where: Where, file: str, name: str, col: Column, arr: pa.Chun
                 r = _first(np.isfinite(x) & (x != np.round(x)))
             if r is not None:
                 return f"{where.row(file, r)} column {name} is {x[r]:.6g}, not a whole number (the contract: a step)"
-    if col.unique and pc.count_distinct(arr).as_py() < len(arr) - arr.null_count:
+    return _unique_values(where, file, name, col, arr, nulls, manifest, kind)
+
+
+def _unique_values(where: Where, file: str, name: str, col: Column, arr: pa.ChunkedArray, nulls, manifest: Mapping,
+                   kind: str) -> str | None:
+    """The uniqueness and value rules of a column whose type, nulls and range passed."""
+    if col.unique and len(pc.unique(arr)) < len(arr):
         codes = np.asarray(pc.dictionary_encode(arr.combine_chunks()).indices.to_numpy(zero_copy_only=False))
         _, first_idx, inv = np.unique(codes, return_index=True, return_inverse=True)
         r = _first(np.arange(len(codes)) != first_idx[inv])
@@ -558,6 +592,29 @@ def column_problem(where: Where, file: str, name: str, col: Column, arr: pa.Chun
     if col.values:
         return _values_problem(where, file, name, col, arr, nulls, manifest, kind)
     return None
+
+
+def _clean_floats(table: pa.Table, decl: list) -> set:
+    """The declared float columns of ``table`` that pass every column check, found in one numpy
+    pass over them all (columns of their declared type, no null, inside their range, finite: a
+    NaN makes a column's min and max NaN, an inf one of them inf; no value rule); the others go
+    through :func:`column_problem` one by one."""
+    cols = {n: table.column(n) for n, _ in decl}
+    cand = [(n, c) for n, c in decl if c.types[0] in FLOATS and not (c.values or c.unique or c.integral)
+            and cols[n].null_count == 0 and cols[n].type == TYPES[c.types[0]]]
+    if not cand or not table.num_rows:
+        return {n for n, _ in cand}
+    x = np.empty((table.num_rows, len(cand)), np.float64 if any(c.types[0] == "float64" for _, c in cand)
+                 else np.float32)
+    for j, (n, _) in enumerate(cand):
+        a = cols[n]
+        x[:, j] = a.chunk(0).to_numpy() if a.num_chunks == 1 else a.to_numpy()
+    lo = np.array([-np.inf if c.lo is None else c.lo for _, c in cand])
+    hi = np.array([np.inf if c.hi is None else c.hi for _, c in cand])
+    mn, mx = x.min(axis=0), x.max(axis=0)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(mn) & np.isfinite(mx) & (mn >= lo) & (mx <= hi)
+    return {n for (n, _), good in zip(cand, ok) if good}
 
 
 def table_problems(where: Where, file: str, table: pa.Table, manifest: Mapping, tables: Mapping | None = None,
@@ -576,8 +633,9 @@ def table_problems(where: Where, file: str, table: pa.Table, manifest: Mapping, 
             yield f"{where.file(file)} misses the columns {missing} (the trace contract's, {kind} shard)"
     known = {n for n, _ in decl}
     bad_cols = set(missing)
+    clean = _clean_floats(table, [(n, c) for n, c in decl if n in names])
     for n, c in decl:
-        if n in names:
+        if n in names and n not in clean:
             p = column_problem(where, file, n, c, table.column(n), manifest, tables, kind)
             if p:
                 bad_cols.add(n)
@@ -687,20 +745,23 @@ def _rules(where: Where, file: str, table: pa.Table, manifest: Mapping, tables: 
             if p:
                 yield p
         ep = tables.get("episodes")
+        ordered = False
         if ep is not None and usable("episode_id", "t") and {"episode_id", "n_steps"} <= set(ep.column_names):
-            yield from _episode_order(where, table, ep)
-        if kind == ROLLOUT and usable("done", "t") and ep is not None and "n_steps" in ep.column_names:
-            ids = pc.index_in(table.column("episode_id"), value_set=ep.column("episode_id").combine_chunks())
-            code = np.asarray(ids.fill_null(-1).to_numpy(zero_copy_only=False), np.int64)
-            ns = _np(ep, "n_steps", np.int64)
-            last = np.where(code >= 0, ns[np.maximum(code, 0)] - 1, -1)
-            bad = _np(table, "done", bool) & (_np(table, "t", np.int64) != last)
-            r = _first(bad)
-            if r is not None:
-                yield f"{where.row(file, r)} column done is true before the episode's last step (t = {int(last[r])})"
+            order = list(_episode_order(where, table, ep))
+            yield from order
+            ordered = not order
+        if kind == ROLLOUT and ordered and usable("done"):
+            done = _np(table, "done", bool)
+            if done.any():                   # the steps are in episode order: the last rows are known
+                ns = _np(ep, "n_steps", np.int64)
+                last = np.zeros(len(done), bool)
+                last[np.cumsum(ns)[ns > 0] - 1] = True
+                r = _first(done & ~last)
+                if r is not None:
+                    yield f"{where.row(file, r)} column done is true before the episode's last step"
         if kind == ROLLOUT and usable(*QUAT_COLS):
-            q = np.stack([_np(table, c, np.float64) for c in QUAT_COLS])
-            norm = np.sqrt((q * q).sum(axis=0))
+            q = [_np(table, c) for c in QUAT_COLS]
+            norm = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
             r = _first(np.abs(norm - 1.0) > QUAT_TOL)
             if r is not None:
                 yield (f"{where.row(file, r)} columns {', '.join(QUAT_COLS)} have norm {norm[r]:.6g}, not 1 (the "
@@ -729,6 +790,14 @@ def _rules(where: Where, file: str, table: pa.Table, manifest: Mapping, tables: 
 
 def _episode_order(where: Where, steps: pa.Table, ep: pa.Table) -> Iterator[str]:
     """Each episode's steps contiguous, in episodes.parquet's order, t = 0..n_steps-1."""
+    ns = np.maximum(_np(ep, "n_steps", np.int64), 0)
+    if int(ns.sum()) == steps.num_rows:       # fast path: the expected ids and steps, compared at once
+        want_code = np.repeat(np.arange(len(ns)), ns)
+        ids = ep.column("episode_id").combine_chunks()
+        same = pc.all(pc.equal(steps.column("episode_id"), ids.take(pa.array(want_code)))).as_py()
+        if same and np.array_equal(_np(steps, "t", np.int64), np.arange(len(want_code))
+                                   - np.repeat(np.cumsum(ns) - ns, ns)):
+            return
     ids = pc.index_in(steps.column("episode_id"), value_set=ep.column("episode_id").combine_chunks())
     code = np.asarray(ids.fill_null(-1).to_numpy(zero_copy_only=False), np.int64)
     r = _first(code < 0)
@@ -935,7 +1004,7 @@ def header_problems(path: Path, m: Mapping, where: Where | None = None) -> Itera
             yield f"trace: {path} has no {f}" + (" (the manifest says frames: true)" if f == FRAMES else "")
             continue
         try:
-            meta = pq.ParquetFile(p).metadata
+            meta = pq.read_metadata(p)
         except (pa.ArrowException, OSError, ValueError) as err:
             yield f"trace: {p} cannot be read as parquet ({str(err).splitlines()[0]})"
             continue
@@ -951,10 +1020,34 @@ def header_problems(path: Path, m: Mapping, where: Where | None = None) -> Itera
             if (path / f).exists():
                 yield f"trace: {path / f} exists: an imported shard has no {f}"
     for layer in m.get("layers", []):
-        try:
-            open_layer(path / layer_file(layer), n, int(m.get("d", 0)))
-        except TraceError as err:
-            yield str(err)
+        p = _npy_header_problem(path / layer_file(layer), n, int(m.get("d", 0)))
+        if p:
+            yield p
+
+
+def _npy_header_problem(path: Path, n_rows: int, d: int) -> str | None:
+    """What :func:`open_layer` would refuse, from the .npy header alone (no memory map): an
+    unreadable or truncated file, another shape than (n_rows, d), another dtype than float16."""
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read(fh)
+            offset = fh.tell()
+        size = path.stat().st_size
+    except (ValueError, OSError, EOFError) as err:
+        return f"trace: {path} cannot be read as an activation array ({err})"
+    need = offset + int(np.prod(shape)) * dtype.itemsize
+    if size < need:
+        return (f"trace: {path} cannot be read as an activation array (it has {size} bytes, its header "
+                f"{tuple(shape)} {dtype} needs {need})")
+    if len(shape) != 2 or tuple(shape) != (int(n_rows), int(d)):
+        return (f"trace: {path} has shape {tuple(shape)}, its manifest says ({n_rows}, {d})"
+                + (" (a row dropped or repeated: every row after it would be misaligned)"
+                   if len(shape) == 2 and shape[1] == int(d) else ""))
+    if dtype != np.float16:
+        return f"trace: {path} holds {dtype}, the contract says float16"
+    return None
 
 
 def raise_first(problems: Iterable[str]) -> None:
@@ -1050,7 +1143,7 @@ def markdown() -> str:
                                   "shift": "`clean` when imported", "strength": "0.0 when imported"}[c.values])
                 if c.integral:
                     extra.append("whole numbers")
-                meaning = c.doc + (f" ({'; '.join(extra)})" if extra else "")
+                meaning = (c.doc + (f" ({'; '.join(extra)})" if extra else "")).replace("|", "\\|")
                 out.append(f"| `{name}` | {' or '.join(c.types)} | {c.unit} | {_md_range(c)} | {null} | "
                            f"{', '.join(c.kinds)} | {'yes' if c.required else 'no'} | {meaning} |")
             out.append("")

@@ -319,8 +319,11 @@ def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
     """Read a shard (rollout or imported). ``verify=True`` checks every file's checksum; a list
     checks those files. The manifest, ``episodes.parquet`` and ``steps.parquet`` are always
     checked against the trace contract (:mod:`.contract`: every column's type, nulls, NaN/inf
-    and range, each episode's steps, the rows), and so are the headers of the other files (their
-    rows, the activations' shape and dtype); a problem is a one-line :class:`TraceError`."""
+    and range, each episode's steps, the rows); a problem is a one-line :class:`TraceError`. The
+    other files are checked when they are read: :meth:`Shard.world`, :meth:`Shard.frames`, the
+    activations' shape and dtype by :func:`open_layer` and their values as a
+    :class:`~earlywarn.traces.traceset.TraceSet` streams them (:func:`contract.check_shard`:
+    everything at once)."""
     path = Path(path)
     manifest = contract.read_manifest(path)
     contract.raise_first(contract.manifest_problems(path, manifest))
@@ -333,7 +336,6 @@ def read_shard(path: str | Path, verify: bool | Iterable[str] = True) -> Shard:
     where = Where(path, tabs["steps"], tabs["episodes"])
     for f, key in ((contract.EPISODES, "episodes"), (contract.STEPS, "steps")):
         contract.raise_first(contract.table_problems(where, f, tabs[key], manifest, tabs))
-    contract.raise_first(contract.header_problems(path, manifest, where))
     shard.episodes = tabs["episodes"].to_pandas()
     shard.steps = tabs["steps"].to_pandas()
     return shard
