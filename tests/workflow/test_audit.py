@@ -75,3 +75,29 @@ def test_no_record(tmp_path):
     (tmp_path / "x.tex").write_text("x")
     res = _audit(tmp_path, "x.tex")
     assert res.returncode == 2 and "no provenance record" in res.stdout
+
+
+def test_a_shard_breaking_the_trace_contract_is_reported_with_shards_flag(copy):
+    """A NaN written into world.parquet with its checksum updated passes the checksums; --shards
+    checks the content against the trace contract and names shard, file, column and row."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from earlywarn.traces.shard import sha256_file
+
+    sh = copy / "results" / "rollouts" / "minivla" / "occlusion" / "task0" / "seed7"
+    tab = pq.read_table(sh / "world.parquet")
+    vals = tab.column("eef_z").to_pylist()
+    vals[4] = float("nan")
+    i = tab.column_names.index("eef_z")
+    pq.write_table(tab.set_column(i, tab.schema.field(i), pa.array(vals, pa.float32())), sh / "world.parquet")
+    m = json.loads((sh / "manifest.json").read_text())
+    m["files"]["world.parquet"] = sha256_file(sh / "world.parquet")
+    (sh / "manifest.json").write_text(json.dumps(m))
+    res = _audit(copy, "--shards", "paper_outputs/tab_layer_performance.tex")
+    assert res.returncode == 1
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("INVALID")]
+    assert len(line) == 1 and "world.parquet row 4 (episode 'minivla/occlusion/t0/s7/r00', t = 4) column eef_z is NaN" \
+        in line[0], res.stdout

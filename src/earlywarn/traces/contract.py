@@ -671,8 +671,9 @@ def _rows_problem(where: Where, file: str, row: np.ndarray, n: int, against: str
     if r is None and not count:
         return None
     if r is None:
+        ctx = where.context(file, m) if len(row) < n and file != STEPS else ""
         return (f"{where.file(file)} {count}: rows {m}..{max(len(row), n) - 1} are "
-                f"{'missing' if len(row) < n else 'extra'}")
+                f"{'missing' if len(row) < n else 'extra'}" + (f" (row {m}: {ctx})" if ctx else ""))
     return (f"{where.row(file, r)} column row is {int(row[r])}" + (f"; the file {count}" if count else "")
             + f" (the contract: rows 0..{n - 1} in order)")
 
@@ -960,12 +961,14 @@ def open_layer(path: Path, n_rows: int, d: int, mmap: bool = True) -> np.ndarray
     return arr
 
 
-def layer_content_problem(path: Path, m: Mapping, layer: int, where: Where, chunk: int = 1 << 16) -> str | None:
-    """NaN/inf anywhere in one activation file (read in chunks): the first row's one line."""
+def layer_content_problem(path: Path, m: Mapping, layer: int, where: Where, chunk_bytes: int = 32 << 20) -> str | None:
+    """NaN/inf anywhere in one activation file (read through a memory map in chunks of about
+    ``chunk_bytes``): the first row's one line."""
     try:
         arr = open_layer(path / layer_file(layer), int(m.get("n_rows", 0)), int(m.get("d", 0)))
     except TraceError as err:
         return str(err)
+    chunk = max(1, chunk_bytes // max(2 * arr.shape[1], 1))
     for a in range(0, arr.shape[0], chunk):
         block = np.asarray(arr[a:a + chunk])
         fin = np.isfinite(block)

@@ -20,6 +20,11 @@ by the label stage's detectors (:mod:`earlywarn.analysis.detectors`), so a detec
 The online half writes shards with :func:`write_shard`; the offline half reads them with
 :func:`read_shard`. Data files are written deterministically: the same episodes give the
 same bytes (only ``manifest.json`` carries a creation time).
+
+The contract's one declaration (files, columns, types, ranges, nulls) and its checks live in
+:mod:`earlywarn.traces.contract`; the schemas here are derived from it. An *imported* shard
+(manifest ``trace_kind: imported``: released rollouts of another policy, no world state, no
+frames) is read by the same :func:`read_shard`; :meth:`Shard.world` refuses it in one line.
 """
 from __future__ import annotations
 
