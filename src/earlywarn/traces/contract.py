@@ -604,14 +604,14 @@ def _clean_floats(table: pa.Table, decl: list) -> set:
             and cols[n].null_count == 0 and cols[n].type == TYPES[c.types[0]]]
     if not cand or not table.num_rows:
         return {n for n, _ in cand}
-    x = np.empty((table.num_rows, len(cand)), np.float64 if any(c.types[0] == "float64" for _, c in cand)
-                 else np.float32)
+    x = np.empty((len(cand), table.num_rows), np.float64 if any(c.types[0] == "float64" for _, c in cand)
+                 else np.float32)                # one column per (contiguous) row: fast reductions
     for j, (n, _) in enumerate(cand):
         a = cols[n]
-        x[:, j] = a.chunk(0).to_numpy() if a.num_chunks == 1 else a.to_numpy()
+        x[j] = a.chunk(0).to_numpy() if a.num_chunks == 1 else a.to_numpy()
     lo = np.array([-np.inf if c.lo is None else c.lo for _, c in cand])
     hi = np.array([np.inf if c.hi is None else c.hi for _, c in cand])
-    mn, mx = x.min(axis=0), x.max(axis=0)
+    mn, mx = x.min(axis=1), x.max(axis=1)
     with np.errstate(invalid="ignore"):
         ok = np.isfinite(mn) & np.isfinite(mx) & (mn >= lo) & (mx <= hi)
     return {n for (n, _), good in zip(cand, ok) if good}
