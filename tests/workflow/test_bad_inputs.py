@@ -58,7 +58,8 @@ def test_nan_or_inf_in_the_world_or_robot_state_stops_the_label_stage(tmp_path):
     want = {}
     for col, (sh, rel, c, row, v, word) in cases.items():
         eid, t = _corrupt(sh, rel, c, row, v)
-        want[col] = f"trace: {sh}/{rel} row {row} (episode {eid!r}, t = {t}) column {c} is {word}"
+        want[col] = (f"trace: {sh.relative_to(tmp_path)}/{rel} row {row} (episode {eid!r}, t = {t}) column {c} "
+                     f"is {word}")
     targets = [f"results/labels/minivla/K5/{c}.parquet" for c in cases]
     res = snakemake(tmp_path, *targets, "--keep-going", configfile=write_config(tmp_path, cfg), cores=1)
     out = res.stdout + res.stderr
