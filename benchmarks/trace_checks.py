@@ -44,7 +44,7 @@ from earlywarn.traces import contract  # noqa: E402
 CHECKS = ("manifest_problems", "table_problems", "header_problems")
 _ORIG = contract.raise_first
 TIMES: dict = defaultdict(float)
-STATE = {"on": True}
+STATE = {"on": True, "stage": ""}
 
 
 def _timed_raise_first(problems):
@@ -55,7 +55,10 @@ def _timed_raise_first(problems):
     try:
         return _ORIG(problems)
     finally:
-        TIMES[name if name in CHECKS else "checksums"] += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        TIMES[name if name in CHECKS else "checksums"] += dt
+        if name in CHECKS:
+            TIMES["stage:" + STATE["stage"]] += dt
 
 
 contract.raise_first = _timed_raise_first
@@ -75,11 +78,13 @@ def label_stage(cfg: dict, cols: dict, out: Path) -> dict:
     wall = defaultdict(float)
     for name, shards in cols.items():
         ev = out / f"events_{name}.parquet"
+        STATE["stage"] = "events"
         t0 = time.perf_counter()
         stages.events(stages.Named(shards=shards), stages.Named(events=str(ev)),
                       stages.Named(collection=name, cfg={"labels": lab}), [str(out / f"events_{name}.log")])
         wall["events"] += time.perf_counter() - t0
         for k in sorted(set(lab.get("k_sweep") or []) | {lab["horizon_k"]}):
+            STATE["stage"] = "label"
             t0 = time.perf_counter()
             stages.label(stages.Named(shards=shards, events=str(ev)),
                          stages.Named(labels=str(out / f"labels_{name}_K{k}.parquet")),
@@ -163,10 +168,11 @@ def summarise(name: str, runs: dict) -> dict:
     on, off = runs["on"], runs["off"]
     med = statistics.median
     checks = [sum(v for k, v in r["checks"].items() if k in CHECKS) for r in on]
+    per = {st: med([r["checks"].get("stage:" + st, 0.0) / r["wall"][st] for r in on]) for st in ("events", "label")}
     by = {k: med([r["checks"].get(k, 0.0) for r in on]) for k in CHECKS + ("checksums",)}
     return {"name": name, "on": med([r["total"] for r in on]), "off": med([r["total"] for r in off]),
             "events": med([r["wall"]["events"] for r in on]), "label": med([r["wall"]["label"] for r in on]),
-            "checks": med(checks), "by": by, "n": len(on),
+            "checks": med(checks), "by": by, "n": len(on), "per": per,
             "spread_on": (min(r["total"] for r in on), max(r["total"] for r in on)),
             "spread_checks": (min(checks), max(checks))}
 
@@ -233,6 +239,9 @@ def main(argv=None) -> int:
                      f"{r['events']:.3f} / {r['label']:.3f} | {r['off']:.3f} | {r['checks']:.4f} "
                      f"(range {r['spread_checks'][0]:.4f}..{r['spread_checks'][1]:.4f}) | **{100 * frac:.2f} %** | "
                      f"{100 * (r['on'] - r['off']) / r['on']:+.1f} % | {'met' if frac <= 0.05 else 'NOT met'} |")
+    lines += ["", "Per rule (median of the rounds' checks / that rule's time): "
+              + "; ".join(f"{r['name']}: events {100 * r['per']['events']:.2f} %, label {100 * r['per']['label']:.2f} %"
+                          for r in results)]
     lines += ["", "Inside the checks, by part (median s, checks on): "
               + "; ".join(f"{r['name']}: " + ", ".join(f"{k} {v:.4f}" for k, v in r["by"].items()) for r in results)
               + " (`checksums`: the sha256 of the files read, which the readers verified before the contract too; "

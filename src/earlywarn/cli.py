@@ -51,6 +51,7 @@ class Audit:
         self.seen: set[Path] = set()
         self.checked: set[tuple[str, str]] = set()
         self.shards: set[str] = set()
+        self.checked_shards: set[str] = set()
 
     def say(self, status: str, what: str) -> None:
         print(f"{status:8s} {what}", file=self.out)
@@ -77,8 +78,10 @@ class Audit:
         from earlywarn.traces.contract import shard_problems
 
         self.shards.add(label)
-        if not self.check_shards:
+        key = str(Path(shard_dir).resolve())
+        if not self.check_shards or key in self.checked_shards:     # each shard once, however many records name it
             return
+        self.checked_shards.add(key)
         problems = list(shard_problems(shard_dir))
         for p in problems:
             self.say("CHANGED" if "checksum" in p else "INVALID", f"{label}: {p}")

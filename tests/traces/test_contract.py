@@ -8,7 +8,6 @@ declaration's."""
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,15 +96,13 @@ def _wrong_type(arr: pa.ChunkedArray) -> pa.Array:
 WIDER = {"float": pa.float64(), "double": pa.float32(), "int32": pa.int64(), "int64": pa.int32(), "bool": pa.int8()}
 
 
-def _value_rows(file: str, tab: pa.Table, steps: pa.Table, eps: pa.Table) -> dict:
-    """The row each column is corrupted at (a mid-episode step of episode 1; episode 1), and the
-    exceptions where the contract allows a null or where a rule needs a particular row."""
-    ids = eps.column("episode_id").to_pylist()
+def _value_row(file: str, steps: pa.Table, eps: pa.Table) -> int:
+    """The row a file's columns are corrupted at: episode 1 (episodes.parquet), or its step t = 3
+    (a step row: not the first row, not an abort step)."""
     if file == EPISODES:
-        return {"default": 1}
-    st_ids = np.asarray(steps.column("episode_id").to_pylist())
-    r = int(np.flatnonzero(st_ids == ids[1])[3])
-    return {"default": r}
+        return 1
+    ids = eps.column("episode_id").to_pylist()
+    return int(np.flatnonzero(np.asarray(steps.column("episode_id").to_pylist()) == ids[1])[3])
 
 
 def _rule_edit(file, name, kind, put, arr, r, ids, success, n_steps):
@@ -159,7 +156,7 @@ def cases_of(shard: Path) -> list[Case]:
     for file in files:
         tab = pq.read_table(shard / file)
         decl = dict(contract.columns(file, m))
-        r0 = _value_rows(file, tab, steps, eps)["default"]
+        r0 = _value_row(file, steps, eps)
         for name in tab.column_names:
             col, arr = decl.get(name), tab.column(name)
             r = r0
@@ -178,8 +175,9 @@ def cases_of(shard: Path) -> list[Case]:
             def put(v, typ=None, name=name, r=r):
                 return lambda tb: _replace(tb, name, _set(tb.column(name), r, v, typ))
 
-            null_ok = col is not None and col.null in ("always", "rule") and not (
-                (name == "abort_t") or (name == "planted_tau"))
+            # a null where the contract allows one is no corruption (abort_t and planted_tau are
+            # corrupted where they must be set)
+            null_ok = col is not None and col.null in ("always", "rule") and name not in ("abort_t", "planted_tau")
             if pa.types.is_floating(t):
                 out += [Case(file, name, "NaN", put(float("nan")), r), Case(file, name, "inf", put(float("inf")), r),
                         Case(file, name, "-inf", put(float("-inf")), r)]
@@ -207,7 +205,7 @@ def cases_of(shard: Path) -> list[Case]:
         out.append(Case(file, None, "row duplicated",
                         lambda tb, r=r: _rows(tb, list(range(r + 1)) + list(range(r, tb.num_rows))),
                         r + 1, ("column episode_id",) if file == EPISODES else ("column row",)))
-    r = _value_rows(STEPS, steps, steps, eps)["default"]
+    r = _value_row(STEPS, steps, eps)
     for layer in m["layers"]:
         f = layer_file(layer)
         for c in range(int(m["d"])):
@@ -240,9 +238,8 @@ def _expect(shard: Path, case: Case, msg: str, steps: pa.Table, eps: pa.Table) -
     wrong = []
     if "\n" in msg or not msg.startswith("trace: "):
         wrong.append("not one line starting 'trace: '")
-    name = case.file if case.file.endswith(".npy") else case.file
-    if str(shard) not in msg or name not in msg:
-        wrong.append(f"does not name {shard}/{name}")
+    if str(shard) not in msg or case.file not in msg:
+        wrong.append(f"does not name {shard}/{case.file}")
     if case.column and case.column not in msg:
         wrong.append(f"does not name column {case.column}")
     if case.row is not None:

@@ -29,7 +29,6 @@ frames) is read by the same :func:`read_shard`; :meth:`Shard.world` refuses it i
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import shutil
@@ -44,9 +43,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from earlywarn.traces import contract
-from earlywarn.traces.contract import (ACTION_COLS, ACTION_DIM, EXECUTED_COLS, FRAMES, IMPORTED, ROBOT_STATE_COLS,
-                                       ROLLOUT, TERM_FIELDS, TRACE_VERSION, WORLD, WORLD_BASE, TraceError, Where,
-                                       layer_file, open_layer, sha256_file, world_columns)
+# the names the rest of the project imports from here (ACTION_COLS, ROBOT_STATE_COLS, TraceError, ...)
+from earlywarn.traces.contract import (ACTION_COLS, ACTION_DIM, EXECUTED_COLS, FRAMES, IMPORTED,  # noqa: F401
+                                       ROBOT_STATE_COLS, TERM_FIELDS, TRACE_VERSION, WORLD, WORLD_BASE, TraceError,
+                                       Where, layer_file, open_layer, sha256_file, world_columns)
 
 # The schemas below are derived from the one declaration of the contract (:mod:`.contract`).
 #: episodes.parquet columns (in order) and their pyarrow types (a rollout shard's required ones)
