@@ -17,7 +17,7 @@ docs/trace_contract.md`` regenerates them, a test compares them).
 The checks are vectorised (pyarrow/numpy over whole columns). Each problem is one line naming
 the shard, the file, the column and the first bad row with its episode and step::
 
-    trace: results/rollouts/minivla/occlusion/task0/seed7/world.parquet row 12 (episode 'minivla/occlusion/t0/s7/r00', t = 12) column eef_z is NaN (the contract: finite float32, m, in [-0.5, 3])
+    trace: results/rollouts/minivla/occlusion/task0/seed7/world.parquet row 12 (episode 'minivla/occlusion/t0/s7/r00', t = 12) column eef_z is NaN (the contract: finite float32, m, in [-0.5, 3] (the workspace), never null)
 
 :func:`check_shard` checks every file of a shard, content included (``earlywarn audit --shards``
 and importers call it); the readers check what they read: :func:`earlywarn.traces.shard.read_shard`
@@ -51,10 +51,11 @@ EPISODES, STEPS, WORLD, FRAMES, MANIFEST = ("episodes.parquet", "steps.parquet",
 ACTIVATIONS = "activations/L{layer:02d}.npy"
 
 # -- physical bounds (generous: every real LIBERO shard lies well inside them) ------------------
-#: LIBERO's world frame (m): the floor is z = 0; in the quick study's real shards (task 4) the
-#: objects rest near z = 0.44 and the end effector stays within x -0.15..0.18, y -0.61..0.46,
-#: z 0.44..0.71 (benchmarks/results/trace_checks.md). The box holds the end effector and every
-#: object of any LIBERO-10 scene, one knocked onto the floor included, with metres of margin.
+#: LIBERO's world frame (m): the floor is z = 0; in the quick study's real shards (task 4) the end
+#: effector stays within x -0.14..0.17, y -0.60..0.46, z 0.45..0.70 and the objects within
+#: x -0.22..0.12, y -0.33..0.40, z 0.43..0.57 (benchmarks/results/trace_checks.md). The box holds
+#: the end effector and every object of any LIBERO-10 scene, one knocked onto the floor included,
+#: with metres of margin.
 WORKSPACE = {"x": (-3.0, 3.0), "y": (-3.0, 3.0), "z": (-0.5, 3.0)}
 #: |finger joint| (m): each Panda finger slides 0 .. 0.04 m (robot0_gripper_qpos: + for the left
 #: finger, - for the right), with margin for MuJoCo's soft joint limits
