@@ -130,7 +130,7 @@ def ranges(paths) -> list[tuple]:
     wd = pd.concat([pq.read_table(Path(p) / contract.WORLD).to_pandas() for p in paths])
     q = np.sqrt((st[contract.QUAT_COLS].astype(float) ** 2).sum(axis=1))
     out = [(f"steps {c}", st[c].min(), st[c].max()) for c in contract.ROBOT_STATE_COLS[:3] + ["finger_0", "finger_1"]]
-    out.append(("steps |eef_q| - 1", float((q - 1).min()), float((q - 1).max())))
+    out.append(("steps norm(eef_q) - 1", float((q - 1).min()), float((q - 1).max())))
     out += [(f"world {c}", wd[c].min(), wd[c].max()) for c in ("eef_x", "eef_y", "eef_z", "finger")]
     for a in "xyz":
         cs = [c for c in wd.columns if c.startswith("pos_") and c.endswith(f"_{a}")]

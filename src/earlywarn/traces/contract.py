@@ -304,13 +304,17 @@ MANIFEST_KEYS = (
     ("site", BOTH, str, "where the activations were read"),
     ("n_episodes", BOTH, int, "rows of episodes.parquet"),
     ("n_rows", BOTH, int, "rows of steps.parquet and of every activation file"),
-    ("frames", BOTH, bool, "whether frames.parquet is stored (false for an imported shard)"),
+    ("frames", BOTH, bool, "whether frames.parquet is stored (absent: false; false for an imported shard)"),
     ("files", BOTH, dict, "sha256 of every file of the shard"),
     ("world", (ROLLOUT,), dict, "the world spec: `objects`, `targets`, `terms` (one per goal predicate: `i`, ...)"),
     ("features", (IMPORTED,), list, "the step features' names (`feat_<name>` columns)"),
     ("failure_times", (IMPORTED,), bool, "whether the source gives failure times"),
     ("source", (IMPORTED,), dict, "the source: `format`, `path`, `files` ({name: sha256})"),
 )
+
+
+#: manifest keys that may be absent
+OPTIONAL_MANIFEST_KEYS = {"frames"}
 
 
 def kind_of(manifest: Mapping) -> str:
@@ -886,7 +890,8 @@ def manifest_problems(path: str | Path, m: Mapping) -> Iterator[str]:
         if kind not in kinds or (key == "trace_kind"):
             continue
         if key not in m:
-            yield f"{where} has no {key!r} (the contract: {doc})"
+            if key not in OPTIONAL_MANIFEST_KEYS:
+                yield f"{where} has no {key!r} (the contract: {doc})"
             continue
         v = m[key]
         if not isinstance(v, typ) or (typ is int and isinstance(v, bool)):
@@ -1160,7 +1165,8 @@ def markdown() -> str:
     out.append("| key | kinds | type | meaning |")
     out.append("| --- | --- | --- | --- |")
     for key, kinds, typ, doc in MANIFEST_KEYS:
-        out.append(f"| `{key}` | {', '.join(kinds)} | {typ.__name__} | {doc} |")
+        out.append(f"| `{key}` | {', '.join(kinds)} | {typ.__name__}{' (optional)' if key in OPTIONAL_MANIFEST_KEYS else ''} "
+                   f"| {doc} |")
     return "\n".join(out) + "\n"
 
 
