@@ -100,10 +100,14 @@ class Column:
     manifest: ``name`` holds ``{}`` where the object, term index or feature name goes).
 
     types : the arrow types it may have; the first is the one the writers write.
-    null : when a null (or NaN) is allowed: ``""`` never, ``"always"``, or a rule of
-        :data:`NULL_RULES` (the rows where it is allowed, e.g. ``"abort"``: the abort step).
+    null : when a null is allowed (``null_doc`` says it in words): ``""`` never, ``"always"``,
+        ``"rule"`` (a rule of the file's :data:`RULES` says where: abort_t, planted_tau,
+        failure_t, failure_kind), or a key of :data:`NULL_RULES` (the rows where a null or NaN
+        is allowed: ``"abort"``, the abort step). An inf is never allowed.
     lo, hi : the allowed range (inclusive) of a number, ``why`` says where it comes from.
-    values : a named rule on the values (:data:`VALUE_RULES`).
+    values : a named rule on the values, checked by :func:`_values_problem`: ``nonempty``,
+        ``policy`` (= the manifest's), ``shift`` / ``strength`` (``clean`` / 0.0 when imported),
+        ``objects`` (comma-separated names of the world spec's objects), ``jpeg`` (JPEG markers).
     """
 
     name: str
@@ -132,15 +136,13 @@ class Column:
         if self.unit:
             parts.append(self.unit)
         if self.lo is not None or self.hi is not None:
-            parts.append(f"in [{_num(self.lo)}, {_num(self.hi)}]" + (f" ({self.why})" if self.why else ""))
+            parts.append(f"in [{_num(self.lo)}, {_num(self.hi, 'inf')}]" + (f" ({self.why})" if self.why else ""))
         parts.append("never null" if not self.null else "null " + (self.null_doc or self.null))
         return ", ".join(parts)
 
 
-def _num(v) -> str:
-    if v is None:
-        return "-inf"
-    return f"{v:g}"
+def _num(v, none: str = "-inf") -> str:
+    return none if v is None else f"{v:g}"
 
 
 @dataclass(frozen=True)
@@ -574,7 +576,7 @@ def column_problem(where: Where, file: str, name: str, col: Column, arr: pa.Chun
         r = _first(out)
         if r is not None:
             return (f"{where.row(file, r)} column {name} is {x[r]:.6g}, outside the contract's "
-                    f"[{_num(col.lo)}, {_num(col.hi) if col.hi is not None else 'inf'}]"
+                    f"[{_num(col.lo)}, {_num(col.hi, 'inf')}]"
                     + (f" {col.unit}" if col.unit else "") + (f" ({col.why})" if col.why else ""))
         if col.integral:
             with np.errstate(invalid="ignore"):
@@ -1127,7 +1129,7 @@ DOC_END = "<!-- contract:end -->"
 def _md_range(c: Column) -> str:
     if c.lo is None and c.hi is None:
         return ""
-    return f"[{_num(c.lo)}, {_num(c.hi) if c.hi is not None else 'inf'}]" + (f" ({c.why})" if c.why else "")
+    return f"[{_num(c.lo)}, {_num(c.hi, 'inf')}]" + (f" ({c.why})" if c.why else "")
 
 
 def markdown() -> str:
