@@ -198,7 +198,8 @@ def main(argv=None) -> int:
     started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+    dirty = bool(subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no", "--",
+                                 "src", "workflow", "Snakefile", "benchmarks/*.py", "tests"],
                                 capture_output=True, text=True).stdout.strip())
     studies = []
     qcfg, qcols = quick_study(Path(a.quick))
@@ -223,7 +224,7 @@ def main(argv=None) -> int:
         + (f" --out {a.out}`" if a.out else "`"), "",
         f"- started {started}; machine: {platform.node()}, {os.cpu_count()} CPUs; load average before "
         f"{load0[0]:.2f}, after {load1[0]:.2f}",
-        f"- commit: {commit}{' (dirty)' if dirty else ''}",
+        f"- commit: {commit}{' (code differs from it: dirty)' if dirty else ''}",
         "- label stage = `stages.events` + `stages.label` (every K of `labels.k_sweep`) for every collection, "
         "in-process (no Snakemake or interpreter start-up in the denominator); medians of "
         f"{a.repeat} rounds with the checks on and {a.repeat} with them off, alternating, after a warm-up round",

@@ -140,9 +140,9 @@ def main(argv=None) -> int:
     todo = ([] if a.no_healthy else [("healthy", None)]) + [(c, CASES[c]) for c in a.cases.split(",") if c]
     commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
-    if subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                      text=True).stdout.strip():
-        commit += " (dirty)"
+    if subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no", "--", "src",
+                       "workflow", "Snakefile", "benchmarks/*.py", "tests"], capture_output=True, text=True).stdout.strip():
+        commit += " (code differs from it: dirty)"
     started = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     results = []
     for name, fn in todo:
