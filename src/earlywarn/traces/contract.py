@@ -20,10 +20,11 @@ the shard, the file, the column and the first bad row with its episode and step:
     trace: results/rollouts/minivla/occlusion/task0/seed7/world.parquet row 12 (episode 'minivla/occlusion/t0/s7/r00', t = 12) column eef_z is NaN (the contract: finite float32, m, in [-0.5, 3] (the workspace), never null)
 
 :func:`check_shard` checks every file of a shard, content included (``earlywarn audit --shards``
-and importers call it); the readers check what they read: :func:`earlywarn.traces.shard.read_shard`
-the manifest, ``episodes``, ``steps`` and the row counts, dtypes and shapes of the other files;
-``Shard.world()`` and ``Shard.frames()`` their file's content; the activations are checked for
-NaN/inf as they are streamed (:class:`earlywarn.traces.traceset.TraceSet`).
+and importers call it; :func:`shard_problems` lists every problem). The readers check what they
+read, when they read it: :func:`earlywarn.traces.shard.read_shard` the manifest, ``episodes`` and
+``steps``; ``Shard.world()`` and ``Shard.frames()`` their file (rows included); :func:`open_layer`
+an activation file's shape and dtype, and :class:`earlywarn.traces.traceset.TraceSet` its values
+for NaN/inf as it streams them.
 """
 from __future__ import annotations
 
