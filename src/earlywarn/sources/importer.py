@@ -20,7 +20,8 @@ equals the steps given; every feature and hidden value is finite (hidden states 
 float16's range, which they are stored in); every episode names the same features and sites;
 one hidden-state width in the whole source; a success has no failure time and a failure's lies
 in 0..length − 1; either every failed episode has a failure time or none has; episode ids are
-unique within a task.
+unique within a task. The written shard is then checked against the trace contract
+(:func:`earlywarn.traces.contract.check_shard`) before it is renamed into place.
 """
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ import pandas as pd
 import pyarrow as pa
 
 from earlywarn.sources.base import SourceEpisode, SourceError, source_format
+from earlywarn.traces.contract import check_shard
 from earlywarn.traces.shard import TRACE_VERSION, atomic_dir, layer_file, sha256_file, _write_parquet
 
 #: trace kind of an imported shard (a rollout shard's manifest has no ``trace_kind``)
@@ -199,6 +201,7 @@ def import_source(fmt: str, path: str | Path, out: str | Path, policy: str, coll
         man["files"] = {f.relative_to(tmp).as_posix(): sha256_file(f) for f in sorted(tmp.rglob("*")) if f.is_file()}
         with open(tmp / "manifest.json", "w") as fh:
             json.dump(man, fh, indent=2, sort_keys=True, default=str)
+        check_shard(tmp)            # the trace contract, as every reader checks it, before it is renamed into place
     failed = sum(not e["success"] for e in ep_rows)
     return {"episodes": len(ep_rows), "failed": failed, "rows": int(row), "tasks": len(index_in_task),
             "features": len(info["features"]), "sites": info["sites"], "d": int(info["d"]),
