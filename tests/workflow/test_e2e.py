@@ -73,7 +73,8 @@ def test_dag_builds_every_paper_output(built):
     work, _ = built
     out = work / "paper_outputs"
     names = ["tab_success", "tab_detectors", "tab_layer_performance", "tab_transfer", "tab_clean_warning",
-             "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout"]
+             "tab_direction_warnings", "tab_logistic_warnings", "tab_layer_performance_heldout", "tab_baselines",
+             "tab_paired", "tab_time_matched", "tab_added_value"]
     for name in names:
         tex = out / f"{name}.tex"
         assert tex.exists(), f"missing {tex}"
@@ -83,7 +84,8 @@ def test_dag_builds_every_paper_output(built):
         prov = json.loads((out / f"{name}.tex.prov.json").read_text())
         assert prov["inputs"], name
     for ext in ("pdf", "png"):
-        assert (out / f"fig_layer_performance.{ext}").stat().st_size > 1000
+        for fig in ("fig_layer_performance", "fig_time_matched", "fig_aligned", "fig_paired"):
+            assert (out / f"{fig}.{ext}").stat().st_size > 1000, fig
 
 
 def test_label_audit_pages_show_every_episode_with_the_scene_and_the_policys_input(built):
