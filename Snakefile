@@ -1,5 +1,6 @@
-# earlywarn study DAG: rollout (or import) -> label -> split -> fit -> evaluate -> bootstrap -> paper outputs.
-# All logic lives in src/earlywarn/; each rule is a thin call into one function there.
+# earlywarn study DAG: rollout (or import) -> events -> label -> split -> fit -> score -> metrics,
+# bootstrap, conformal, ... -> paper outputs. The stages are one table, earlywarn.pipeline.STAGES;
+# workflow/rules/stages.smk makes a rule of each row, and every job is one command into the package.
 import os
 
 from snakemake.utils import min_version
@@ -28,16 +29,9 @@ wildcard_constraints:
     response="|".join(NAMES["live_responses"]),
     kind="[a-z_]+",
     layer=r"deepest|\d+",
+    file="|".join(re.escape(f) for f in PAPER_FILES),
 
-include: "workflow/rules/policy.smk"
-include: "workflow/rules/rollout.smk"
-include: "workflow/rules/import.smk"
-include: "workflow/rules/label.smk"
-include: "workflow/rules/split.smk"
-include: "workflow/rules/fit.smk"
-include: "workflow/rules/evaluate.smk"
-include: "workflow/rules/bootstrap.smk"
-include: "workflow/rules/paper.smk"
+include: "workflow/rules/stages.smk"
 
 
 rule all:

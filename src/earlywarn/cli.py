@@ -16,6 +16,9 @@ matches, 1 when something changed or is missing, 2 when there is no provenance r
 study run and prints the wall time per stage, the job and CPU time, peak memory and the cost per
 rollout step as a Markdown table (:mod:`earlywarn.runtimes`); ``--md FILE`` also writes it.
 
+``earlywarn stages`` prints the stage table (:data:`earlywarn.pipeline.STAGES`: every stage, what
+it reads and writes, its config keys, resources and cluster group) as Markdown.
+
 ``earlywarn synthetic ROOT`` writes synthetic contract-format shards (see
 :mod:`earlywarn.traces.synthetic`).
 """
@@ -171,6 +174,7 @@ def main(argv=None) -> int:
     r.add_argument("--logs", default="logs", help="the study's logs/ (benchmark files under logs/benchmark)")
     r.add_argument("--results", default="results", help="the study's results/ (rollout shards: steps per job)")
     r.add_argument("--md", default=None, help="also write the table to this Markdown file")
+    sub.add_parser("stages", help="print the stage table (earlywarn.pipeline.STAGES) as Markdown")
     s = sub.add_parser("synthetic", help="write synthetic contract-format shards for a config")
     s.add_argument("root")
     s.add_argument("--config", default=None)
@@ -187,6 +191,11 @@ def main(argv=None) -> int:
         except BenchmarkError as err:
             print(err, file=sys.stderr)
             return 1
+    if args.cmd == "stages":
+        from earlywarn.pipeline import markdown
+
+        print(markdown())
+        return 0
     if args.cmd == "synthetic":
         from earlywarn.traces.synthetic import main as syn
 

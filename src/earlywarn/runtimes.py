@@ -25,12 +25,12 @@ from pathlib import Path
 
 import pandas as pd
 
+from earlywarn import pipeline
+
 #: the DAG's stages in the order a study runs them (others follow, sorted)
-STAGE_ORDER = ("demos", "train_bc", "dagger_rollouts", "train_dagger", "train_policy", "rollout",
-               "events", "label", "audit", "split", "fit", "score", "metrics", "bootstrap", "refit", "warnings",
-               "conformal", "rollout_live", "online", "paper")
+STAGE_ORDER = pipeline.STAGE_ORDER
 #: rules whose jobs write one trace shard each, at ``results/rollouts/<job>``
-ROLLOUT_RULES = ("rollout", "rollout_live")
+ROLLOUT_RULES = pipeline.ROLLOUT_STAGES
 
 
 class BenchmarkError(ValueError):

@@ -1,8 +1,8 @@
-"""One adapter per offline Snakemake rule: read the inputs, make one library call, write the
-output and its provenance sidecar. Rules call these from a one-line ``run:`` block::
+"""One adapter per stage (a row of :data:`earlywarn.pipeline.STAGES`): read the inputs, make one
+library call, write the outputs and their provenance sidecars. A stage's job runs one of these
+in a process of its own (``python -m earlywarn.run``, :mod:`earlywarn.run`)::
 
-    run:
-        stages.fit(input, output, params, log)
+    stages.fit(input, output, params, log)
 
 Every output ``X`` gets ``X.prov.json`` beside it (git state, the config values that reached it
 and their hash, sha256 of every input, versions, rule, command, and the trace shards the numbers
@@ -46,18 +46,21 @@ class Named(list):
 
 
 @contextlib.contextmanager
-def logging_to(path):
-    """Send the ``earlywarn`` logger (and tqdm, via stderr) to the rule's log file from the start."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fh = open(path, "w")
-    handler = logging.StreamHandler(fh)
+def logging_to(path=None):
+    """Send the ``earlywarn`` logger to the stage's log from the start. In a job (``path`` None:
+    ``python -m earlywarn.run``) that is the process's stderr, which the rule's command redirects
+    into the rule's log file (the progress bars go there too); called outside a job (a benchmark,
+    a test, a notebook) with a ``path``, that file, opened here. A failure's traceback is logged."""
+    fh = None
+    if path is not None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(path, "w")
+    handler = logging.StreamHandler(fh if fh is not None else sys.stderr)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("earlywarn")
     root.addHandler(handler)
     root.setLevel(logging.INFO)
-    old_err = sys.stderr
-    sys.stderr = fh
     t0 = time.time()
     try:
         yield
@@ -66,9 +69,9 @@ def logging_to(path):
         log.exception("failed after %.2f s", time.time() - t0)
         raise
     finally:
-        sys.stderr = old_err
         root.removeHandler(handler)
-        fh.close()
+        if fh is not None:
+            fh.close()
 
 
 def prov_path(output: str | Path) -> Path:
@@ -287,11 +290,13 @@ def split(input, output, params, log_files):
         from earlywarn.analysis.splits import make_protocol_split, save_split
 
         cfg = _cfg(params)
+        spec = cfg["protocols"][params.protocol]
+        collections = list(dict.fromkeys(spec[r] for r in ("fit", "calibrate", "evaluate")))   # the labels' order
         labs = pd.concat([pd.read_parquet(p).assign(collection=c)
-                          for c, p in zip(params.collections, input.labels)], ignore_index=True)
+                          for c, p in zip(collections, input.labels)], ignore_index=True)
         eps = labs.drop_duplicates("episode_id").merge(labs.groupby("episode_id").size().rename("n_steps"),
                                                        left_on="episode_id", right_index=True)
-        sp = make_protocol_split(params.protocol, cfg, eps, params.collections)
+        sp = make_protocol_split(params.protocol, cfg, eps, collections)
         for f in sp["folds"]:
             log.info("fold %s: fit %d, calibrate %d, evaluate %d episodes", f["name"], len(f["fit"]),
                      len(f["calibrate"]), len(f["evaluate"]))
@@ -516,45 +521,50 @@ def online(input, output, params, log_files):
         _prov(output.online, input, params, "online")
 
 
-def demos(cfg: Mapping, task: int, part: int, out, log_file) -> None:
-    """Scripted-expert demonstrations of one task (one part of its init states) → ``out``."""
-    with logging_to(log_file):
+def demos(input, output, params, log_files):
+    """Scripted-expert demonstrations of one task (one part of its init states) → ``output.demos``."""
+    with logging_to(log_files[0]):
         from earlywarn.training.demos import record_task
 
-        log.info("demos: %s", json.dumps(record_task(dict(cfg), int(task), out, part=int(part))))
+        wc = params.wildcards
+        log.info("demos: %s", json.dumps(record_task(_cfg(params), int(wc["task"]), output.demos, part=int(wc["part"]))))
 
 
-def train_bc(cfg: Mapping, demo_paths, ckpt, prov, log_file) -> None:
+def train_bc(input, output, params, log_files):
     """Demonstrations → behaviour-cloned mini-VLA checkpoint (+ its provenance record)."""
-    with logging_to(log_file):
+    with logging_to(log_files[0]):
         from earlywarn.training.train import train_policy as train
 
-        log.info("train_bc: %s", json.dumps(train(dict(cfg), list(demo_paths), ckpt, prov), default=str))
+        log.info("train_bc: %s", json.dumps(train(_cfg(params), list(input.demos), output.ckpt, output.prov), default=str))
 
 
-def dagger_rollouts(cfg: Mapping, ckpt, task: int, round_i: int, out, log_file) -> None:
-    """DAgger round ``round_i``, task ``task``: the checkpoint drives, the expert labels → ``out``."""
-    with logging_to(log_file):
+def dagger_rollouts(input, output, params, log_files):
+    """DAgger round ``round``, task ``task``: the checkpoint drives, the expert labels → ``output.frames``."""
+    with logging_to(log_files[0]):
         from earlywarn.training.train import dagger_rollouts as roll
 
-        log.info("dagger_rollouts: %s", json.dumps(roll(dict(cfg), ckpt, int(task), int(round_i), out)))
+        wc = params.wildcards
+        log.info("dagger_rollouts: %s", json.dumps(roll(_cfg(params), input.ckpt, int(wc["task"]), int(wc["round"]),
+                                                        output.frames)))
 
 
-def train_dagger(cfg: Mapping, prev_ckpt, demo_paths, dagger_paths, round_i: int, ckpt, prov, log_file) -> None:
-    """The previous checkpoint + demos + DAgger frames so far → the checkpoint after the round."""
-    with logging_to(log_file):
+def train_dagger(input, output, params, log_files):
+    """The previous checkpoint + demos + DAgger frames so far → the checkpoint after round ``next``."""
+    with logging_to(log_files[0]):
         from earlywarn.training.train import train_dagger as train
 
-        log.info("train_dagger: %s", json.dumps(train(dict(cfg), prev_ckpt, list(demo_paths), list(dagger_paths),
-                                                       int(round_i), ckpt, prov), default=str))
+        log.info("train_dagger: %s", json.dumps(train(_cfg(params), input.prev, list(input.demos), list(input.dagger),
+                                                       int(params.wildcards["next"]) - 1, output.ckpt, output.prov),
+                                                 default=str))
 
 
-def train_policy(stage_ckpt, stage_prov, ckpt, prov, log_file) -> None:
+def train_policy(input, output, params, log_files):
     """Publish the last training stage's checkpoint as ``policy.pt`` (+ provenance)."""
-    with logging_to(log_file):
+    with logging_to(log_files[0]):
         from earlywarn.training.train import publish_policy
 
-        log.info("train_policy: %s from %s", publish_policy(stage_ckpt, stage_prov, ckpt, prov), stage_ckpt)
+        log.info("train_policy: %s from %s", publish_policy(input.stage_ckpt, input.stage_prov, output.ckpt,
+                                                              output.prov), input.stage_ckpt)
 
 
 def paper(input, output, params, log_files):

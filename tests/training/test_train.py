@@ -49,7 +49,9 @@ def test_same_seed_same_checkpoint_bytes(demo_files, tmp_path):
     cfg = _tiny_cfg()
     a = train_policy(cfg, demo_files, tmp_path / "a.pt", tmp_path / "a.prov.json", progress=False)
     # the rule's entry point: same bytes, summary in the rule's log
-    stages.train_bc(cfg, demo_files, tmp_path / "b.pt", tmp_path / "b.prov.json", tmp_path / "log" / "train.log")
+    stages.train_bc(stages.Named(demos=[str(f) for f in demo_files]),
+                    stages.Named(ckpt=str(tmp_path / "b.pt"), prov=str(tmp_path / "b.prov.json")),
+                    stages.Named(cfg=cfg), [tmp_path / "log" / "train.log"])
     assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
     logged = (tmp_path / "log" / "train.log").read_text()
     b = json.loads(logged.split("train_bc: ", 1)[1].splitlines()[0])

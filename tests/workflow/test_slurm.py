@@ -250,38 +250,27 @@ def test_openvla_rollout_asks_slurm_for_a_gpu(frozen, cluster):
     assert run.returncode != 0 and "CANCELLED" in run.stdout, run.stdout[-3000:]
 
 
-def _rule_source(wf, rule) -> str:
-    """The text of ``rule``'s block in the rule files: from its ``rule NAME:`` (or ``use rule ...
-    as NAME with:``) line to the next rule."""
-    start = re.compile(rf"^(rule {rule.name}\s*:|use rule \w+ as {rule.name}\s+with\s*:)")
-    nxt = re.compile(r"^(rule|checkpoint)\s+\w+\s*:|^use rule ")
-    for f in [ROOT / "Snakefile", *sorted((ROOT / "workflow" / "rules").glob("*.smk"))]:
-        lines = f.read_text().splitlines()
-        for i, line in enumerate(lines):
-            if start.match(line):
-                end = next((j for j in range(i + 1, len(lines)) if nxt.match(lines[j])), len(lines))
-                return "\n".join(lines[i:end])
-    raise AssertionError(f"rule {rule.name}: no block found in the rule files")
-
-
 def test_every_job_rule_declares_threads_memory_and_runtime(tmp_path):
-    """What a scheduler is asked for comes from the rules: each rule that runs code declares
-    ``threads``, ``mem_mb`` and ``runtime``; the paper outputs are a local rule; every rule the
-    Slurm profile groups exists (a renamed rule would silently fall out of its group)."""
+    """What a scheduler is asked for comes from the stage table (earlywarn.pipeline.STAGES): every
+    rule is a row of it, declares ``threads``, ``mem_mb`` and ``runtime`` and carries its row's
+    cluster group; the paper outputs are the one local rule; the Slurm profile lists no groups of
+    its own (a renamed rule cannot fall out of a group list)."""
     from snakemake.api import SnakemakeApi
     from snakemake.settings.types import ConfigSettings, OutputSettings, ResourceSettings, StorageSettings
+
+    from earlywarn.pipeline import STAGES
 
     with SnakemakeApi(OutputSettings()) as api:
         wf = api.workflow(resource_settings=ResourceSettings(), config_settings=ConfigSettings(),
                           storage_settings=StorageSettings(), snakefile=ROOT / "Snakefile", workdir=tmp_path)._workflow
         rules = {r.name: r for r in wf.rules if not r.norun}
         local = {n for n in rules if n in wf._localrules}       # `localrule: True` or `localrules:`
-        sources = {n: _rule_source(wf, r) for n, r in rules.items()}
-    assert {"rollout", "fit", "paper"} <= set(rules), sorted(rules)
+    assert set(rules) == set(STAGES), set(rules) ^ set(STAGES)
     for name, rule in rules.items():
-        assert {"mem_mb", "runtime"} <= set(rule.resources), (name, dict(rule.resources))
-        assert re.search(r"^\s+threads:", sources[name], re.M), f"rule {name} declares no threads"
+        assert {"mem_mb", "runtime", "_cores"} <= set(rule.resources), (name, dict(rule.resources))
+        assert rule.group == STAGES[name].group, (name, rule.group)
+        assert rule.shellcmd and "earlywarn.run" in rule.shellcmd and rule.run_func_src is None, name
     assert local == {"paper"}, local
+    assert {r.group for r in rules.values()} >= {"prepare", "protocol"}
     profile = yaml.safe_load((ROOT / "workflow" / "profiles" / "slurm" / "config.yaml").read_text())
-    assert set(profile["groups"]) <= set(rules) - local, set(profile["groups"]) - set(rules)
-    assert "rollout" not in profile["groups"]
+    assert "groups" not in profile

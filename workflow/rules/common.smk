@@ -1,13 +1,14 @@
-# Shared by every rules file -- the validated config, every result path, the input functions and
-# get_final_output(). Rule files hold rules only; their logic is one call into earlywarn.
+# Shared by the rules (workflow/rules/stages.smk makes one per row of earlywarn.pipeline.STAGES):
+# the validated config, the result paths (from the stage table), the input kinds a stage's row
+# names (INPUTS), the config-key resolvers (KEYS) and get_final_output().
 import json
 import os
 import re
 import sys
 from pathlib import Path
 
-from earlywarn import stages
-from earlywarn.collect.job import BOOKKEEPING, live_config, rollout_code, run_job, shard_config, shard_spec
+from earlywarn import pipeline
+from earlywarn.collect.job import BOOKKEEPING, live_config, rollout_code, shard_config, shard_spec
 from earlywarn.analysis.fitting import config_keys as fit_config_keys
 from earlywarn.config import (ConfigError, check_layers, imported_study, is_imported, load_config, repo_path,
                               study_config, study_policy, subset, with_k)
@@ -38,59 +39,55 @@ POLICY = study_policy(EW)       # policy.backend, or the imported collections' s
 K = EW["labels"]["horizon_k"]
 PKG_DIR = Path(workflow.basedir) / "src" / "earlywarn"
 
-# ---- paths ---------------------------------------------------------------------------------
-RESULTS = "results"
+# ---- paths (every template from the stage table, earlywarn.pipeline) -----------------------------
+def P(stage, key=None):
+    """The path template of ``stage``'s output ``key`` (its main one by default) for this study's policy."""
+    return pipeline.path(stage, key, policy=POLICY)
+
+
+RESULTS, LOGS, PAPER = pipeline.RESULTS, pipeline.LOGS, pipeline.PAPER
 ROLLOUTS = f"{RESULTS}/rollouts"
 ROLLOUT_PARTIAL = f"{ROLLOUTS}/.partial"   # finished episodes of unfinished shards (resume)
-SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}"
-# an imported collection's one shard (collections.<name>.source; rule import_source)
-IMPORTED = f"{RESULTS}/imported/{POLICY}/{{collection}}"
+SHARD = P("rollout")
 # an online-response shard: the controller ran live with monitor {kind} at {layer} (responses.*)
-LIVE_SHARD = f"{ROLLOUTS}/{POLICY}/{{shift}}/task{{task}}/seed{{seed}}_{{response}}_{{kind}}_L{{layer}}"
-OFFLINE = {
-    stage: f"{RESULTS}/{stage}/{POLICY}/K{{k}}"
-    for stage in ("labels", "splits", "monitors", "scores", "metrics", "bootstrap", "warnings", "online", "conformal")
-}
-EVENTS = f"{RESULTS}/events/{POLICY}/{{collection}}.parquet"
-LABELS = f"{OFFLINE['labels']}/{{collection}}.parquet"
-SPLIT = f"{OFFLINE['splits']}/{{protocol}}.json"
-MONITORS = f"{OFFLINE['monitors']}/{{protocol}}.npz"
-SCORES = f"{OFFLINE['scores']}/{{protocol}}.parquet"
-METRICS = f"{OFFLINE['metrics']}/{{protocol}}.parquet"
-BOOTSTRAP = f"{OFFLINE['bootstrap']}/{{protocol}}.parquet"
-PAIRED = f"{OFFLINE['bootstrap']}/{{protocol}}_paired.parquet"
-REFIT = f"{OFFLINE['bootstrap']}/{{protocol}}_refit.parquet"
-ADDED = f"{RESULTS}/added/{POLICY}/K{{k}}/{{protocol}}.parquet"
-ADDED_PAIRED = f"{RESULTS}/added/{POLICY}/K{{k}}/{{protocol}}_paired.parquet"
-STRENGTH = f"{RESULTS}/strength/{POLICY}/K{{k}}/{{protocol}}.parquet"
-WARNINGS = f"{OFFLINE['warnings']}/{{protocol}}.parquet"
-ONLINE = f"{OFFLINE['online']}/{{protocol}}.parquet"
-CONFORMAL = f"{OFFLINE['conformal']}/{{protocol}}.parquet"
-CONFORMAL_TRACES = f"{OFFLINE['conformal']}/{{protocol}}_traces.parquet"
-AUDIT = f"{RESULTS}/audit/{POLICY}/{{collection}}"
+LIVE_SHARD = P("rollout_live")
+# an imported collection's one shard (collections.<name>.source; rule import_source)
+IMPORTED = P("import_source")
+EVENTS = P("events")
+LABELS = P("label")
+SPLIT = P("split")
+MONITORS = P("fit")
+SCORES = P("score")
+METRICS = P("metrics")
+BOOTSTRAP = P("bootstrap")
+PAIRED = P("bootstrap", "paired")
+REFIT = P("refit")
+ADDED = P("added_value")
+ADDED_PAIRED = P("added_value", "paired")
+STRENGTH = P("strength")
+WARNINGS = P("warnings")
+ONLINE = P("online")
+CONFORMAL = P("conformal")
+CONFORMAL_TRACES = P("conformal", "traces")
+AUDIT = str(Path(P("audit")).parent)
 AUDIT_FILE = [str(repo_path(EW["labels"]["audit_file"]))] if EW["labels"]["audit_file"] else []
-POLICY_DIR = f"{RESULTS}/policy/minivla"
-DEMOS = f"{POLICY_DIR}/demos/task{{task}}_part{{part}}.npz"
+POLICY_DIR = pipeline.POLICY_DIR
+DEMOS = P("demos")
 DEMO_FILES = expand(DEMOS, task=EW["env"]["tasks"], part=range(EW["demos"]["shards"]))   # what BC and DAgger read
-POLICY_STAGES = f"{POLICY_DIR}/stages"
-DAGGER = f"{POLICY_STAGES}/dagger{{round}}_task{{task}}.npz"
+POLICY_STAGES = pipeline.POLICY_STAGES
+DAGGER = P("dagger_rollouts")
 
 
 def policy_stage(rounds):
     """The training checkpoint after ``rounds`` DAgger rounds (0: behaviour cloning)."""
-    return f"{POLICY_STAGES}/bc.pt" if int(rounds) == 0 else f"{POLICY_STAGES}/round{int(rounds)}.pt"
+    return P("train_bc", "ckpt") if int(rounds) == 0 else P("train_dagger", "ckpt").format(next=int(rounds))
 
 
-PAPER = "paper_outputs"
-LOGS = "logs"
-OFFLINE_LOGS = f"{LOGS}/offline/{POLICY}/K{{k}}"
-PAPER_LOGS = f"{LOGS}/paper/{POLICY}"
-# one Snakemake benchmark TSV per job, logs/benchmark/<rule>/<job>.tsv (wall s, CPU s, max RSS);
-# `earlywarn runtimes` turns them into the wall time per stage and the cost per rollout step
-BENCHMARKS = f"{LOGS}/benchmark"
-STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "splits": SPLIT, "scores": SCORES, "metrics": METRICS, "warnings": WARNINGS, "monitors": MONITORS,
-               "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT, "added": ADDED, "added_paired": ADDED_PAIRED, "strength": STRENGTH, "online": ONLINE, "conformal": CONFORMAL,
-               "conformal_traces": CONFORMAL_TRACES}
+# the paper registry's names of the intermediate tables a paper output reads
+STAGE_PATHS = {"events": EVENTS, "labels": LABELS, "splits": SPLIT, "scores": SCORES, "metrics": METRICS,
+               "warnings": WARNINGS, "monitors": MONITORS, "bootstrap": BOOTSTRAP, "paired": PAIRED, "refit": REFIT,
+               "added": ADDED, "added_paired": ADDED_PAIRED, "strength": STRENGTH, "online": ONLINE,
+               "conformal": CONFORMAL, "conformal_traces": CONFORMAL_TRACES}
 
 
 def package_files(files):
@@ -114,7 +111,7 @@ def stage_code(name):
 
 
 # config keys of the detectors (the events, audit and online stages)
-DETECTOR_KEYS = ["labels.tau", "labels.detectors"]
+DETECTOR_KEYS = list(pipeline.DETECTOR_KEYS)
 # config keys that reach the fit and warnings stages (the monitors' own parameters included)
 FIT_KEYS = fit_config_keys()
 WARNING_KEYS = [f"warnings.{k}" for k in ("percentile", "consecutive", "active_steps", "cooldown", "window_factor")]
@@ -276,6 +273,152 @@ def get_final_output():
     audit = [f"{AUDIT}/index.html".format(collection=c) for c, col in EW["collections"].items()
              if EW["capture"]["frames"] and not is_imported(col)]
     return [f"{PAPER}/{f}" for f in PAPER_FILES] + audit
+
+
+# ---- what a stage's row names: its input kinds, its config keys, its resources -----------------
+def _fit_and_evaluate_shards(wc):
+    """The fitting collection's shards of the fit shifts and the evaluation collection's fit-shift
+    shards (the refit and added-value stages)."""
+    return list(dict.fromkeys(collection_shards(role(wc.protocol, "fit"), fit_shifts())
+                              + collection_shards(role(wc.protocol, "evaluate"), [EW["fit"]["shift"]])))
+
+
+def _shifts(which):
+    return {"fit": fit_shifts(), "clean": ["clean"], "fit_shift": [EW["fit"]["shift"]], None: None}[which]
+
+
+#: {kind: fn(stage, wildcards, *args)} -- what an input of a stage's row (earlywarn.pipeline.In) resolves to
+INPUTS = {
+    "out": lambda st, wc, stage, key=None: pipeline.path(stage, key, policy=POLICY, **dict(wc.items())),
+    "code": lambda st, wc, *entries: code(*entries, skip=BOOKKEEPING),
+    "rollout_code": lambda st, wc: ROLLOUT_CODE,
+    "policy_weights": lambda st, wc: BACKEND.weights(EW),
+    "source_files": lambda st, wc: SOURCE_FILES[wc.collection],
+    "collection_shards": lambda st, wc: collection_shards(wc.collection),
+    "audit_file": lambda st, wc: AUDIT_FILE,
+    "labels": lambda st, wc, *roles: labels_of(wc.protocol, wc.k, roles or ("fit", "calibrate", "evaluate")),
+    "role_shards": lambda st, wc, r, shifts=None: collection_shards(role(wc.protocol, r), _shifts(shifts)),
+    "score_shards": lambda st, wc: score_shards(wc),
+    "refit_shards": lambda st, wc: _fit_and_evaluate_shards(wc),
+    "added_shards": lambda st, wc: _fit_and_evaluate_shards(wc),
+    "sweep_shards": lambda st, wc: [p for c in EW["strength_sweep"]["collections"]
+                                    for p in collection_shards(c, [EW["strength_sweep"]["shift"]])],
+    "online_shards": lambda st, wc: online_shards(wc),
+    "live_monitors": lambda st, wc: live_inputs(wc)["monitors"],
+    "live_warnings": lambda st, wc: live_inputs(wc)["warnings"],
+    "paper_inputs": lambda st, wc: paper_inputs(wc),
+    "demo_files": lambda st, wc: DEMO_FILES,
+    "dagger_files": lambda st, wc: expand(DAGGER, round=range(int(wc.next)), task=EW["env"]["tasks"]),
+    "policy_stage": lambda st, wc, which: policy_stage(int(wc.round) if which == "round" else int(wc.next) - 1),
+    "last_policy_stage": lambda st, wc, what="ckpt": (policy_stage(EW["train"]["dagger"]["rounds"])
+                                                     .replace(".pt", ".prov.json" if what == "prov" else ".pt")),
+}
+
+
+def stage_inputs(st, wc):
+    """The named inputs of a job of stage ``st`` (a row of the stage table) and its code (the
+    package files its adapter imports, unless the row names its code)."""
+    named = {}
+    for key, spec in st.inputs.items():
+        got = INPUTS[spec.kind](st, wc, *spec.args)
+        if spec.kind == "paper_inputs":
+            named.update(got)
+        else:
+            named[key] = got
+    if "code" not in named and st.command == "stage":
+        named["code"] = stage_code(st.name)
+    return named
+
+
+#: {resolver: fn(wildcards, input) -> the config values that reach the job}, for rows whose keys name one
+KEYS = {
+    "rollout": lambda wc, input: shard_config(EW, wc.shift, int(wc.seed)),
+    "rollout_live": lambda wc, input: live_config(EW, wc.shift, int(wc.seed), wc.kind, wc.layer, input.monitors,
+                                                  input.warnings, wc.response),
+    "import_source": lambda wc, input: subset(EW, [f"collections.{wc.collection}.source"]),
+    "split": lambda wc, input: subset(EW, [f"protocols.{wc.protocol}", "fit.shift", "fit.clean_successes"]
+                                      + [f"collections.{c}" for c in PROTO_COLS[wc.protocol]]),
+    "fit": lambda wc, input: subset(EW, FIT_KEYS),
+    "refit": lambda wc, input: subset(EW, FIT_KEYS + ["bootstrap"]),
+    "added_value": lambda wc, input: subset(EW, FIT_KEYS + ["added_value", "bootstrap", "fit.max_iter", "env.max_steps"]),
+    "warnings": lambda wc, input: subset(EW, ["labels.horizon_k"] + WARNING_KEYS),
+    "conformal": lambda wc, input: subset(EW, CONFORMAL_KEYS),
+    "online": lambda wc, input: {**subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor"]
+                                          + DETECTOR_KEYS), "online_shards": online_shard_map(wc.protocol)},
+    "paper": lambda wc, input: paper_cfg(wc.file),
+}
+
+
+def stage_cfg(st, wc, input):
+    """The config values that reach a job of ``st`` (``params.cfg``; K from the ``{k}`` wildcard)."""
+    cfg = KEYS[st.keys](wc, input) if isinstance(st.keys, str) else subset(EW, list(st.keys))
+    return with_k(cfg, wc.k) if "k" in st.wildcards() else cfg
+
+
+def stage_params(st):
+    """The rule's params: ``cfg`` (what reaches it: a change reruns the job), the paper outputs'
+    name and caption (the report reads them), and ``job``: the JSON the job's command runs
+    (``python -m earlywarn.run``)."""
+    params = {"cfg": lambda wc, input, st=st: stage_cfg(st, wc, input)}
+    if st.name == "paper":
+        params["name"] = lambda wc: PAPER_FILES[wc.file].name
+        params["caption"] = lambda wc: caption_text(wc.file)
+    params["job"] = lambda wc, input, output, st=st: stage_job(st, wc, input, output)
+    return params
+
+
+def stage_job(st, wc, input, output):
+    named = lambda nl: {k: (list(v) if not isinstance(v, str) else v) for k, v in nl.items()}
+    params = {"cfg": stage_cfg(st, wc, input)}
+    if st.name == "paper":
+        params["name"] = PAPER_FILES[wc.file].name
+    if st.command == "rollout":
+        live = ({"kind": wc.kind, "layer": wc.layer, "response": wc.response, **live_inputs(wc)}
+                if st.name == "rollout_live" else None)
+        params["spec"] = shard_spec(EW, wc.shift, wc.task, wc.seed, output[0], ROLLOUT_PARTIAL, live=live)
+    return json.dumps({"stage": st.name, "input": named(input), "output": named(output), "params": params,
+                       "wildcards": dict(wc.items()), "log": st.log.format(policy=POLICY, **dict(wc.items()))},
+                      sort_keys=True, default=str)
+
+
+def stage_outputs(st):
+    """The rule's named outputs: the row's, directories marked, every file output's sidecar, and
+    the paper output into the report."""
+    out = {}
+    for key in st.outputs:
+        p = P(st.name, key)
+        if key in st.directories:
+            out[key] = directory(p)
+        elif st.report:
+            out[key] = report(p, caption="../report/paper_output.rst", category=st.report, labels={"output": "{file}"})
+        else:
+            out[key] = p
+    out.update({k: v.format_map(pipeline._Keep(policy=POLICY)) for k, v in st.sidecars().items()})
+    return out
+
+
+def stage_resources(st):
+    """``mem_mb`` and ``runtime`` (minutes) of the row (the rollout ones from the policy backend and
+    the shard's episodes), and the rollout's ``gpu``."""
+    res = BACKEND.resources(EW)
+    out = {"mem_mb": res["mem_mb"] if st.mem_mb == "rollout_mem" else st.mem_mb,
+           "runtime": rollout_runtime if st.runtime == "rollout_runtime" else st.runtime}
+    if st.command == "rollout":
+        out["gpu"] = res["gpu"]
+    return out
+
+
+def stage_threads(st):
+    if isinstance(st.threads, int):
+        return st.threads
+    section, key = st.threads.split(".")
+    return EW[section][key]
+
+
+#: the command every job runs (the JSON is the rule's params.job): a stage's stderr is its log
+PYTHON = sys.executable
+COMMANDS = {"stage": "{PYTHON} -m earlywarn.run {params.job:q} 2> {log:q}",
+            "rollout": "{PYTHON} -m earlywarn.run {params.job:q}"}
 
 
 # ---- parse-time checks -----------------------------------------------------------------------

@@ -20,6 +20,7 @@ from typing import Callable, Mapping, Sequence
 
 import pandas as pd
 
+from earlywarn import pipeline
 from earlywarn.analysis.monitors import MONITORS
 from earlywarn.paper import tables
 from earlywarn.paper.figures import layer_figure, score_traces_figure
@@ -417,7 +418,7 @@ WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": 
                    "labels": PAPER_LABELS}
 
 EVENTS_ALL = {"events": Input("events", "all")}
-DETECTOR_KEYS = ("labels.audit_file", "labels.tau", "labels.detectors")
+DETECTOR_KEYS = ("labels.audit_file",) + pipeline.DETECTOR_KEYS
 register_output("tab_success", _success, EVENTS_ALL, keys=DETECTOR_KEYS)
 register_output("tab_detectors", _detectors, EVENTS_ALL, keys=DETECTOR_KEYS)
 register_output("episodes", _episodes, EVENTS_ALL, keys=DETECTOR_KEYS, exts=("csv",))

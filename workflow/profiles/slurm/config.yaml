@@ -29,16 +29,6 @@ default-resources:
   runtime: 30
 
 # Light rules share a job (connected jobs of one group run in DAG order inside one allocation):
-# all events, labels and splits of one horizon K are one job, and everything of one protocol after its
-# split (fit, score, metrics, warnings, conformal, bootstrap, online) is one job per protocol and K.
-groups:
-  events: prepare
-  label: prepare
-  split: prepare
-  fit: protocol
-  score: protocol
-  metrics: protocol
-  warnings: protocol
-  conformal: protocol
-  bootstrap: protocol
-  online: protocol
+# each stage's cluster group is in its row of the stage table (earlywarn.pipeline.STAGES: events,
+# labels and splits are group "prepare"; a protocol's fit, score, metrics, bootstrap, warnings,
+# conformal, online ... group "protocol"), which the rules carry (`group:`), so nothing is listed here.
