@@ -47,6 +47,12 @@ def imported_study(cfg: Mapping) -> bool:
     return any(is_imported(c) for c in cfg["collections"].values())
 
 
+def collection_strength(cfg: Mapping, col: Mapping) -> float:
+    """The shift strength of a collection's rollouts: its own ``strength`` (the strength sweep's
+    collections), else ``shift.strength`` (the one place this rule is written)."""
+    return float(col["strength"]) if "strength" in col else float(cfg["shift"]["strength"])
+
+
 def study_policy(cfg: Mapping) -> str:
     """The policy a study's results are filed under: the imported collections' ``source.policy``,
     else ``policy.backend``."""

@@ -76,7 +76,7 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
     placement seeds, :class:`~earlywarn.collect.env.LiberoEnv` reads the key); a collection with
     its own ``strength`` sets ``shift.strength``."""
     from earlywarn.collect.vector import n_envs
-    from earlywarn.config import subset
+    from earlywarn.config import collection_strength, subset
 
     keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
     out = subset(cfg, keys + (["rollout.envs"] if n_envs(cfg) != 1 else []))
@@ -86,8 +86,8 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
             out["disagreement"]["enabled"] = bool(names) and shift in disagreement_shifts(cfg, names[0])
         if names and cfg["collections"][names[0]].get("placement", "benchmark") == "fresh":
             out["env"]["placement"] = "fresh"   # read by LiberoEnv; absent = benchmark (older shards' bytes)
-        if names and "strength" in cfg["collections"][names[0]] and "shift" in out:
-            out["shift"]["strength"] = float(cfg["collections"][names[0]]["strength"])   # the strength sweep
+        if names and "strength" in cfg["collections"][names[0]] and "shift" in out:    # the strength sweep
+            out["shift"]["strength"] = collection_strength(cfg, cfg["collections"][names[0]])
     return out
 
 

@@ -232,6 +232,8 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
     """Write one synthetic shard for every (collection, shift, task) of a validated config at
     ``{root}/{policy}/{shift}/task{t}/seed{s}`` (the rollout stage's layout), with frames when
     ``capture.frames`` is set (``image_signal``: see :func:`synthetic_frames`). Returns the paths."""
+    from earlywarn.config import collection_strength
+
     policy = cfg["policy"]["backend"]
     out = []
     for name, col in cfg["collections"].items():
@@ -241,7 +243,7 @@ def write_study(root: str | Path, cfg: Mapping, layers: Sequence[int] = (0, 1, 2
                 path = shard_dir(root, policy, shift, task, col["seed"])
                 if (path / "manifest.json").is_file() and path in out:
                     continue
-                kw_ = {"strength": float(col.get("strength", cfg.get("shift", {}).get("strength", 0.35))), **kw}
+                kw_ = {"strength": collection_strength(cfg, col), **kw}
                 e, s, a, w = make_shard(policy, shift, task, col["seed"], resets, layers=layers, d=d, **kw_)
                 manifest = {"policy": policy, "site": cfg["capture"]["site"], "checkpoint_sha256": "synthetic",
                             "synthetic": True, "created": "1970-01-01T00:00:00+00:00", "world": WORLD_SPEC}
