@@ -144,7 +144,7 @@ register(Stage("demos", "scripted-expert demonstrations of one task (one part of
 register(Stage("train_bc", "the behaviour-cloned mini-VLA from every task's demonstrations",
                {"ckpt": f"{POLICY_STAGES}/bc.pt", "prov": f"{POLICY_STAGES}/bc.prov.json"},
                {"demos": In("demo_files"), "code": In("code", ("earlywarn.training.train",))},
-               keys=("train", "demos", "env.tasks"), prov=False, log=f"{LOGS}/policy/train_bc.log",
+               keys=("train", "demos", "env.tasks", "env.camera_size", "env.render"), prov=False, log=f"{LOGS}/policy/train_bc.log",
                benchmark=f"{LOGS}/benchmark/train_bc/train_bc.tsv", mem_mb=6000, runtime=240,
                threads="train.threads"))
 register(Stage("dagger_rollouts", "one DAgger round's rollouts of one task: the checkpoint drives, the expert labels",
@@ -159,7 +159,7 @@ register(Stage("train_dagger", "the checkpoint after a DAgger round (demonstrati
                {"ckpt": f"{POLICY_STAGES}/round{{next}}.pt", "prov": f"{POLICY_STAGES}/round{{next}}.prov.json"},
                {"prev": In("policy_stage", ("next",)), "demos": In("demo_files"), "dagger": In("dagger_files"),
                 "code": In("code", ("earlywarn.training.train",))},
-               keys=("train", "demos", "env.tasks"), prov=False, log=f"{LOGS}/policy/train_dagger{{next}}.log",
+               keys=("train", "demos", "env.tasks", "env.camera_size", "env.render"), prov=False, log=f"{LOGS}/policy/train_dagger{{next}}.log",
                benchmark=f"{LOGS}/benchmark/train_dagger/round{{next}}.tsv", mem_mb=8000, runtime=240,
                threads="train.threads"))
 register(Stage("train_policy", "the last training stage's checkpoint published as policy.pt",
@@ -253,8 +253,9 @@ register(Stage("rollout_live", "an online-response shard: the fitted monitor and
                mem_mb="rollout_mem", runtime="rollout_runtime", threads="rollout.envs", command="rollout"))
 register(Stage("online", "one summary row per (response, monitor, layer) of the online-response shards",
                {"online": _offline("online")}, {"monitors": out("fit"), "shards": In("online_shards")},
-               keys="online", log=_olog("online_{protocol}"), benchmark=_bench("online", "K{k}/{protocol}"),
-               group="protocol"))
+               keys="online", log=_olog("online_{protocol}"), benchmark=_bench("online", "K{k}/{protocol}")))
+# (online is in no group: it reads the live shards, which read this protocol's fit and warnings, and a
+# group may not depend on itself through a job outside it)
 register(Stage("strength", "success and every monitor's score on successful episodes, per shift strength",
                {"strength": f"{RESULTS}/strength/{{policy}}/K{{k}}/{{protocol}}.parquet"},
                {"monitors": out("fit"), "sweep": In("sweep_shards"), "reference": In("role_shards", ("calibrate", "clean"))},

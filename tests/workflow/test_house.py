@@ -150,7 +150,7 @@ def test_the_schema_copies_no_registry_names_and_takes_them_from_the_registries(
     assert _enum(s, "collections", "*", "shifts", "items") == list(SHIFTS)
     assert _enum(s, "collections", "*", "placement") == list(PLACEMENTS)
     shifted = [n for n in SHIFTS if n != "clean"]
-    assert _enum(s, "fit", "shift") == shifted
+    assert _enum(s, "fit", "shift") == list(SHIFTS)      # clean fits imported collections
     assert _enum(s, "evaluate", "transfer_shifts", "items") == shifted
     assert s["properties"]["fit"]["properties"]["monitors"]["oneOf"][1]["items"]["enum"] == list(MONITORS)
     assert _enum(s, "warnings", "online", "kind") == list(MONITORS)

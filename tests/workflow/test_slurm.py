@@ -268,9 +268,9 @@ def test_every_job_rule_declares_threads_memory_and_runtime(tmp_path):
     assert set(rules) == set(STAGES), set(rules) ^ set(STAGES)
     for name, rule in rules.items():
         assert {"mem_mb", "runtime", "_cores"} <= set(rule.resources), (name, dict(rule.resources))
-        assert rule.group == STAGES[name].group, (name, rule.group)
-        assert rule.shellcmd and "earlywarn.run" in rule.shellcmd and rule.run_func_src is None, name
+        assert rule._group == STAGES[name].group, (name, rule._group)   # (.group is None in a local run)
+        assert rule.is_shell and not rule.is_run and "earlywarn.run" in rule.shellcmd, name
     assert local == {"paper"}, local
-    assert {r.group for r in rules.values()} >= {"prepare", "protocol"}
+    assert {r._group for r in rules.values()} >= {"prepare", "protocol"}
     profile = yaml.safe_load((ROOT / "workflow" / "profiles" / "slurm" / "config.yaml").read_text())
     assert "groups" not in profile

@@ -229,12 +229,6 @@ def live_inputs(wc):
     return {"monitors": MONITORS.format(protocol=proto, k=K), "warnings": WARNINGS.format(protocol=proto, k=K)}
 
 
-def live_spec(wc, output):
-    """The job spec of an online-response shard (:func:`earlywarn.collect.job.live_config`)."""
-    return shard_spec(EW, wc.shift, wc.task, wc.seed, output[0], ROLLOUT_PARTIAL,
-                      live={"kind": wc.kind, "layer": wc.layer, "response": wc.response, **live_inputs(wc)})
-
-
 def paper_inputs(wc):
     """Named inputs of paper output ``wc.file``, from its registry entry, plus its code."""
     out = PAPER_FILES[wc.file]
@@ -331,27 +325,28 @@ def stage_inputs(st, wc):
 
 
 #: {resolver: fn(wildcards, input) -> the config values that reach the job}, for rows whose keys name one
+# functions of the wildcards only: Snakemake's params trigger skips params derived from input or output
 KEYS = {
-    "rollout": lambda wc, input: shard_config(EW, wc.shift, int(wc.seed)),
-    "rollout_live": lambda wc, input: live_config(EW, wc.shift, int(wc.seed), wc.kind, wc.layer, input.monitors,
-                                                  input.warnings, wc.response),
-    "import_source": lambda wc, input: subset(EW, [f"collections.{wc.collection}.source"]),
-    "split": lambda wc, input: subset(EW, [f"protocols.{wc.protocol}", "fit.shift", "fit.clean_successes"]
+    "rollout": lambda wc: shard_config(EW, wc.shift, int(wc.seed)),
+    "rollout_live": lambda wc: live_config(EW, wc.shift, int(wc.seed), wc.kind, wc.layer, **live_inputs(wc),
+                                           response=wc.response),
+    "import_source": lambda wc: subset(EW, [f"collections.{wc.collection}.source"]),
+    "split": lambda wc: subset(EW, [f"protocols.{wc.protocol}", "fit.shift", "fit.clean_successes"]
                                       + [f"collections.{c}" for c in PROTO_COLS[wc.protocol]]),
-    "fit": lambda wc, input: subset(EW, FIT_KEYS),
-    "refit": lambda wc, input: subset(EW, FIT_KEYS + ["bootstrap"]),
-    "added_value": lambda wc, input: subset(EW, FIT_KEYS + ["added_value", "bootstrap", "fit.max_iter", "env.max_steps"]),
-    "warnings": lambda wc, input: subset(EW, ["labels.horizon_k"] + WARNING_KEYS),
-    "conformal": lambda wc, input: subset(EW, CONFORMAL_KEYS),
-    "online": lambda wc, input: {**subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor"]
+    "fit": lambda wc: subset(EW, FIT_KEYS),
+    "refit": lambda wc: subset(EW, FIT_KEYS + ["bootstrap"]),
+    "added_value": lambda wc: subset(EW, FIT_KEYS + ["added_value", "bootstrap", "fit.max_iter", "env.max_steps"]),
+    "warnings": lambda wc: subset(EW, ["labels.horizon_k"] + WARNING_KEYS),
+    "conformal": lambda wc: subset(EW, CONFORMAL_KEYS),
+    "online": lambda wc: {**subset(EW, ["labels.horizon_k", "labels.band_factor", "warnings.window_factor"]
                                           + DETECTOR_KEYS), "online_shards": online_shard_map(wc.protocol)},
-    "paper": lambda wc, input: paper_cfg(wc.file),
+    "paper": lambda wc: paper_cfg(wc.file),
 }
 
 
-def stage_cfg(st, wc, input):
+def stage_cfg(st, wc):
     """The config values that reach a job of ``st`` (``params.cfg``; K from the ``{k}`` wildcard)."""
-    cfg = KEYS[st.keys](wc, input) if isinstance(st.keys, str) else subset(EW, list(st.keys))
+    cfg = KEYS[st.keys](wc) if isinstance(st.keys, str) else subset(EW, list(st.keys))
     return with_k(cfg, wc.k) if "k" in st.wildcards() else cfg
 
 
@@ -359,7 +354,7 @@ def stage_params(st):
     """The rule's params: ``cfg`` (what reaches it: a change reruns the job), the paper outputs'
     name and caption (the report reads them), and ``job``: the JSON the job's command runs
     (``python -m earlywarn.run``)."""
-    params = {"cfg": lambda wc, input, st=st: stage_cfg(st, wc, input)}
+    params = {"cfg": lambda wc, st=st: stage_cfg(st, wc)}
     if st.name == "paper":
         params["name"] = lambda wc: PAPER_FILES[wc.file].name
         params["caption"] = lambda wc: caption_text(wc.file)
@@ -369,7 +364,7 @@ def stage_params(st):
 
 def stage_job(st, wc, input, output):
     named = lambda nl: {k: (list(v) if not isinstance(v, str) else v) for k, v in nl.items()}
-    params = {"cfg": stage_cfg(st, wc, input)}
+    params = {"cfg": stage_cfg(st, wc)}
     if st.name == "paper":
         params["name"] = PAPER_FILES[wc.file].name
     if st.command == "rollout":

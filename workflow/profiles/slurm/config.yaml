@@ -31,4 +31,5 @@ default-resources:
 # Light rules share a job (connected jobs of one group run in DAG order inside one allocation):
 # each stage's cluster group is in its row of the stage table (earlywarn.pipeline.STAGES: events,
 # labels and splits are group "prepare"; a protocol's fit, score, metrics, bootstrap, warnings,
-# conformal, online ... group "protocol"), which the rules carry (`group:`), so nothing is listed here.
+# conformal ... group "protocol"; online, which reads the live shards, stands alone), which the
+# rules carry (`group:`), so nothing is listed here.
