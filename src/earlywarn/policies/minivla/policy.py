@@ -39,7 +39,7 @@ import torch
 from torch import nn
 
 from earlywarn.geometry import quat_xyzw_to_mat   # the expert's convention too
-from earlywarn.policies.minivla.lean import LeanDecoder, paused_gc
+from earlywarn.policies.minivla.fused import FusedDecoder, paused_gc
 from earlywarn.policies.minivla.tokenizer import N_BINS, ProjectTokenizer, build_tokenizer
 from earlywarn.policies.base import Policy
 
@@ -88,7 +88,14 @@ class MiniVLAConfig:
 
 
 class ImageEncoder(nn.Module):
-    """(B, 3, S, S) float in [0, 1] → (B, P, C) patch features, P = (S/16)^2."""
+    """(B, 3, S, S) float in [0, 1] → (B, P, C) patch features, P = (S/16)^2.
+
+    With autograd off (the policy's act calls run under ``torch.inference_mode``) the stages run
+    functionally on channels-last copies of the convolution weights (:meth:`_inference_ops`):
+    the input is already channels-last (a permuted HWC image), and with the weights in the same
+    layout oneDNN does not reorder them at every call; the output is the modules' own
+    (bit-identical on every input tested, ``tests/policies/test_fused_decode.py``). Training
+    (autograd on) calls the modules."""
 
     def __init__(self, channels=(32, 64, 96, 128)):
         super().__init__()
@@ -101,20 +108,63 @@ class ImageEncoder(nn.Module):
         self.net = nn.Sequential(*blocks)
         self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
+        self._ops_key = None
+        self._ops = None
+
+    def _inference_ops(self) -> list:
+        """Per module of ``net`` a function of the feature map alone: convolutions with
+        channels-last copies of their weights (rebuilt when a weight's storage or version
+        changes), group norms and GELUs functionally (a module of another kind is called)."""
+        convs = [m for m in self.net if isinstance(m, nn.Conv2d)]
+        key = [(m.weight.data_ptr(), m.weight._version) for m in convs]
+        if key != self._ops_key:
+            import functools
+
+            import torch.nn.functional as F
+
+            ops = []
+            for m in self.net:
+                if isinstance(m, nn.Conv2d) and m.padding_mode == "zeros":
+                    w = m.weight.detach().contiguous(memory_format=torch.channels_last)
+                    b = None if m.bias is None else m.bias.detach()
+                    ops.append(functools.partial(_conv, w=w, b=b, stride=m.stride, padding=m.padding,
+                                                 dilation=m.dilation, groups=m.groups))
+                elif isinstance(m, nn.GroupNorm):
+                    ops.append(functools.partial(_group_norm, g=m.num_groups, w=m.weight, b=m.bias, eps=m.eps))
+                elif isinstance(m, nn.GELU):
+                    ops.append(functools.partial(F.gelu, approximate=m.approximate))
+                else:
+                    ops.append(m)
+            self._ops, self._ops_key = ops, key
+        return self._ops
+
+    def _stages(self, h: torch.Tensor, keep_at: int = -1):
+        """``net`` over ``h``; also the output of module ``keep_at`` (None if -1)."""
+        mods = self._inference_ops() if not torch.is_grad_enabled() else self.net
+        keep = None
+        for i, m in enumerate(mods):
+            h = m(h)
+            if i == keep_at:
+                keep = h
+        return h, keep
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        f = self.net((x - self.mean) / self.std)            # (B, C, s, s)
+        f, _ = self._stages((x - self.mean) / self.std)     # (B, C, s, s)
         return f.flatten(2).transpose(1, 2)                 # (B, s*s, C)
 
     def forward_with_map(self, x: torch.Tensor, stage: int):
         """:meth:`forward` and the output map (B, C_stage, S / 2^(stage+1), ...) of stage
         ``stage`` (0-based), from one pass."""
-        h, keep, end = (x - self.mean) / self.std, None, self.stage_ends[stage]
-        for i, m in enumerate(self.net):
-            h = m(h)
-            if i == end:
-                keep = h
+        h, keep = self._stages((x - self.mean) / self.std, self.stage_ends[stage])
         return h.flatten(2).transpose(1, 2), keep
+
+
+def _conv(h, w, b, stride, padding, dilation, groups):
+    return torch.conv2d(h, w, b, stride, padding, dilation, groups)
+
+
+def _group_norm(h, g, w, b, eps):
+    return torch.group_norm(h, g, w, b, eps)
 
 
 class SpatialSoftmax(nn.Module):
@@ -401,11 +451,11 @@ class MiniVLA(Policy):
     #: the decode paths: ``lean`` (default: :class:`~earlywarn.policies.minivla.lean.LeanDecoder`,
     #: the layers' own submodules with a static KV cache) or ``transformers``
     #: (:meth:`MiniVLAModel.decode_prefix`, ``LlamaForCausalLM.forward`` per pass: the reference)
-    DECODES = ("lean", "transformers")
+    DECODES = ("fused", "transformers")
 
     def __init__(self, model: MiniVLAModel, tokenizer: ProjectTokenizer, norm: ActionNorm,
                  checkpoint: Optional[str] = None, sha256: Optional[str] = None, threads: int = 1,
-                 proprio_norm: Optional[ProprioNorm] = None, decode: str = "lean"):
+                 proprio_norm: Optional[ProprioNorm] = None, decode: str = "fused"):
         self.model = model.eval()
         self.tokenizer = tokenizer
         self.norm = norm
@@ -416,7 +466,7 @@ class MiniVLA(Policy):
         self.threads = threads
         self.decode = decode
         self._prompt_cache: dict = {}
-        self._lean = None
+        self._fused = None
 
     # -- construction ------------------------------------------------------------------
     @classmethod
@@ -433,7 +483,7 @@ class MiniVLA(Policy):
         return cls(model, tokenizer, ActionNorm())
 
     @classmethod
-    def load(cls, path: str | Path, decode: str = "lean") -> "MiniVLA":
+    def load(cls, path: str | Path, decode: str = "fused") -> "MiniVLA":
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"policy.minivla.checkpoint: {path} does not exist "
@@ -495,10 +545,10 @@ class MiniVLA(Policy):
     def _decode(self, x: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
         """(B, 7) action token ids after prefix embeddings ``x`` (``mask``: left padding), by
         :attr:`decode`."""
-        if self.decode == "lean":
-            if self._lean is None:
-                self._lean = LeanDecoder(self.model.language_model, N_BINS)
-            return self._lean.decode(x, mask)
+        if self.decode == "fused":
+            if self._fused is None:
+                self._fused = FusedDecoder(self.model.language_model, N_BINS)
+            return self._fused.decode(x, mask)
         if self.decode == "transformers":
             return self.model.decode_prefix(x, mask)
         raise ValueError(f"minivla: decode = {self.decode!r} is not allowed (allowed values: {', '.join(self.DECODES)})")
