@@ -150,7 +150,7 @@ def full_episode(env, policy, shift, writer, steps, reset_id, seed, dis):
     n = len(stamps)
     t0 = clocks()
     res.steps["episode_id"] = "bench"
-    writer.add_episode(reset_id, res.row, res.steps, res.acts)
+    writer.add_episode(reset_id, res.row, res.steps, res.acts, res.world)
     t_write = clocks() - t0
     zero = np.zeros(2)
     per = {k: v / n for k, v in tm.t.items()}

@@ -217,23 +217,35 @@ class FusedDecoder:
         I = self._packed[0][0][6].shape[0]
         T = L + N_ACTION - 1
         kv = torch.empty((nl, 3, B, nh, T, hd))
+
+        def rows(N, h):
+            """The per-row buffers of ``N`` rows of hidden state ``h``: (h, h as (N, 1, H) and
+            (N, H, 1), Σ h² (N, 1, 1) and its (N, 1) view, the normed rows, gate/up, gate, up)."""
+            s3, gu = torch.empty((N, 1, 1)), torch.empty((N, 2 * I))
+            return (h, h.view(N, 1, H), h.view(N, H, 1), s3, s3.view(N, 1), torch.empty((N, H)), gu,
+                    gu[:, :I], gu[:, I:])
+
         passes, p = [], 0
         for step in range(N_ACTION):
             q_len = L if step == 0 else 1
             n = p + q_len
             N = q_len * B
             h = torch.empty((N, H))
-            s3 = torch.empty((N, 1, 1))
+            full = rows(N, h)
+            # the prefix pass's last layer: only the last position's rows go on past attention (its
+            # output feeds nothing but the head); its k and v are still written for every position
+            tail = rows(B, h[N - B:]) if q_len > 1 else None
             y = torch.empty((N, 3 * H))
             y6 = y.view(q_len, B, 3, nh, hd).permute(2, 1, 3, 0, 4)            # (3, B, nh, q_len, hd)
-            gu = torch.empty((N, 2 * I))
             views = []
             for li in range(nl):
                 dst = kv[li, :, :, :, p:n]                                       # (3, B, nh, q_len, hd)
-                views.append((dst[..., :half], dst[..., half:], kv[li, 0, :, :, p:n], kv[li, 1, :, :, :n],
-                              kv[li, 2, :, :, :n]))
-            passes.append((q_len, p, n, N, h, h.view(N, 1, H), h.view(N, H, 1), s3, s3.view(N, 1),
-                           torch.empty((N, H)), y, y6[..., :half], y6[..., half:], gu, gu[:, :I], gu[:, I:], views,
+                last_layer = li == nl - 1 and tail is not None
+                views.append((dst[..., :half], dst[..., half:], kv[li, 1, :, :, :n], kv[li, 2, :, :, :n],
+                              kv[li, 0, :, :, n - 1:n] if last_layer else kv[li, 0, :, :, p:n],   # q
+                              1 if last_layer else q_len, B if last_layer else N,
+                              tail if last_layer else full, last_layer))
+            passes.append((q_len, p, n, N, full, y, y6[..., :half], y6[..., half:], views,
                            self.cos3[p:n].permute(1, 2, 0, 3)[:, None], self.sin3[p:n].permute(1, 2, 0, 3)[:, None],
                            h[N - B:]))
             p = n
@@ -281,16 +293,15 @@ class FusedDecoder:
             masks = [m0] + [row[..., :ps[2]] for ps in passes[1:]]
         mm, addmm, baddbmm, mul, sdpa, silu = torch.mm, torch.addmm, torch.baddbmm, torch.mul, \
             F.scaled_dot_product_attention, torch._C._nn.silu
-        passes[0][4].view(L, B, H).copy_(x.transpose(0, 1))                 # rows (position, batch)
+        passes[0][4][0].view(L, B, H).copy_(x.transpose(0, 1))              # rows (position, batch)
         toks, logits = [], []
-        for step, (q_len, p, n, N, h, hr, hc, s3, s, hs, y, y_lo, y_hi, gu, g, u, views, cos, sin, last) \
-                in enumerate(passes):
+        for step, (q_len, p, n, N, full, y, y_lo, y_hi, views, cos, sin, last) in enumerate(passes):
+            h, hr, hc, s3, s, hs = full[:6]
             if cs is not None:
                 cos, sin = cs[0][..., p:n, :], cs[1][..., p:n, :]
             amask = None if masks is None else masks[step]
-            causal = masks is None and q_len > 1
-            for (w3, b3, wo, bo, wgu, bgu, wd, bd, eps_in, eps_post, down), (d_lo, d_hi, q, k, v), pre in \
-                    zip(layers, views, hooks):
+            for (w3, b3, wo, bo, wgu, bgu, wd, bd, eps_in, eps_post, down), \
+                    (d_lo, d_hi, k, v, q, ql, Nr, rw, tail), pre in zip(layers, views, hooks):
                 baddbmm(eps_in, hr, hc, out=s3)                               # Σ h² + H·eps per row
                 mul(h, s.rsqrt_(), out=hs)                                    # the norm (its weight is in w3)
                 if b3 is None:
@@ -301,23 +312,27 @@ class FusedDecoder:
                 d_lo.addcmul_(y_hi, sin, value=-1.0)
                 mul(y_hi, cos, out=d_hi)
                 d_hi.addcmul_(y_lo, sin)
-                o = sdpa(q, k, v, attn_mask=amask, is_causal=causal, scale=1.0)   # (B, nh, q_len, hd)
-                h.addmm_(o.view(B, H) if q_len == 1 else o.permute(2, 0, 1, 3).reshape(N, H), wo)
-                if bo is not None:
-                    h.add_(bo)
-                baddbmm(eps_post, hr, hc, out=s3)
-                mul(h, s.rsqrt_(), out=hs)
-                if bgu is None:
-                    mm(hs, wgu, out=gu)
+                hR, hrR, hcR, s3R, sR, hsR, gu, g, u = rw                     # the rows that go on
+                if tail:
+                    o = sdpa(q, k, v, attn_mask=None if amask is None else amask[..., -1:, :], scale=1.0)
                 else:
-                    addmm(bgu, hs, wgu, out=gu)
+                    o = sdpa(q, k, v, attn_mask=amask, is_causal=amask is None and ql > 1, scale=1.0)
+                hR.addmm_(o.view(B, H) if ql == 1 else o.permute(2, 0, 1, 3).reshape(Nr, H), wo)   # o: (B, nh, ql, hd)
+                if bo is not None:
+                    hR.add_(bo)
+                baddbmm(eps_post, hrR, hcR, out=s3R)
+                mul(hR, sR.rsqrt_(), out=hsR)
+                if bgu is None:
+                    mm(hsR, wgu, out=gu)
+                else:
+                    addmm(bgu, hsR, wgu, out=gu)
                 act = silu(g)
-                act.mul_(u)                                                   # (N, I): down_proj's input
+                act.mul_(u)                                                   # (Nr, I): down_proj's input
                 if pre is None:                                               # hooks we cannot call by hand
-                    h.add_(down(act.view(q_len, B, -1).transpose(0, 1)).transpose(0, 1).reshape(N, H))
+                    hR.add_(down(act.view(ql, B, -1).transpose(0, 1)).transpose(0, 1).reshape(Nr, H))
                     continue
-                if pre:                                                       # as Module.__call__: (B, q_len, I)
-                    a3 = arg = act.view(B, 1, -1) if q_len == 1 else act.view(q_len, B, -1).transpose(0, 1)
+                if pre:                                                       # as Module.__call__: (B, ql, I)
+                    a3 = arg = act.view(B, 1, -1) if ql == 1 else act.view(ql, B, -1).transpose(0, 1)
                     for hook, with_kw in pre:
                         res = hook(down, (a3,), {}) if with_kw else hook(down, (a3,))
                         if res is not None:
@@ -325,10 +340,10 @@ class FusedDecoder:
                                 res = res[0]
                             a3 = res[0] if isinstance(res, tuple) else res
                     if a3 is not arg:                                         # a hook replaced the input
-                        act = a3.transpose(0, 1).reshape(N, -1)
-                h.addmm_(act, wd)
+                        act = a3.transpose(0, 1).reshape(Nr, -1)
+                hR.addmm_(act, wd)
                 if bd is not None:
-                    h.add_(bd)
+                    hR.add_(bd)
             if return_logits or head_bins_b is not None:
                 r = baddbmm(eps_final, last.view(B, 1, H), last.view(B, H, 1)).view(B, 1).rsqrt_()
                 last = last * r
@@ -341,7 +356,7 @@ class FusedDecoder:
                 nxt = z.argmax(-1)                                            # (B,) index among the action ids
             toks.append(nxt)
             if step + 1 < N_ACTION:
-                torch.index_select(emb_bins, 0, nxt, out=passes[step + 1][4])   # the next pass's rows
+                torch.index_select(emb_bins, 0, nxt, out=passes[step + 1][4][0])   # the next pass's rows
         ids = torch.stack(toks, 1).add_(lo)
         if return_logits:
             return ids, torch.stack(logits, 1)
