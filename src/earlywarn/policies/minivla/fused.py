@@ -1,44 +1,53 @@
-"""The mini-VLA's greedy 7-pass decode, fused: fewer, larger tensor operations per pass.
+"""The mini-VLA's greedy 7-pass decode, fused: fewer tensor operations per pass.
 
 For the 1.5 M-parameter mini-VLA a CPU tensor operation costs a few µs whatever its size, so the
-decode's time is the number of operations it issues (``benchmarks/results/floors.md``).
-:class:`FusedDecoder` computes what ``LlamaForCausalLM`` computes (RMSNorm, rotary attention,
-the SiLU-gated MLP of transformers 4.40's Llama, eager attention in float32) from the same
-weights, with algebraically equal but cheaper steps, so its results agree with the
+decode's time is the number of operations it issues and the weights it streams
+(``benchmarks/results/floors.md``). :class:`FusedDecoder` computes what ``LlamaForCausalLM``
+computes (transformers 4.40's Llama: RMSNorm, rotary attention in float32, the SiLU-gated MLP)
+from the same weights, in algebraically equal but cheaper steps; its results agree with the
 transformers path (:meth:`MiniVLAModel.decode_prefix
 <earlywarn.policies.minivla.policy.MiniVLAModel.decode_prefix>`, kept as the reference) to
 float32 rounding, not bit for bit:
 
-* **RMSNorm folded into the next product.** ``rms_norm(h) * w @ Wᵀ = r · h @ (√H · w ∘ W)ᵀ``
-  with ``r = rsqrt(Σ h² + H · eps)``: the norm weight (and √H) are multiplied into the copy of
-  the following weight matrix once; per pass the norm is one dot product, an add, an rsqrt
-  and a row scaling.
-* **q, k, v and their rotary partners from one product.** The product's weight stacks
-  ``[W_q, W_k, W_v, R W_q, R W_k, 0]`` where ``R`` is ``rotate_half`` as a signed row
-  permutation, so the rotated q and k are ``y[:3H] * cos + y[3H:] * sin`` (v with cos 1 and
-  sin 0): one multiply and one ``addcmul`` that write q, k and v straight into the static KV
-  cache. The attention scale ``1/√head_dim`` is folded into q's cos and sin rows.
-* **Attention** by ``scaled_dot_product_attention`` (one operator; causal for the prefix,
-  an additive mask with transformers' fill value only where rows are left-padded) on views of
-  the cache, which is laid out position-major ``(T, B, 3H)`` per layer so that a pass's q, k and
-  v are one contiguous block; the residual adds are fused into the output products (``addmm``).
-* **Gate and up from one product**; ``mlp.down_proj``'s forward pre-hooks (the activation
-  capture, :class:`~earlywarn.policies.capture.ActivationCapture`) are called on every pass with
-  the product's input, shaped ``(B, q_len, intermediate)`` as ``Module.__call__`` passes it (a
-  hook that returns a value replaces the input, as there); the module itself is called instead
-  when it has forward hooks or global hooks are set.
+* **RMSNorm folded into the next product.** ``rms_norm(h) · w @ Wᵀ = (r · h) @ (√H · w ∘ W)ᵀ``
+  with ``r = rsqrt(Σ h² + H · eps)``: the norm weight and √H are multiplied into a copy of the
+  following weight matrix once; per pass a norm is a batched dot product with the eps added
+  (``baddbmm``), an in-place rsqrt and a row scaling.
+* **q, k and v from one product, gate and up from another** (the weights stacked, transposed for
+  ``x @ W``); the residual adds are fused into the output products (``addmm_`` on a static
+  hidden-state buffer).
+* **The rotary rotation written straight into the static KV cache**: on each half of every
+  head, ``x₁ · cos − x₂ · sin`` and ``x₂ · cos + x₁ · sin`` (four operations over q, k and v at
+  once; v with cos 1 and sin 0; the attention scale ``1/√head_dim`` folded into q's rows). The
+  cache ``(layers, 3, B, heads, T, head_dim)`` keeps q beside k and v so that one write fills
+  all three.
+* **Attention** by ``scaled_dot_product_attention`` on views of the cache (causal for the
+  prefix; an additive mask with transformers' fill value only where rows are left-padded).
+* **The first layer of a one-token pass looks its q/k/v up**: its input there is the previous
+  token's embedding alone, so the normed product of each of the ``n_bins`` action ids is computed
+  once (as a pass computes it) and gathered.
+* **The prefix pass's last layer carries only the last position past attention** (k and v are
+  still written for every position): nothing but the LM head reads that layer's other outputs.
+  ``mlp.down_proj``'s pre-hooks therefore see ``(B, 1, intermediate)`` on the prefix pass of
+  the last layer and ``(B, L, intermediate)`` on the other layers' prefix passes; the final pass,
+  the one :class:`~earlywarn.policies.capture.ActivationCapture` keeps, is ``(B, 1, intermediate)``
+  on every layer as before.
+* **Capture hooks called by hand**: ``mlp.down_proj``'s forward pre-hooks are called on every
+  pass with the product's input, shaped ``(B, q_len, intermediate)`` as ``Module.__call__``
+  passes it (a hook that returns a value replaces the input, as there); the module itself is
+  called instead when it has forward hooks or global hooks are set.
 * **The LM head on the last position and on the ``n_bins`` action ids only** when logits are
-  not asked for; there the final norm is skipped (without a head bias the norm scales the
-  logits by a positive number, which does not move the arg-max).
+  not asked for, without the final norm (without a head bias the norm scales the logits by a
+  positive number, which does not move the arg-max).
 * The rotary cos/sin of every position from the layers' own ``rotary_emb`` once; the folded
   weights rebuilt whenever a weight's storage or version counter changes (a model being
-  trained is never decoded with stale weights); the cache, the product buffers and every
-  per-pass view of them kept per batch shape; Python's cyclic garbage collector paused.
+  trained is never decoded with stale weights); the cache, the buffers and every per-pass view
+  of them kept per batch shape; Python's cyclic garbage collector paused.
 
-What changes against the transformers path is the rounding order of float32 sums and products:
-the arg-max token can differ only where two action logits are within rounding of each other,
-and the captured activations (stored as float16) by at most one float16 step where a value lies
-at a rounding boundary (``tests/policies/test_fused_decode.py``; on real rollouts
+What changes against the transformers path is the rounding of float32 sums and products: an
+arg-max token can differ only where two action logits are within rounding of each other, and a
+captured activation (stored as float16) only where its value lies at a float16 rounding
+boundary (``tests/policies/test_fused_decode.py``; on real rollouts
 ``benchmarks/decode_identity.py``, ``benchmarks/results/rollout.md``).
 """
 from __future__ import annotations
@@ -153,8 +162,10 @@ class FusedDecoder:
     def packed(self):
         """The folded weight copies, rebuilt when any weight's storage or version changed:
         per layer ``(W_qkv (H, 3H), b_qkv, W_o (H, H), b_o, W_gu (H, 2I), b_gu, W_down (I, H), b_down,
-        H·eps of the two norms, down_proj)`` (weights transposed for ``x @ W``), then the final
-        norm's H·eps, the head (all ids and action ids) and the action ids' embeddings."""
+        H·eps of the two norms, down_proj)`` (weights transposed for ``x @ W``, norm weights and √H
+        folded in), then the final norm's H·eps, the head over all ids and over the action ids
+        (bias or None each), the action ids' embeddings, the first layer's q/k/v product of each
+        action id, and the first action id."""
         key = self._state()
         if key == self._key:
             return self._packed
@@ -191,10 +202,15 @@ class FusedDecoder:
             head = det(self.lm.lm_head.weight) * (det(final.weight) * rt)                            # (V, H)
             head_b = det(self.lm.lm_head.bias)
             lo = head.shape[0] - self.n_bins
-            emb = det(self.lm.model.embed_tokens.weight)
+            emb = det(self.lm.model.embed_tokens.weight)[lo:].contiguous()
+            # the first layer's normed q/k/v of every action token (its input in a one-token pass
+            # is the token's embedding alone): computed as a pass computes it, looked up there
+            w3, b3, eps_in = layers[0][0], layers[0][1], layers[0][8]
+            s = torch.baddbmm(eps_in, emb[:, None, :], emb[:, :, None]).view(-1, 1).rsqrt_()
+            table0 = torch.mm(emb * s, w3) if b3 is None else torch.addmm(b3, emb * s, w3)
             self._packed = (layers, torch.full((1, 1, 1), float(final.variance_epsilon) * H), head.t().contiguous(),
                             head_b, head[lo:].t().contiguous(), None if head_b is None else head_b[lo:].clone(),
-                            emb[lo:].contiguous(), lo)
+                            emb, table0, lo)
         self._key = key
         self._ws.clear()
         return self._packed
@@ -264,7 +280,7 @@ class FusedDecoder:
             return self._decode(x, attention_mask, return_logits)
 
     def _decode(self, x, attention_mask, return_logits):
-        layers, eps_final, head, head_b, head_bins, head_bins_b, emb_bins, lo = self.packed()
+        layers, eps_final, head, head_b, head_bins, head_bins_b, emb_bins, table0, lo = self.packed()
         B, L, H = x.shape
         if H != self.hidden:
             raise ValueError(f"minivla: prefix embeddings of width {H}, the decoder's is {self.hidden}")
@@ -294,6 +310,7 @@ class FusedDecoder:
         mm, addmm, baddbmm, mul, sdpa, silu = torch.mm, torch.addmm, torch.baddbmm, torch.mul, \
             F.scaled_dot_product_attention, torch._C._nn.silu
         passes[0][4][0].view(L, B, H).copy_(x.transpose(0, 1))              # rows (position, batch)
+        first_w3, nxt = layers[0][0], None
         toks, logits = [], []
         for step, (q_len, p, n, N, full, y, y_lo, y_hi, views, cos, sin, last) in enumerate(passes):
             h, hr, hc, s3, s, hs = full[:6]
@@ -302,12 +319,15 @@ class FusedDecoder:
             amask = None if masks is None else masks[step]
             for (w3, b3, wo, bo, wgu, bgu, wd, bd, eps_in, eps_post, down), \
                     (d_lo, d_hi, k, v, q, ql, Nr, rw, tail), pre in zip(layers, views, hooks):
-                baddbmm(eps_in, hr, hc, out=s3)                               # Σ h² + H·eps per row
-                mul(h, s.rsqrt_(), out=hs)                                    # the norm (its weight is in w3)
-                if b3 is None:
-                    mm(hs, w3, out=y)
+                if w3 is first_w3 and step > 0:                               # the first layer's, per token
+                    torch.index_select(table0, 0, nxt, out=y)
                 else:
-                    addmm(b3, hs, w3, out=y)
+                    baddbmm(eps_in, hr, hc, out=s3)                           # Σ h² + H·eps per row
+                    mul(h, s.rsqrt_(), out=hs)                                # the norm (its weight is in w3)
+                    if b3 is None:
+                        mm(hs, w3, out=y)
+                    else:
+                        addmm(b3, hs, w3, out=y)
                 mul(y_lo, cos, out=d_lo)                                      # rotary q (scaled), k; v as is
                 d_lo.addcmul_(y_hi, sin, value=-1.0)
                 mul(y_hi, cos, out=d_hi)
