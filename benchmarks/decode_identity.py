@@ -1,4 +1,4 @@
-"""Token identity of the mini-VLA's lean decode against the transformers decode on real rollouts.
+"""Token identity of the mini-VLA's fused decode against the transformers decode on real rollouts.
 
     taskset -c 1 env OMP_NUM_THREADS=1 MUJOCO_GL=egl PYOPENGL_PLATFORM=egl LP_NUM_THREADS=0 \\
         .venv/bin/python benchmarks/decode_identity.py [--tasks 4 0] [--shifts clean occlusion] \\
@@ -7,15 +7,21 @@
 Runs the project's episode loop (``earlywarn.collect.rollout.run_episode``: real LIBERO with the
 study's render settings, the shift, every layer captured, the detectors, action disagreement ON
 with the config's samples and sigma) with the committed checkpoint decoding with
-``decode="lean"`` (what the rollouts now run), and at EVERY step decodes the same inputs (the
+``decode="fused"`` (what the rollouts now run), and at EVERY step decodes the same inputs (the
 shifted image, its noisy copies, the instruction, the robot state) a second time with
-``decode="transformers"`` (``LlamaForCausalLM.forward`` per pass: the path before the lean
-decode), before the lean call, so the step's capture is the lean one's. Per step it compares
-the 7 action tokens of the executed row and of every disagreement row, and the captured
-``mlp.down_proj`` activations of all layers (fp16) of the two paths. The episode continues with
-the lean path's action, as a rollout does. Prints the share of steps whose tokens are identical
-(and every step that is not), and writes the summary, one record per episode and every
-differing step with ``--json``.
+``decode="transformers"`` (``LlamaForCausalLM.forward`` per pass: the reference, bit-identical
+in tokens and captures to the lean decode the rollouts ran before issue 44, on the 3277 steps of
+``results/decode_identity_54374b3d.json``), before the fused call, so the step's capture is the
+fused one's. Per step it compares the 7 action tokens of the executed row and of every
+disagreement row, and the captured ``mlp.down_proj`` activations of all layers (float16) of the
+two paths: bit-identical or not, how many values differ, their largest distance in float16 steps,
+their largest difference relative to the layer's largest value, and whether every value is equal
+within float16 storage (one float16 step, or within 1e-5 of its layer's largest magnitude where
+float32 rounding of the same sums exceeds a step of a small value:
+``tests/policies/test_fused_decode.py::_close``). The episode continues with the fused path's
+action, as a rollout does. Prints the share of steps whose tokens are identical (and every step
+that is not), and writes the summary, one record per episode and every differing step with
+``--json``.
 """
 from __future__ import annotations
 
@@ -29,16 +35,26 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-class TwoWay:
-    """The lean policy, which also decodes every call's inputs with the transformers path and
-    records both (the capture ends on the lean call's passes)."""
+def fp16_steps(a, b):
+    """Elementwise distance of two float16 arrays in float16 steps (adjacent values 1 apart)."""
+    import numpy as np
 
-    def __init__(self, lean, ref, cap):
-        self.lean, self.ref, self.cap = lean, ref, cap
+    def ordinal(x):
+        i = np.asarray(x, dtype=np.float16).view(np.int16).astype(np.int64)
+        return np.where(i < 0, -(i & 0x7FFF), i)
+    return np.abs(ordinal(a) - ordinal(b))
+
+
+class TwoWay:
+    """The fused policy, which also decodes every call's inputs with the transformers path and
+    records both (the capture ends on the fused call's passes)."""
+
+    def __init__(self, fused, ref, cap):
+        self.fused, self.ref, self.cap = fused, ref, cap
         self.steps: list = []
 
     def __getattr__(self, name):
-        return getattr(self.lean, name)
+        return getattr(self.fused, name)
 
     def _tokens(self, pol, images, instruction, state):
         import numpy as np
@@ -51,17 +67,23 @@ class TwoWay:
         ref = self._tokens(self.ref, images, instruction, state)
         ref_acts = self.cap.collect()
         self.cap.reset()
-        lean = self._tokens(self.lean, images, instruction, state)
+        fused = self._tokens(self.fused, images, instruction, state)
         acts = self.cap.collect()           # the loop's own collect() reads the same passes again
         d = np.abs(acts.astype(np.float32) - ref_acts.astype(np.float32))
         scale = float(np.abs(ref_acts.astype(np.float32)).max())
-        self.steps.append({"rows": int(len(images)), "identical": bool(np.array_equal(lean, ref)),
-                           "executed_identical": bool(np.array_equal(lean[0], ref[0])),
-                           "rows_differing": [int(i) for i in np.flatnonzero((lean != ref).any(1))],
-                           "tokens_lean": lean.tolist(), "tokens_transformers": ref.tolist(),
+        layer_scale = np.abs(ref_acts.astype(np.float32)).max(axis=-1, keepdims=True)
+        steps = fp16_steps(acts, ref_acts)
+        self.steps.append({"rows": int(len(images)), "identical": bool(np.array_equal(fused, ref)),
+                           "executed_identical": bool(np.array_equal(fused[0], ref[0])),
+                           "rows_differing": [int(i) for i in np.flatnonzero((fused != ref).any(1))],
+                           "tokens_fused": fused.tolist(), "tokens_transformers": ref.tolist(),
                            "acts_identical": bool(np.array_equal(acts, ref_acts)),
+                           "acts_values_differing": int((acts != ref_acts).sum()), "acts_values": int(acts.size),
+                           "acts_max_fp16_steps": int(steps.max()),
+                           "acts_max_rel_layer_diff": float((d / np.maximum(layer_scale, 1e-12)).max()),
+                           "acts_within_fp16": bool(np.all((steps <= 1) | (d <= 1e-5 * layer_scale))),
                            "acts_max_abs_diff": float(d.max()), "acts_scale": scale})
-        return self.lean.norm.unnormalize(self.lean.tokenizer.token_ids_to_action(lean))
+        return self.fused.norm.unnormalize(self.fused.tokenizer.token_ids_to_action(fused))
 
     def act(self, image, instruction, state=None):
         import numpy as np
@@ -96,9 +118,9 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     ckpt = ROOT / "resources" / "minivla" / "policy.pt"
-    lean = MiniVLA.load(ckpt, decode="lean")
-    ref = MiniVLA(lean.model, lean.tokenizer, lean.norm, checkpoint=lean.checkpoint, sha256=lean.sha256,
-                  proprio_norm=lean.proprio_norm, decode="transformers")
+    fused = MiniVLA.load(ckpt, decode="fused")
+    ref = MiniVLA(fused.model, fused.tokenizer, fused.norm, checkpoint=fused.checkpoint, sha256=fused.sha256,
+                  proprio_norm=fused.proprio_norm, decode="transformers")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
                                 capture_output=True, text=True).stdout.strip())
@@ -110,11 +132,11 @@ def main(argv=None) -> int:
             over["env"]["max_steps"] = a.max_steps
         cfg = load_config(overrides=over)
         dis = dict(cfg["disagreement"])
-        with LiberoEnv(cfg, task) as env, ActivationCapture(lean.decoder_layers(), "all") as cap:
+        with LiberoEnv(cfg, task) as env, ActivationCapture(fused.decoder_layers(), "all") as cap:
             for shift in a.shifts:
                 sh = Shift(shift, cfg["shift"]["strength"], seed=a.seed, task=task, resample=cfg["shift"]["resample"])
                 for r in range(*a.resets):
-                    two = TwoWay(lean, ref, cap)
+                    two = TwoWay(fused, ref, cap)
                     res = run_episode(env, two, sh, cap, reset_id=r, seed=a.seed, max_steps=int(cfg["env"]["max_steps"]),
                                       disagreement=dis, shift_name=shift)
                     for t, s in enumerate(two.steps):
@@ -123,6 +145,7 @@ def main(argv=None) -> int:
                                      "success": bool(res.row["success"]),
                                      "tokens_identical": sum(s["identical"] for s in two.steps),
                                      "acts_bit_identical": sum(s["acts_identical"] for s in two.steps),
+                                     "acts_within_fp16": sum(s["acts_within_fp16"] for s in two.steps),
                                      "worst_acts_rel_diff": max((s["acts_max_abs_diff"] / max(s["acts_scale"], 1e-12)
                                                                  for s in two.steps), default=0.0)})
                     same = sum(s["identical"] for s in two.steps)
@@ -133,19 +156,29 @@ def main(argv=None) -> int:
     exe = sum(s["executed_identical"] for s in records)
     acts_same = sum(s["acts_identical"] for s in records)
     worst = max((s["acts_max_abs_diff"] / max(s["acts_scale"], 1e-12) for s in records), default=0.0)
+    within = sum(s["acts_within_fp16"] for s in records)
+    vals = sum(s["acts_values"] for s in records)
+    vals_diff = sum(s["acts_values_differing"] for s in records)
+    max_steps = max((s["acts_max_fp16_steps"] for s in records), default=0)
+    worst_layer = max((s["acts_max_rel_layer_diff"] for s in records), default=0.0)
     print(f"\n{n} steps (tasks {a.tasks}, shifts {a.shifts}, resets [{a.resets[0]}, {a.resets[1]}), seed {a.seed}, "
           f"disagreement {dis['samples']} samples): all {1 + dis['samples']} rows' tokens identical on {same} "
           f"({100 * same / max(n, 1):.2f}%), executed row on {exe} ({100 * exe / max(n, 1):.2f}%); captured "
-          f"activations bit-identical on {acts_same} ({100 * acts_same / max(n, 1):.2f}%), worst |diff| / scale {worst:.2e}")
+          f"activations bit-identical on {acts_same} ({100 * acts_same / max(n, 1):.2f}%), equal within float16 storage "
+          f"on {within} ({100 * within / max(n, 1):.2f}%); {vals_diff} of {vals} values differ "
+          f"({100 * vals_diff / max(vals, 1):.3f}%), at most {max_steps} float16 steps, worst |diff| / layer max "
+          f"{worst_layer:.2e}, worst |diff| / step max {worst:.2e}")
     for s in records:
         if not s["identical"]:
             print(f"  differs: task {s['task']} {s['shift']} reset {s['reset']} t {s['t']} rows {s['rows_differing']}: "
-                  f"lean {s['tokens_lean']} vs transformers {s['tokens_transformers']}")
+                  f"fused {s['tokens_fused']} vs transformers {s['tokens_transformers']}")
     if a.json:
         Path(a.json).write_text(json.dumps({
             "command": " ".join(["benchmarks/decode_identity.py"] + (argv if argv is not None else sys.argv[1:])),
-            "commit": commit, "dirty": dirty, "checkpoint_sha256": lean.sha256, "steps": n,
+            "commit": commit, "dirty": dirty, "checkpoint_sha256": fused.sha256, "steps": n,
             "tokens_identical": same, "executed_identical": exe, "acts_bit_identical": acts_same,
+            "acts_within_fp16": within, "acts_values": vals, "acts_values_differing": vals_diff,
+            "acts_max_fp16_steps": max_steps, "worst_acts_rel_layer_diff": worst_layer,
             "worst_acts_rel_diff": worst, "wall_s": round(time.time() - t_start, 1), "episodes": episodes,
             "differing": [s for s in records if not s["identical"]]}, indent=1) + "\n")
     return 0

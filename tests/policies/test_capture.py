@@ -26,7 +26,7 @@ def img(pol):
 def _reference(pol, img):
     """Inputs of every layer's down_proj during the last of the 7 decoding passes, recorded with
     an independent forward hook on the MLP's act_fn product (what down_proj receives), in the
-    transformers decode (``LlamaMLP.forward`` runs there; the policy's own lean decode calls
+    transformers decode (``LlamaMLP.forward`` runs there; the policy's own fused decode calls
     the MLP's submodules itself)."""
     from earlywarn.policies.minivla.policy import MiniVLA
 

@@ -442,15 +442,18 @@ class MiniVLA(Policy):
     norm : :class:`ActionNorm`.
     proprio_norm : :class:`ProprioNorm` (used iff ``model.cfg.proprio``).
     checkpoint : path it was loaded from (or None), ``sha256`` its digest.
-    decode : ``"lean"`` (default) or ``"transformers"`` (:data:`DECODES`): how the 7 passes run.
-        Both give the same action tokens and captured activations (bit-identical on every input
-        tested: ``tests/policies/test_lean_decode.py``); the lean one in a fraction of the time.
+    decode : ``"fused"`` (default) or ``"transformers"`` (:data:`DECODES`): how the 7 passes run.
+        Both give the same action tokens and captured activations up to float32 rounding (the
+        tokens equal on every input tested, the float16 captures equal within float16 storage:
+        ``tests/policies/test_fused_decode.py``, ``benchmarks/decode_identity.py``); the fused
+        one in a fraction of the time.
     """
 
     policy_id = "minivla"
-    #: the decode paths: ``lean`` (default: :class:`~earlywarn.policies.minivla.lean.LeanDecoder`,
-    #: the layers' own submodules with a static KV cache) or ``transformers``
-    #: (:meth:`MiniVLAModel.decode_prefix`, ``LlamaForCausalLM.forward`` per pass: the reference)
+    #: the decode paths: ``fused`` (default: :class:`~earlywarn.policies.minivla.fused.FusedDecoder`,
+    #: folded copies of the layers' weights, a static KV cache, the capture hooks called per pass)
+    #: or ``transformers`` (:meth:`MiniVLAModel.decode_prefix`, ``LlamaForCausalLM.forward`` per
+    #: pass: the reference)
     DECODES = ("fused", "transformers")
 
     def __init__(self, model: MiniVLAModel, tokenizer: ProjectTokenizer, norm: ActionNorm,
