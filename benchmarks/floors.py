@@ -1,4 +1,4 @@
-"""Floors of issue 32's loop and time targets: what the committed mini-VLA's arithmetic costs on
+"""Floors of issues 32 and 44's loop and time targets: what the committed mini-VLA's arithmetic costs on
 this CPU with nothing else in the step, and what the bare simulator steps of a study cost.
 
     taskset -c 1 env OMP_NUM_THREADS=1 PYTHONPATH=src .venv/bin/python benchmarks/floors.py \\
@@ -20,8 +20,8 @@ the least over ``--rounds`` rounds of ``--calls`` calls each:
   call, as the loop does) in one batched decode; the difference is the samples' cost (target
   <= 6 ms more);
 * its parts: the noise draw alone; the image encoder (``patch_embeddings``) at batch 1 and
-  1 + samples; the policy's own 7-pass decode of the prefix (``MiniVLA._decode``: the lean one,
-  :class:`~earlywarn.policies.minivla.lean.LeanDecoder`) at batch 1 and 1 + samples;
+  1 + samples; the policy's own 7-pass decode of the prefix (``MiniVLA._decode``: the fused one,
+  :class:`~earlywarn.policies.minivla.fused.FusedDecoder`) at batch 1 and 1 + samples;
 * the core's float32 matrix-product rate (a 1024^3 ``torch.mm``), the encoder's convolution
   FLOPs and the decoder's over the prefix: their time if they ran at that rate;
 * the ATen operators one ``act`` issues (counted by a ``TorchDispatchMode``) and the CPU cost of
@@ -149,7 +149,7 @@ def policy_floors(checkpoint: str, task: int, samples: int, sigma: float, calls:
             proprio = policy._proprio_tensor(state, b)
             r[f"encoder_{tag}"] = cpu_ms(lambda: model.patch_embeddings(img), calls, rounds)
             x = model.prefix_embeddings(img, prompt.expand(b, -1), proprio)
-            r[f"decode_{tag}"] = cpu_ms(lambda: policy._decode(x), calls, rounds)     # act's own (lean) decode
+            r[f"decode_{tag}"] = cpu_ms(lambda: policy._decode(x), calls, rounds)     # act's own (fused) decode
         r["prefix_len"] = int(x.shape[1])
         img1 = torch.from_numpy(np.ascontiguousarray(image[None]))
         r["ops_act"] = count_ops(lambda: policy.act(image, instruction, state))
@@ -191,7 +191,7 @@ def report(r: dict, s: dict | None, argv: list, calls: int, rounds: int) -> str:
     commit = (git["commit"] or "?")[:7]
     dirty = bool(git["dirty"])
     lines = [
-        "# floors -- what issue 32's loop and time targets cost at the least on this machine",
+        "# floors -- what issues 32 and 44's loop and time targets cost at the least on this machine",
         "",
         f"Command: `{' '.join(['benchmarks/floors.py'] + argv)}` (one torch thread; the process may run on "
         f"{len(os.sched_getaffinity(0))} of {os.cpu_count()} cores)",
@@ -209,7 +209,7 @@ def report(r: dict, s: dict | None, argv: list, calls: int, rounds: int) -> str:
         f"| `act` with every layer captured (target <= 10 ms) / `act_with_samples` (target <= 6 ms more) "
         f"| {r['policy']:.2f} | {r['policy_samples']:.2f} | **{extra:.2f}** |",
         f"| image encoder (`patch_embeddings`) | {r['encoder_1']:.2f} | {r['encoder_n']:.2f} | {enc_extra:.2f} |",
-        f"| lean 7-pass decode of the prefix | {r['decode_1']:.2f} | {r['decode_n']:.2f} | {dec_extra:.2f} |",
+        f"| fused 7-pass decode of the prefix | {r['decode_1']:.2f} | {r['decode_n']:.2f} | {dec_extra:.2f} |",
         f"| noise draw (`noisy_copies`, {n} copies) | | | {r['noise']:.2f} |",
         "",
         f"- Float32 matrix product (1024^3): {r['gemm_gflops']:.1f} GFLOP/s. The encoder's convolutions: "

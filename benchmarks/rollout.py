@@ -18,12 +18,13 @@ settings, the next hard reset applies them), so that load from other processes h
 * **bare LIBERO**: the same replay with LIBERO's own rendering (multisample 4, no culling,
   original meshes, robosuite's full observable set) -- what "today's default" rendered;
 * with ``--compare-decode`` also **full + dis** and **full** with the mini-VLA's transformers
-  decode (``decode="transformers"``: ``LlamaForCausalLM.forward`` per pass, the path before the
-  lean decode of issue 32; the same weights).
+  decode (``decode="transformers"``: ``LlamaForCausalLM.forward`` per pass, the reference the
+  fused decode of issue 44 is checked against, and the path before issue 32's lean decode; the
+  same weights).
 
 Every ``LiberoEnv.reset`` is timed too (warm-up included): the first of each settings switch is
 a hard reset (model compiled), the others reuse the compiled model; their medians are printed.
-The goals printed at the end are issue 16's (render) and issue 32's (policy step <= 10 ms, the
+The goals printed at the end are issue 16's (render) and issues 32/44's (policy step <= 10 ms, the
 disagreement samples <= 6 ms more, full loop + disagreement <= 1.5x the bare step, on task 4).
 
 Component times are measured by wrapping the calls the loop makes (``env.step``, the camera
@@ -306,7 +307,7 @@ def main(argv=None) -> int:
                     help="also: bare step and pixel change of each render setting on its own")
     ap.add_argument("--compare-decode", action="store_true",
                     help="also: the full loop with the mini-VLA's transformers decode (decode='transformers', "
-                         "the path before the lean decode; same weights) in the same rounds")
+                         "the reference of the fused decode; same weights) in the same rounds")
     a = ap.parse_args(argv)
     if a.tasks is None:
         from earlywarn.config import load_config
@@ -400,12 +401,12 @@ def main(argv=None) -> int:
         print(f"task {o['task']}: " + " | ".join(cells) + f" | {o['pix_changed'] * 100:4.1f}% ({o['pix_mean']:.2f}) | "
               f"{o['faces'][1]}/{o['faces'][0]} | {o['culling']}")
     if ref is not None:
-        print("\nmini-VLA decode, lean (default) vs transformers (decode='transformers', the path before), same rounds; "
+        print("\nmini-VLA decode, fused (default) vs transformers (decode='transformers', the reference), same rounds; "
               "ms/step CPU [wall]: policy (prepare + shift + act) | disagreement (extra) | full step | full + dis step")
         for o in out:
             f = lambda x: f"{x[1] * 1e3:6.1f} [{x[0] * 1e3:.1f}]"  # noqa: E731
             p, q = o["parts"], o["ref"]
-            print(f"task {o['task']}: lean {f(p['policy'])} | {f(p['disagreement'])} | {f(o['step'])} | {f(o['step_dis'])}"
+            print(f"task {o['task']}: fused {f(p['policy'])} | {f(p['disagreement'])} | {f(o['step'])} | {f(o['step_dis'])}"
                   f"   transformers {f(q['policy'])} | {f(q['disagreement'])} | {f(q['step'])} | {f(q['step_dis'])}")
     if RESETS:
         print("\nresets (LiberoEnv.reset, warm-up steps included), s wall [CPU], median (n): " + "; ".join(
@@ -426,7 +427,7 @@ def main(argv=None) -> int:
                   f"full + disagreement / bare LIBERO step {o['step_dis'][ci] / lib:.2f}x")
             pol_ms = (o["parts"]["policy"][ci] + o["parts"]["capture"][ci]) * 1e3
             dis_ms = o["parts"]["disagreement"][ci] * 1e3
-            print(f"{clock}: issue 32 (task 4): full loop + disagreement <= 1.5x bare study step: {g2:.2f}x "
+            print(f"{clock}: issues 32/44 (task 4): full loop + disagreement <= 1.5x bare study step: {g2:.2f}x "
                   f"({'met' if g2 <= 1.5 else 'NOT met'}); policy step (prepare, shift, act, capture) <= 10 ms: "
                   f"{pol_ms:.1f} ms ({'met' if pol_ms <= 10 else 'NOT met'}); disagreement samples <= 6 ms more: "
                   f"{dis_ms:.1f} ms ({'met' if dis_ms <= 6 else 'NOT met'})")
