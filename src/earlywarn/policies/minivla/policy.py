@@ -93,9 +93,9 @@ class ImageEncoder(nn.Module):
     With autograd off (the policy's act calls run under ``torch.inference_mode``) the stages run
     functionally on channels-last copies of the convolution weights (:meth:`_inference_ops`):
     the input is already channels-last (a permuted HWC image), and with the weights in the same
-    layout oneDNN does not reorder them at every call; the output is the modules' own
-    (bit-identical on every input tested, ``tests/policies/test_fused_decode.py``). Training
-    (autograd on) calls the modules."""
+    layout oneDNN does not reorder them at every call. The output equals the modules' (the tests
+    allow float32 rounding, ``tests/policies/test_fused_decode.py``; on the committed checkpoint
+    it is bit-identical here). Training (autograd on) calls the modules."""
 
     def __init__(self, channels=(32, 64, 96, 128)):
         super().__init__()
