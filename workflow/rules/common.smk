@@ -373,7 +373,7 @@ def stage_job(st, wc, input, output):
         params["spec"] = shard_spec(EW, wc.shift, wc.task, wc.seed, output[0], ROLLOUT_PARTIAL, live=live)
     return json.dumps({"stage": st.name, "input": named(input), "output": named(output), "params": params,
                        "wildcards": dict(wc.items()), "log": st.log.format(policy=POLICY, **dict(wc.items()))},
-                      sort_keys=True, default=str)
+                      default=str)   # keys in config order: a table's rows follow it (collections)
 
 
 def stage_outputs(st):
