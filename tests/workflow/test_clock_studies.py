@@ -140,7 +140,7 @@ def test_a_clock_only_study_adds_nothing_to_the_clock(clock_only):
     for variant in ("failed", "wearly", "wtm1.00"):
         a = _added(added, variant)
         for m, r in a[a.index.str.contains("+L", regex=False)].iterrows():
-            assert r["delta_lo"] <= 0 <= r["delta_hi"] or r["delta_hi"] <= 0, (variant, m, r["delta"], r["delta_lo"])
+            assert r["delta_lo"] <= 0 <= r["delta_hi"], (variant, m, r["delta"], r["delta_lo"], r["delta_hi"])
     print("\nclock only, clock + layer - clock (step AUROC):",
           {m: (round(r["delta"], 3), round(r["delta_lo"], 3), round(r["delta_hi"], 3), round(r["mdd80"], 3))
            for m, r in _added(added, "failed").iterrows()})

@@ -718,6 +718,12 @@ properties:
         type: integer
         minimum: 0
         default: 3
+      select_x:
+        description: >-
+          X enters clock + X only where its grouped cross-validated ROC-AUC on the fitting rows is
+          above the clock's; otherwise clock + X is the clock (X's weight 0, its delta 0)
+        type: boolean
+        default: true
   warnings:
     description: the warning controller, its offline replay, and rollouts that run it live
     type: object

@@ -13,6 +13,12 @@ capped far negatives, :func:`earlywarn.analysis.labels.fit_subset`), twice for e
   action (``action``'s) or an imported source's step features (``featprobe``'s); an X the traces
   do not record is left out.
 
+With ``added_value.select_x`` (the default) X must earn its place on the fitting rows first:
+where clock + X's best mean cross-validated ROC-AUC (the same grouped folds) is not above the
+clock's, clock + X *is* the clock (X's weight chosen as 0), so a noise X costs nothing on the
+evaluate rows and its Δ is 0, not the overfit's loss (without selection a noise layer scored up to
+0.03 below the clock in the clock-only study). The fit records say which X were kept.
+
 Both are scored on the fold's evaluate rows; the bootstrap engine
 (:func:`earlywarn.analysis.bootstrap.interval_table`) then gives Δ = metric(clock + X) −
 metric(clock) on shared draws, in step AUROC (``failed``), pooled time-matched ROC-AUC (``early``,
@@ -59,10 +65,11 @@ def column_name(x: str) -> str:
 
 def fit_logistic_cv(Z: np.ndarray, y: np.ndarray, groups: np.ndarray, Cs: Sequence[float], folds: int = 5,
                     max_iter: int = 1000):
-    """``(model, C, mean, scale)``: a balanced L2 logistic regression on ``Z`` standardised (mean,
-    scale of ``Z``), C the one of ``Cs`` with the best mean held-out ROC-AUC over grouped folds
-    (``sklearn.model_selection.GroupKFold`` over ``groups``, the episodes; folds lacking a class
-    are skipped; ties: the smallest C). None when ``y`` has one class."""
+    """``(model, C, mean, scale, cv_auc)``: a balanced L2 logistic regression on ``Z`` standardised
+    (mean, scale of ``Z``), C the one of ``Cs`` with the best mean held-out ROC-AUC over grouped
+    folds (``sklearn.model_selection.GroupKFold`` over ``groups``, the episodes; folds lacking a
+    class are skipped; ties: the smallest C), ``cv_auc`` that mean (NaN without folds). None when
+    ``y`` has one class."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import roc_auc_score
     from sklearn.model_selection import GroupKFold
@@ -87,7 +94,7 @@ def fit_logistic_cv(Z: np.ndarray, y: np.ndarray, groups: np.ndarray, Cs: Sequen
             if aucs and np.mean(aucs) > best + 1e-12:
                 best, best_c = float(np.mean(aucs)), float(C)
     model = LogisticRegression(C=best_c, class_weight="balanced", max_iter=max_iter).fit(Zs, y)
-    return model, best_c, mean, scale
+    return model, best_c, mean, scale, (best if np.isfinite(best) else float("nan"))
 
 
 def _grows(traces, rows: pd.DataFrame) -> np.ndarray:
@@ -134,6 +141,7 @@ def added_value_scores(traces, labels: pd.DataFrame, split: Mapping, layers: Seq
         Bf = clock_basis(cf[:, 0], cf[:, 1], tasks, max_steps, a["degree"])
         Be = clock_basis(ce[:, 0], ce[:, 1], tasks, max_steps, a["degree"])
         y, groups = sub["y"].to_numpy(), sub["episode_id"].to_numpy()
+        clock_cv = np.nan
         for name, Xf, Xe in [(CLOCK, Bf, Be)] + [(column_name(x), None, None) for x in srcs]:
             if Xf is None:
                 x = name.split("+", 1)[1]
@@ -146,12 +154,20 @@ def added_value_scores(traces, labels: pd.DataFrame, split: Mapping, layers: Seq
             res = fit_logistic_cv(Xf, y, groups, a["Cs"], a["folds"], cfg["fit"]["max_iter"])
             if res is None:
                 ev[name] = np.nan
-                fits.append({"fold": fold["name"], "model": name, "C": np.nan, "rows": len(y), "p": Xf.shape[1]})
+                fits.append({"fold": fold["name"], "model": name, "C": np.nan, "rows": len(y), "p": Xf.shape[1],
+                             "cv_auc": np.nan, "kept": False})
                 continue
-            model, C, mean, scale = res
-            ev[name] = model.decision_function((Xe - mean) / scale)
-            fits.append({"fold": fold["name"], "model": name, "C": C, "rows": len(y), "p": Xf.shape[1]})
-            log.info("fold %s: %s fitted on %d rows x %d features, C = %g", fold["name"], name, len(y), Xf.shape[1], C)
+            model, C, mean, scale, cv = res
+            kept = True
+            if name == CLOCK:
+                clock_cv = cv
+            elif a.get("select_x", True) and CLOCK in ev and not cv > clock_cv:
+                kept = False          # X did not beat the clock in cross-validation: its weight is 0
+            ev[name] = model.decision_function((Xe - mean) / scale) if kept else ev[CLOCK].to_numpy()
+            fits.append({"fold": fold["name"], "model": name, "C": C, "rows": len(y), "p": Xf.shape[1],
+                         "cv_auc": cv, "kept": kept})
+            log.info("fold %s: %s fitted on %d rows x %d features, C = %g, cv ROC-AUC %.4f%s", fold["name"], name,
+                     len(y), Xf.shape[1], C, cv, "" if kept else " (not above the clock's: X left out)")
         frames.append(ev)
     scores = pd.concat(frames, ignore_index=True)
     return scores, fits
@@ -175,4 +191,6 @@ def added_value_table(traces, labels: pd.DataFrame, split: Mapping, layers: Sequ
     pairs = [(c, cols[0]) for c in cols[1:]]
     tab, paired = interval_table(scores, b["draws"], b["level"], b["seed"], protocol, b["resample"],
                                  split.get("aggregate", "pool"), columns=cols, pairs=pairs, variants=VARIANTS)
+    kept = pd.DataFrame(fits).groupby("model")["kept"].mean() if fits else pd.Series(dtype=float)
+    paired["x_kept"] = paired["monitor"].map(kept).astype(float)   # share of folds whose X entered
     return tab, paired, fits

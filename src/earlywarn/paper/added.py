@@ -3,7 +3,8 @@
 One row per X (each layer's activations, the robot state, the image features, the policy's
 action, an imported source's step features): the clock's and clock + X's step AUROC, Δ with its
 interval and minimum detectable difference, Δ in within-task time-matched ROC-AUC early and at
-q = 1, and whether X adds (a Δ interval above 0)."""
+q = 1, and whether X adds (a Δ interval above 0; "left out" where cross-validation on the fitting
+episodes kept X in no fold)."""
 from __future__ import annotations
 
 from typing import Mapping
@@ -41,8 +42,16 @@ def adds(paired: pd.DataFrame, model: str, shift: str) -> list[str]:
     return out
 
 
+def _adds(a: list[str], d) -> str:
+    if a:
+        return ", ".join(a)
+    left_out = d is not None and finite(d.get("x_kept")) and float(d["x_kept"]) == 0
+    return "no (left out)" if left_out else "no"
+
+
 def tab_added_value(tab: pd.DataFrame, paired: pd.DataFrame, shift: str, spec: Mapping[str, str], K: int,
-                    level: float, draws: int, resample: str, degree: int, shift_label: str) -> str:
+                    level: float, draws: int, resample: str, degree: int, shift_label: str,
+                    select_x: bool = True) -> str:
     """The table (module docstring) on the evaluate partition's ``shift`` episodes."""
     t = tab[(tab["group"] == "episodes") & (tab["shift"] == shift)]
     p = paired[paired["shift"] == shift]
@@ -59,7 +68,7 @@ def tab_added_value(tab: pd.DataFrame, paired: pd.DataFrame, shift: str, spec: M
         body.append(f"{x_name(m)} & {fmt(None if clock is None else clock['auroc'])} & "
                     f"{fmt(None if r is None else r['auroc'])} & {_delta(d)} & {fmt(None if d is None else d.get('mdd80'))} & "
                     f"{_delta(row(p, monitor=m, variant='wearly'))} & {_delta(row(p, monitor=m, variant='wtm1.00'))} & "
-                    f"{', '.join(a) if a else 'no'} \\\\")
+                    f"{_adds(a, d)} \\\\")
     if not models:
         body.append("\\multicolumn{8}{c}{no X recorded} \\\\")
     n_eps = int(t["n_episodes"].max()) if len(t) else 0
@@ -70,7 +79,9 @@ def tab_added_value(tab: pd.DataFrame, paired: pd.DataFrame, shift: str, spec: M
     cap = (f"Added value over a clock, held out: fit on {spec['fit']} ({shift_label} episodes, $K={K}$), evaluated on "
            f"{spec['evaluate']} ({n_eps} {shift_label} episodes; fit and evaluation disjoint). One learner for every row: "
            f"L2 logistic regression, C chosen by 5-fold grouped cross-validation over fitting episodes; the clock is the "
-           f"task (one-hot) $\\times$ a degree-{degree} polynomial in $t$, clock + X adds X's columns. $\\Delta$ = clock + X "
+           f"task (one-hot) $\\times$ a degree-{degree} polynomial in $t$, clock + X adds X's columns"
+           + (" where their cross-validated ROC-AUC on the fitting episodes is above the clock's, and is the clock "
+              "otherwise (\\emph{left out}: $\\Delta = 0$)" if select_x else "") + ". $\\Delta$ = clock + X "
            f"$-$ clock on the same {draws} bootstrap draws ({RESAMPLE_WORDS.get(resample, resample)}): "
            f"{100 * level:.0f}\\,\\% bootstrap intervals; bold and \\emph{{adds}} only where the interval lies above 0. MDD: the "
            f"smallest $\\Delta$ detectable at 80\\,\\% power from $\\Delta$'s standard error: where no advantage is shown, "

@@ -478,7 +478,8 @@ def _added_value(ctx: Context) -> str:
     ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), spec["evaluate"], [ctx.fit_shift])
     return tab_added_value(ctx.frame("added"), ctx.frame("added_paired"), ctx.fit_shift, spec, ctx.K, b["level"],
                            b["draws"], b["resample"], int(ctx.cfg["added_value"]["degree"]),
-                           tables.shift_label(ctx.shifts, ctx.fit_shift).lower())
+                           tables.shift_label(ctx.shifts, ctx.fit_shift).lower(),
+                           bool(ctx.cfg["added_value"].get("select_x", True)))
 
 
 def _aligned_figure(ctx: Context) -> None:
