@@ -27,7 +27,7 @@ study: .setup-done
 	$(PY) scripts/study.py --cores $(CORES) --profile workflow/profiles/$(PROFILE) $(SNAKEMAKE_ARGS)
 
 test: .setup-test-done
-	$(PY) -m pytest -q -p no:cacheprovider tests
+	$(PY) -m pytest -q -p no:cacheprovider --durations=25 tests
 
 lint: .setup-done
 	.venv/bin/snakemake --lint
