@@ -359,6 +359,9 @@ def stage_params(st):
         params["name"] = lambda wc: PAPER_FILES[wc.file].name
         params["caption"] = lambda wc: caption_text(wc.file)
     params["job"] = lambda wc, input, output, st=st: stage_job(st, wc, input, output)
+    # the interpreter Snakemake runs in (its venv); a function of input, so Snakemake's params
+    # trigger leaves it out and another checkout or venv path reruns nothing
+    params["python"] = lambda wc, input: PYTHON
     return params
 
 
@@ -412,8 +415,8 @@ def stage_threads(st):
 
 #: the command every job runs (the JSON is the rule's params.job): a stage's stderr is its log
 PYTHON = sys.executable
-COMMANDS = {"stage": "{PYTHON} -m earlywarn.run {params.job:q} 2> {log:q}",
-            "rollout": "{PYTHON} -m earlywarn.run {params.job:q}"}
+COMMANDS = {"stage": "{params.python:q} -m earlywarn.run {params.job:q} 2> {log:q}",
+            "rollout": "{params.python:q} -m earlywarn.run {params.job:q}"}
 
 
 # ---- parse-time checks -----------------------------------------------------------------------

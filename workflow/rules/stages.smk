@@ -2,7 +2,7 @@
 # (the kinds in common.smk's INPUTS), outputs (every file output with its .prov.json), params (the
 # config values that reach it, and the job's JSON), log, benchmark, threads, resources and cluster
 # group all come from the row. Every job is one command in a process of its own:
-#   python -m earlywarn.run JOB      (earlywarn.run: the stage's adapter in earlywarn.stages)
+#   python -m earlywarn.run JOB      (module earlywarn.run calls the stage's adapter in earlywarn.stages)
 # Adding a stage is its row, its adapter and its test; nothing here changes.
 
 for _st in pipeline.STAGES.values():
