@@ -53,6 +53,12 @@ def collection_strength(cfg: Mapping, col: Mapping) -> float:
     return float(col["strength"]) if "strength" in col else float(cfg["shift"]["strength"])
 
 
+def collection_resample(cfg: Mapping, col: Mapping) -> str:
+    """How often a collection's shift is drawn: its own ``resample`` (``episode``: one draw per
+    episode, a persistent occluder), else ``shift.resample`` (the one place this rule is written)."""
+    return str(col["resample"]) if "resample" in col else str(cfg["shift"]["resample"])
+
+
 def study_policy(cfg: Mapping) -> str:
     """The policy a study's results are filed under: the imported collections' ``source.policy``,
     else ``policy.backend``."""

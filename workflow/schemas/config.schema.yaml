@@ -235,6 +235,20 @@ properties:
             collections; a shard's config and so its fingerprint carry it)
           type: number
           exclusiveMinimum: 0
+        resample:
+          description: >-
+            this collection's shift redraw, instead of shift.resample: step (redrawn at every
+            step, the study's flickering occluder) or episode (one draw per episode: an occluder
+            that stays where it is); a shard's config and so its fingerprint and manifest carry it
+          type: string
+          enum: [step, episode]
+        preregistered:
+          description: >-
+            the collection is one of the held-out sets of paper_outputs/PREREGISTRATION.md:
+            earlywarn audit then checks that every shard of it was rolled out at a commit that
+            descends from the commit that added that file, and that the file has not changed
+            since the earliest such shard's commit (absent: false)
+          type: boolean
   shift:
     description: the visual shifts' common settings
     type: object

@@ -74,9 +74,11 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
     whose answer changes rerun when a collection's ``disagreement`` or ``fit.shift`` changes;
     a collection with ``placement: fresh`` sets ``env.placement: fresh`` (its resets are then
     placement seeds, :class:`~earlywarn.collect.env.LiberoEnv` reads the key); a collection with
-    its own ``strength`` sets ``shift.strength``."""
+    its own ``strength`` sets ``shift.strength``, one with its own ``resample`` sets
+    ``shift.resample`` (so a persistent-occluder shard's fingerprint and manifest differ from a
+    per-step one's)."""
     from earlywarn.collect.vector import n_envs
-    from earlywarn.config import collection_strength, subset
+    from earlywarn.config import collection_resample, collection_strength, subset
 
     keys = [k for k in CONFIG_KEYS if k in cfg] + (list(ONLINE_KEYS) if online(cfg) else [])
     out = subset(cfg, keys + (["rollout.envs"] if n_envs(cfg) != 1 else []))
@@ -88,6 +90,8 @@ def shard_config(cfg: Mapping, shift: str | None = None, seed: int | None = None
             out["env"]["placement"] = "fresh"   # read by LiberoEnv; absent = benchmark (older shards' bytes)
         if names and "strength" in cfg["collections"][names[0]] and "shift" in out:    # the strength sweep
             out["shift"]["strength"] = collection_strength(cfg, cfg["collections"][names[0]])
+        if names and "shift" in out:        # a collection's own resample (default: shift.resample)
+            out["shift"]["resample"] = collection_resample(cfg, cfg["collections"][names[0]])
     return out
 
 
