@@ -58,6 +58,14 @@ collections:
   sweep15: {seed: 11, resets: [20, 25], shifts: [occlusion], strength: 0.15, disagreement: [occlusion]}
   sweep25: {seed: 12, resets: [20, 25], shifts: [occlusion], strength: 0.25, disagreement: [occlusion]}
   sweep50: {seed: 13, resets: [20, 25], shifts: [occlusion], strength: 0.5,  disagreement: [occlusion]}
+  # the pre-registered held-out sets (paper_outputs/PREREGISTRATION.md: hypotheses H1-H4), on fresh
+  # placements no other collection, demonstration or DAgger round uses (3000-3239; demos 1000-1099,
+  # DAgger 1500-1509, fresh 2000-2001): 80 scenes per task with the per-step occluder, 40 with an
+  # occluder that stays where it is (one draw per episode), 40 clean. preregistered: earlywarn audit
+  # checks that every shard of them was rolled out after PREREGISTRATION.md was committed, unchanged since
+  preocc:     {seed: 20, resets: [3000, 3080], placement: fresh, shifts: [occlusion], preregistered: true}
+  prepersist: {seed: 21, resets: [3100, 3140], placement: fresh, shifts: [occlusion], resample: episode, preregistered: true}
+  preclean:   {seed: 22, resets: [3200, 3240], placement: fresh, shifts: [clean], preregistered: true}
 
 strength_sweep:               # fig_strength, tab_strength: success and the monitors' scores on successes per strength
   shift: occlusion
@@ -98,6 +106,10 @@ protocols:
   matched_reset: {fit: main, calibrate: main, evaluate: main}
   heldout:       {fit: main, calibrate: calib, evaluate: test}
   task_holdout:  {fit: main, calibrate: calib, evaluate: test}   # leave one task out (tab_task_holdout)
+  # the pre-registered tests (H1-H3 on the per-step occluder, H4 on the persistent one): fit and
+  # calibration as heldout, evaluation on the fresh held-out sets (tab_prereg and its protocols' tables)
+  prereg:            {fit: main, calibrate: calib, evaluate: preocc}
+  prereg_persistent: {fit: main, calibrate: calib, evaluate: prepersist}
 
 fit:
   shift: occlusion            # monitors are fitted on this shift's episodes (as the study did)

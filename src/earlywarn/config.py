@@ -31,7 +31,7 @@ def repo_path(path) -> Path:
     return p
 
 #: protocols whose fit / calibrate / evaluate partitions must share no episode, reset or seed
-DISJOINT_PROTOCOLS = ("heldout", "task_holdout")
+DISJOINT_PROTOCOLS = ("heldout", "task_holdout", "prereg", "prereg_persistent")
 #: the field's split protocols on one collection (seeded partitions, numbers averaged over seeds)
 FIELD_PROTOCOLS = ("seen", "unseen")
 

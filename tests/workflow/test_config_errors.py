@@ -125,7 +125,9 @@ def test_a_fresh_collection_and_a_benchmark_collection_may_share_numbers(work):
 def test_the_default_config_has_the_reference_scale(work):
     """config.yaml (issue 32): the five default tasks; main 20 scenes per task in clean and
     occlusion, test 20 others per task in every shift (100 episodes per condition), calib 10;
-    the strength sweep on held-out scenes; both monitors live; it plans every shard (no job runs)."""
+    the strength sweep on held-out scenes; both monitors live; the pre-registered held-out sets
+    (issue 44) on fresh placements no other collection, demonstration or DAgger round uses; it
+    plans every shard (no job runs)."""
     from offline_fixtures import ROOT
 
     from earlywarn.config import load_config
@@ -148,11 +150,30 @@ def test_the_default_config_has_the_reference_scale(work):
     assert r["monitors"] == ["logistic", "direction"]
     n_live = {k: len(tasks) * (c["resets"][1] - c["resets"][0]) for k, c in r["collections"].items()}
     assert n_live["noop"] >= 50 and n_live["hold_last"] >= 25 and n_live["abort"] >= 25
+    # the pre-registered held-out sets: fresh placements, 400 / 200 / 200 episodes over the five tasks
+    pre = {n: c for n, c in cols.items() if c.get("preregistered")}
+    assert set(pre) == {"preocc", "prepersist", "preclean"}
+    assert all(c["placement"] == "fresh" for c in pre.values())
+    assert per_condition["preocc"] >= 400 and cols["preocc"]["shifts"] == ["occlusion"]
+    assert per_condition["prepersist"] >= 200 and cols["prepersist"]["resample"] == "episode"
+    assert per_condition["preclean"] >= 200 and cols["preclean"]["shifts"] == ["clean"]
+    assert all(cols[n].get("strength", cfg["shift"]["strength"]) == 0.35 for n in ("preocc", "prepersist"))
+    used = [set(range(*c["resets"])) for n, c in cols.items() if c["placement"] == "fresh" and n not in pre]
+    used += [set(range(*cfg["demos"]["placements"])), set(range(*cfg["train"]["dagger"]["placements"]))]
+    used += [set(range(*r)) for r in cfg["demos"]["task_placements"].values()]
+    scenes = [set(range(*c["resets"])) for c in pre.values()]
+    assert all(not (a & b) for i, a in enumerate(scenes) for b in scenes[i + 1:] + used)
+    for proto, evaluate in (("prereg", "preocc"), ("prereg_persistent", "prepersist")):
+        assert cfg["protocols"][proto] == {"fit": "main", "calibrate": "calib", "evaluate": evaluate}
     res = snakemake(work, "-n", "--forceall", configfile=ROOT / "config.yaml", timeout=300)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-2000:]
     live = set(re.findall(r"results/rollouts/minivla/(\w+)/task(\d)/seed(\d+)_(noop|hold_last|abort)_(\w+)_Ldeepest", out))
     assert len(live) == 5 * 4 * 2                    # (noop x 2 shifts, hold_last, abort) x 5 tasks x 2 monitors
+    passive = set(re.findall(r"output: results/rollouts/minivla/(\w+)/task(\d)/seed(\d+)\n", out))
+    assert len(passive) == 70                        # 55 of the reference scale + 3 x 5 of the pre-registered sets
+    assert len({p for p in passive if int(p[2]) in (20, 21, 22)}) == 15
+    assert "paper_outputs/tab_prereg.tex" in out
 
 
 def test_a_shard_whose_layers_differ_is_named(tmp_path):

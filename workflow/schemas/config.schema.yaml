@@ -464,6 +464,16 @@ properties:
       task_holdout:
         description: as heldout, in leave-one-task-out folds
         $ref: "#/$defs/protocol"
+      prereg:
+        description: >-
+          the pre-registered test (paper_outputs/PREREGISTRATION.md, H1-H3): as heldout (three
+          disjoint collections), evaluated on the per-step occluder's fresh held-out set
+        $ref: "#/$defs/protocol"
+      prereg_persistent:
+        description: >-
+          the pre-registered test on the persistent occluder (H4): as prereg, evaluated on the
+          held-out set whose occluder is drawn once per episode
+        $ref: "#/$defs/protocol"
       seen:
         description: >-
           the field's seen-task protocol on one collection (fit, calibrate and evaluate name the

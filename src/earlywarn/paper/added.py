@@ -42,7 +42,8 @@ def adds(paired: pd.DataFrame, model: str, shift: str) -> list[str]:
 
 
 def tab_added_value(tab: pd.DataFrame, paired: pd.DataFrame, shift: str, spec: Mapping[str, str], K: int,
-                    level: float, draws: int, resample: str, degree: int, shift_label: str) -> str:
+                    level: float, draws: int, resample: str, degree: int, shift_label: str,
+                    label: str = "tab:added_value") -> str:
     """The table (module docstring) on the evaluate partition's ``shift`` episodes."""
     t = tab[(tab["group"] == "episodes") & (tab["shift"] == shift)]
     p = paired[paired["shift"] == shift]
@@ -75,4 +76,4 @@ def tab_added_value(tab: pd.DataFrame, paired: pd.DataFrame, shift: str, spec: M
            f"{100 * level:.0f}\\,\\% bootstrap intervals; bold and \\emph{{adds}} only where the interval lies above 0. MDD: the "
            f"smallest $\\Delta$ detectable at 80\\,\\% power from $\\Delta$'s standard error: where no advantage is shown, "
            f"any is below about this." + ntask)
-    return table(cap, "tab:added_value", "@{}lccccccl@{}", body, size="\\scriptsize", tabcolsep="3pt")
+    return table(cap, label, "@{}lccccccl@{}", body, size="\\scriptsize", tabcolsep="3pt")

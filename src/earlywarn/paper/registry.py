@@ -207,7 +207,17 @@ def _audit(ctx: Context, events: pd.DataFrame) -> dict:
 def _success(ctx: Context) -> str:
     events = ctx.frame("events")
     return tables.tab_success(events, list(ctx.cfg["collections"]), ctx.sources, ctx.shifts, _audit(ctx, events),
-                              ctx.cfg["collections"])
+                              ctx.cfg["collections"], _resample(ctx))
+
+
+def _resample(ctx: Context) -> str:
+    return str((ctx.cfg.get("shift") or {}).get("resample", "step"))
+
+
+def _proto_shifts(ctx: Context, proto: str) -> dict:
+    """The shift labels of ``proto``'s evaluation collection (persistent where it draws once per episode)."""
+    col = ctx.cfg["collections"][ctx.cfg["protocols"][proto]["evaluate"]]
+    return tables.persistent_shifts(ctx.shifts, col, _resample(ctx))
 
 
 def _detector_settings(ctx: Context):
@@ -419,7 +429,7 @@ WARNINGS_INPUTS = {"metrics": METRICS, "warnings": Input("warnings"), "online": 
 
 EVENTS_ALL = {"events": Input("events", "all")}
 DETECTOR_KEYS = ("labels.audit_file",) + pipeline.DETECTOR_KEYS
-register_output("tab_success", _success, EVENTS_ALL, keys=DETECTOR_KEYS)
+register_output("tab_success", _success, EVENTS_ALL, keys=DETECTOR_KEYS + ("shift.resample",))
 register_output("tab_detectors", _detectors, EVENTS_ALL, keys=DETECTOR_KEYS)
 register_output("episodes", _episodes, EVENTS_ALL, keys=DETECTOR_KEYS, exts=("csv",))
 register_output("tab_layer_performance", _layer_performance,
@@ -523,6 +533,83 @@ register_output("fig_score_traces", _score_traces,
                  "labels": Input("labels", "heldout")},
                 keys=("conformal.monitor", "conformal.figure_alpha", "warnings.percentile", "paper.transfer_layer"),
                 exts=("pdf", "png"), when=HELDOUT)
+
+
+# ---- the pre-registration's protocols (paper_outputs/PREREGISTRATION.md): tab_prereg, the verdicts
+# of H1-H4, and per protocol its headline tables (paired differences, time-matched, added value)
+def _paired_of(proto: str):
+    def write(ctx: Context) -> str:
+        p, labels = ctx.frame("paired"), ctx.frame("labels")
+        spec, b = ctx.spec(proto), ctx.cfg["bootstrap"]
+        ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
+        return tables.tab_paired(p, ctx.fit_shift, ctx.K, spec, b["level"], b["draws"], b["resample"],
+                                 _proto_shifts(ctx, proto), label=f"tab:paired_{proto}")
+    return write
+
+
+def _time_matched_of(proto: str):
+    def write(ctx: Context) -> str:
+        boot, labels = ctx.frame("bootstrap"), ctx.frame("labels")
+        spec, b = ctx.spec(proto), ctx.cfg["bootstrap"]
+        ctx.sources["all rows"] = tables.shards_of(labels, spec["evaluate"], [ctx.fit_shift])
+        layer = ctx.transfer_layer(ctx.layers(boot))
+        return tables.tab_time_matched(boot, layer, ctx.fit_shift, spec, b["level"], b["draws"],
+                                       _proto_shifts(ctx, proto), b["resample"], label=f"tab:time_matched_{proto}")
+    return write
+
+
+def _added_value_of(proto: str):
+    def write(ctx: Context) -> str:
+        from earlywarn.paper.added import tab_added_value
+
+        spec, b = ctx.spec(proto), ctx.cfg["bootstrap"]
+        ctx.sources["all rows"] = tables.shards_of(ctx.frame("labels"), spec["evaluate"], [ctx.fit_shift])
+        return tab_added_value(ctx.frame("added"), ctx.frame("added_paired"), ctx.fit_shift, spec, ctx.K, b["level"],
+                               b["draws"], b["resample"], int(ctx.cfg["added_value"]["degree"]),
+                               tables.shift_label(_proto_shifts(ctx, proto), ctx.fit_shift).lower(),
+                               label=f"tab:added_value_{proto}")
+    return write
+
+
+def _prereg(ctx: Context) -> str:
+    from earlywarn.paper.prereg import PROTOCOLS, tab_prereg
+
+    b = ctx.cfg["bootstrap"]
+    frames, specs = {}, {}
+    for proto, _ in PROTOCOLS:
+        if ctx.inputs.get(f"paired_{proto}"):
+            frames[proto] = (ctx.frame(f"paired_{proto}"), ctx.frame(f"added_{proto}"))
+            specs[proto] = ctx.spec(proto)
+            labels = ctx.frame(f"labels_{proto}")
+            ctx.sources[proto] = tables.shards_of(labels, specs[proto]["evaluate"], [ctx.fit_shift])
+    return tab_prereg(frames, ctx.fit_shift, specs, b["level"], b["draws"], b["resample"],
+                      tables.shift_label(ctx.shifts, ctx.fit_shift).lower())
+
+
+def _prereg_protocols() -> tuple[str, ...]:
+    from earlywarn.paper.prereg import PROTOCOLS
+
+    return tuple(p for p, _ in PROTOCOLS)
+
+
+for _proto in _prereg_protocols():
+    _when = (lambda p: lambda cfg: p in cfg["protocols"])(_proto)
+    register_output(f"tab_paired_{_proto}", _paired_of(_proto),
+                    {"paired": Input("paired", _proto), "labels": Input("labels", _proto)},
+                    keys=("bootstrap", "shift.resample"), caption="tab_paired.rst", when=_when)
+    register_output(f"tab_time_matched_{_proto}", _time_matched_of(_proto),
+                    {"bootstrap": Input("bootstrap", _proto), "labels": Input("labels", _proto)},
+                    keys=("bootstrap", "paper.transfer_layer", "shift.resample"), caption="tab_time_matched.rst",
+                    when=_when)
+    register_output(f"tab_added_value_{_proto}", _added_value_of(_proto),
+                    {"added": Input("added", _proto), "added_paired": Input("added_paired", _proto),
+                     "labels": Input("labels", _proto)},
+                    keys=("bootstrap", "added_value", "shift.resample"), caption="tab_added_value.rst", when=_when)
+register_output("tab_prereg", _prereg,
+                {k: v for p in _prereg_protocols() for k, v in
+                 ((f"paired_{p}", Input("paired", p, optional=True)), (f"added_{p}", Input("added_paired", p, optional=True)),
+                  (f"labels_{p}", Input("labels", p, optional=True)))},
+                keys=("bootstrap",), when=lambda cfg: "prereg" in cfg["protocols"])
 
 
 def _external_frames(ctx: Context, stage: str) -> dict:

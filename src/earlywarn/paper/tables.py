@@ -69,6 +69,26 @@ def shift_label(shifts: Mapping[str, str] | None, name: str) -> str:
     return (shifts or {}).get(name, name)
 
 
+#: what a condition's label adds when its shift is drawn once per episode (resample: episode)
+PERSISTENT = " (persistent: one draw per episode)"
+
+
+def condition_label(shifts: Mapping[str, str] | None, name: str, col: Mapping | None = None,
+                    resample: str = "step") -> str:
+    """:func:`shift_label` of a collection's shift, marked persistent when the collection's
+    ``resample`` (else ``resample``, the config's shift.resample) is ``episode`` and the shift is
+    not clean: a persistent occluder is another condition than the per-step one."""
+    lab = shift_label(shifts, name)
+    if name != "clean" and str((col or {}).get("resample", resample)) == "episode":
+        lab += PERSISTENT
+    return lab
+
+
+def persistent_shifts(shifts: Mapping[str, str] | None, col: Mapping | None, resample: str = "step") -> dict:
+    """``shifts`` with every shifted label of collection ``col`` marked as :func:`condition_label` does."""
+    return {k: condition_label(shifts, k, col, resample) for k in (shifts or {})}
+
+
 def kinds_in(df: pd.DataFrame | None, sweep_only: bool = True) -> list[str]:
     """Registered monitor kinds with rows in ``df`` (a metrics/bootstrap/warnings table), in
     registry order; by default only those fitted at every layer (the layer tables' monitors;
@@ -138,12 +158,14 @@ def events_shards(events: pd.DataFrame, collection: str | None = None, shifts: S
 
 def tab_success(events: pd.DataFrame, collections: Sequence[str], sources: dict,
                 shifts: Mapping[str, str] | None = None, audit: Mapping | None = None,
-                specs: Mapping[str, Mapping] | None = None) -> str:
+                specs: Mapping[str, Mapping] | None = None, resample: str = "step") -> str:
     """Successful episodes per (collection, shift) of the events tables (episodes an audit
     called ``not_failure`` left out); shifts in the order of ``shifts``, then any other recorded
     shift by name. ``audit`` (see :func:`audit_note`) says in the caption how many episodes a
     person reviewed; ``specs`` (the config's collections) gives each collection's scenes:
-    benchmark init states, or fresh placements no demonstration used."""
+    benchmark init states, or fresh placements no demonstration used, and its shift redraw (a
+    collection drawn once per episode, its own ``resample`` or ``resample`` = shift.resample,
+    is labelled persistent: :func:`condition_label`)."""
     eps = events[~events["excluded"].astype(bool)] if "excluded" in events.columns else events
     body = ["Collection & Seed & Scenes & Condition & Successful episodes & Success rate \\\\", "\\midrule"]
     first = True
@@ -159,7 +181,8 @@ def tab_success(events: pd.DataFrame, collections: Sequence[str], sources: dict,
             g = e[e["shift"] == shift]
             k, n = int(g["success"].sum()), len(g)
             scenes = scenes_label((specs or {}).get(c)) if i == 0 else ""
-            body.append(f"{c if i == 0 else ''} & {seed if i == 0 else ''} & {scenes} & {shift_label(shifts, shift)} & "
+            cond = condition_label(shifts, shift, (specs or {}).get(c), resample)
+            body.append(f"{c if i == 0 else ''} & {seed if i == 0 else ''} & {scenes} & {cond} & "
                         f"{k}/{n} & {rate(k, n)} \\\\")
             sources[f"{c}/{shift}"] = events_shards(events, c, [shift])
     n_tasks = eps["task_id"].nunique()
@@ -679,7 +702,7 @@ def delta_cell(r) -> str:
 
 
 def tab_paired(paired: pd.DataFrame, shift: str, K: int, spec: Mapping[str, str], level: float, draws: int,
-               resample: str, shifts: Mapping[str, str] | None = None) -> str:
+               resample: str, shifts: Mapping[str, str] | None = None, label: str = "tab:paired") -> str:
     """Paired differences (headline monitor − baseline) on the same bootstrap draws, held out on
     ``shift``: one row per (monitor, baseline), one column per variant of
     :data:`PAIRED_VARIANTS`; bold where the interval lies above 0 (the only case a table may call
@@ -712,7 +735,7 @@ def tab_paired(paired: pd.DataFrame, shift: str, K: int, spec: Mapping[str, str]
            "$t_q = \\mathrm{round}((T_{\\min} - 1)\\,q)$, $T_{\\min}$ its task's shortest successful fitting episode "
            "(early: $q = 0.25$); within-task: the same per task, averaged. Bold: the interval lies above 0, the "
            "monitor beats the baseline; otherwise the data do not show it.")
-    return table(cap, "tab:paired", "@{}ll" + "c" * len(PAIRED_VARIANTS) + "@{}", body, size="\\scriptsize",
+    return table(cap, label, "@{}ll" + "c" * len(PAIRED_VARIANTS) + "@{}", body, size="\\scriptsize",
                  tabcolsep="2.5pt")
 
 
@@ -728,7 +751,8 @@ def time_matched_kinds(boot: pd.DataFrame, layer: int) -> list[tuple[str, int]]:
 
 
 def tab_time_matched(boot: pd.DataFrame, layer: int, shift: str, spec: Mapping[str, str], level: float,
-                     draws: int, shifts: Mapping[str, str] | None = None, resample: str = "stratified") -> str:
+                     draws: int, shifts: Mapping[str, str] | None = None, resample: str = "stratified",
+                     label: str = "tab:time_matched") -> str:
     """Time-matched, episode-level ROC-AUC of every monitor held out on ``shift``, with intervals:
     early detection (q = 0.25), q = 0.5 and q = 1 pooled over the tasks, and early and q = 1
     within each task, averaged (``fig_time_matched`` draws every q)."""
@@ -764,7 +788,7 @@ def tab_time_matched(boot: pd.DataFrame, layer: int, shift: str, spec: Mapping[s
            "fitting collection (SAFE's time quantiles; early: $q = 0.25$). Failed and successful episodes of a task are "
            "compared at the same step; elapsed time alone is not at 0.5 when pooled over tasks, because $T_{\\min}$, "
            "and so $t_q$, differs by task (the step index's row)." + within + " " + interval_note(level, draws, resample))
-    return table(cap, "tab:time_matched", "@{}ll" + "c" * len(cols) + "@{}", body, size="\\scriptsize",
+    return table(cap, label, "@{}ll" + "c" * len(cols) + "@{}", body, size="\\scriptsize",
                  tabcolsep="3pt")
 
 
