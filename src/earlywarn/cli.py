@@ -9,8 +9,13 @@ every offline stage) back to the trace shards, checks each shard's ``manifest.js
 imported shard, the source files its manifest names, against their sha256) and (with
 ``--shards``) every file of the shard against the manifest's checksums and the trace contract
 (:func:`earlywarn.traces.contract.shard_problems`: every column of every file, one line per
-problem), and prints which trace shards the numbers (and, for tables, each row) came from. Exit status 0 when everything
-matches, 1 when something changed or is missing, 2 when there is no provenance record.
+problem), and prints which trace shards the numbers (and, for tables, each row) came from. For
+the shards of a pre-registered collection (``collections.<name>.preregistered``) it also checks the
+pre-registration's order in git (:mod:`earlywarn.preregistration`: the commit that added
+``paper_outputs/PREREGISTRATION.md`` is an ancestor of the shard's commit, and the file has not
+changed since; one ``PREREG`` line per failing shard). Exit status 0 when everything
+matches, 1 when something changed or is missing (or the order is broken), 2 when there is no
+provenance record.
 
 ``earlywarn runtimes`` reads the rules' benchmark files (``logs/benchmark/<rule>/<job>.tsv``) of a
 study run and prints the wall time per stage, the job and CPU time, peak memory and the cost per
@@ -56,6 +61,7 @@ class Audit:
         self.checked: set[tuple[str, str]] = set()
         self.shards: set[str] = set()
         self.checked_shards: set[str] = set()
+        self.shard_dirs: dict[str, Path] = {}
 
     def say(self, status: str, what: str) -> None:
         print(f"{status:8s} {what}", file=self.out)
@@ -82,6 +88,7 @@ class Audit:
         from earlywarn.traces.contract import shard_problems
 
         self.shards.add(label)
+        self.shard_dirs[label] = Path(shard_dir)
         man = shard_dir / "manifest.json"
         if man.is_file():          # an imported shard: the source files it was read from
             for f, h in sorted(json.loads(man.read_text()).get("source", {}).get("files", {}).items()):
@@ -143,12 +150,47 @@ def audit(path: str | Path, out=sys.stdout, check_shards: bool = False) -> int:
     print(f"shards   the numbers come from {len(a.shards)} trace shard(s):", file=out)
     for s in sorted(a.shards):
         print(f"           {s}", file=out)
+    prereg = prereg_problems(a, rec)
+    for p in prereg:
+        print(f"PREREG   {p}", file=out)
     if a.problems:
         print(f"audit: {len(a.problems)} problem(s): the output no longer matches its inputs; "
               f"rebuild it with snakemake {path}", file=out)
         return 1
+    if prereg:
+        print(f"audit: {len(prereg)} shard(s) of pre-registered collections break the pre-registration's order "
+              f"(earlywarn.preregistration)", file=out)
+        return 1
     print("audit: every recorded input still matches", file=out)
     return 0
+
+
+def prereg_problems(a: Audit, rec: dict | None) -> list[str]:
+    """:func:`earlywarn.preregistration.problems` for the shards the audit reached: the collections
+    of the output's recorded config (else the working directory's config), the git repository of
+    the working directory."""
+    import subprocess
+
+    from earlywarn import preregistration
+
+    cols = ((rec or {}).get("config") or {}).get("collections")
+    if cols is None:
+        try:
+            from earlywarn.config import load_config
+
+            cols = load_config()["collections"]
+        except Exception:          # no config to read: nothing is marked pre-registered
+            cols = {}
+    if not preregistration.preregistered_seeds(cols):
+        return []
+    manifests = {}
+    for label, d in a.shard_dirs.items():
+        man = d / "manifest.json"
+        if man.is_file():
+            manifests[label] = json.loads(man.read_text())
+    top = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True)
+    repo = top.stdout.strip() if top.returncode == 0 else str(Path.cwd())
+    return preregistration.problems(manifests, cols, repo)
 
 
 def version() -> str:
