@@ -106,3 +106,18 @@ def test_fails_when_there_is_no_preregistration_and_ignores_other_collections(re
 def test_problems_names_each_shard():
     assert preregistration.preregistered_seeds(COLS) == {20: "preocc"}
     assert preregistration.problems({"a": {"seed": 7}}, COLS, ".") == []
+
+
+def test_the_scene_leak_check_covers_the_preregistered_sets():
+    """As for fresh: demonstrations (or DAgger rounds) on a pre-registered set's placement seeds
+    are refused at parse time."""
+    from earlywarn.config import ConfigError, load_config
+
+    cfg = load_config()
+    assert {n for n, c in cfg["collections"].items() if c.get("preregistered")} == {"preocc", "prepersist", "preclean"}
+    for name in ("preocc", "prepersist", "preclean"):
+        lo = cfg["collections"][name]["resets"][0]
+        with pytest.raises(ConfigError, match=f"overlaps collections.{name}.resets"):
+            load_config(overrides={"demos": {"placements": [lo, lo + 5]}})
+        with pytest.raises(ConfigError, match=f"overlaps collections.{name}.resets"):
+            load_config(overrides={"train": {"dagger": {"rounds": 1, "placements": [lo + 1, lo + 2]}}})
