@@ -46,3 +46,21 @@ def test_an_override_naming_its_own_collections_drops_the_bases_responses_and_sw
     own = {"collections": {"quick": {"seed": 1}}, "strength_sweep": {"collections": ["quick"]}}
     assert layer(base, own)["strength_sweep"] == {"shift": "occlusion", "collections": ["quick"], "protocol": "heldout"}
     assert layer(base, {"labels": {"horizon_k": 20}})["strength_sweep"]["collections"] == ["sweep15"]
+
+
+def test_a_configfile_with_its_own_collections_keeps_only_the_protocols_it_can_run():
+    """config.yaml's pre-registered protocols evaluate collections a smaller study lacks: a
+    --configfile that sets collections but not protocols keeps the protocols whose collections
+    it has; one that names none of them keeps them all (the config check then names the key)."""
+    from earlywarn.config import layer
+
+    base = {"collections": {"main": {}, "calib": {}, "test": {}, "preocc": {}},
+            "protocols": {"heldout": {"fit": "main", "calibrate": "calib", "evaluate": "test"},
+                          "prereg": {"fit": "main", "calibrate": "calib", "evaluate": "preocc"}}}
+    out = layer(base, {"collections": {"main": {}, "calib": {}, "test": {}}})
+    assert list(out["protocols"]) == ["heldout"]
+    out = layer(base, {"collections": {"other": {}}})
+    assert list(out["protocols"]) == ["heldout", "prereg"]
+    out = layer(base, {"collections": {"main": {}}, "protocols": {"x": {"fit": "main", "calibrate": "main",
+                                                                       "evaluate": "main"}}})
+    assert list(out["protocols"]) == ["x"]

@@ -487,11 +487,20 @@ def layer(base: Mapping, over: Mapping) -> dict:
     the maps of :data:`REPLACED`, which ``over`` replaces wholesale when it sets them. An
     ``over`` that sets ``collections`` or ``protocols`` but not ``responses`` turns the
     online-response rollouts off, and one that sets them but not ``strength_sweep`` the strength
-    sweep (a smaller study names its own: both name collections and a protocol)."""
+    sweep (a smaller study names its own: both name collections and a protocol). One that sets
+    ``collections`` but not ``protocols`` keeps the base's protocols whose collections it still
+    has (config.yaml's pre-registered protocols evaluate collections a smaller study does not
+    have); where none is left, all of them stay, and the config check names the missing one."""
     out = deep_merge(dict(base), {k: v for k, v in over.items() if k not in REPLACED})
     for k in REPLACED:
         if k in over:
             out[k] = copy.deepcopy(over[k])
+    if "collections" in over and "protocols" not in over and isinstance(out.get("protocols"), Mapping):
+        cols = over["collections"] or {}
+        kept = {p: spec for p, spec in out["protocols"].items()
+                if all((spec or {}).get(r) in cols for r in ("fit", "calibrate", "evaluate"))}
+        if kept:
+            out["protocols"] = kept
     if ("protocols" in over or "collections" in over) and "responses" not in over and "responses" in out:
         out["responses"] = {**out["responses"], "collections": {}}
     if ("protocols" in over or "collections" in over) and "strength_sweep" not in over and "strength_sweep" in out:
