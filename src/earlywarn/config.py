@@ -31,7 +31,7 @@ def repo_path(path) -> Path:
     return p
 
 #: protocols whose fit / calibrate / evaluate partitions must share no episode, reset or seed
-DISJOINT_PROTOCOLS = ("heldout", "task_holdout")
+DISJOINT_PROTOCOLS = ("heldout", "task_holdout", "prereg", "prereg_persistent")
 #: the field's split protocols on one collection (seeded partitions, numbers averaged over seeds)
 FIELD_PROTOCOLS = ("seen", "unseen")
 
@@ -51,6 +51,12 @@ def collection_strength(cfg: Mapping, col: Mapping) -> float:
     """The shift strength of a collection's rollouts: its own ``strength`` (the strength sweep's
     collections), else ``shift.strength`` (the one place this rule is written)."""
     return float(col["strength"]) if "strength" in col else float(cfg["shift"]["strength"])
+
+
+def collection_resample(cfg: Mapping, col: Mapping) -> str:
+    """How often a collection's shift is drawn: its own ``resample`` (``episode``: one draw per
+    episode, a persistent occluder), else ``shift.resample`` (the one place this rule is written)."""
+    return str(col["resample"]) if "resample" in col else str(cfg["shift"]["resample"])
 
 
 def study_policy(cfg: Mapping) -> str:
@@ -481,11 +487,20 @@ def layer(base: Mapping, over: Mapping) -> dict:
     the maps of :data:`REPLACED`, which ``over`` replaces wholesale when it sets them. An
     ``over`` that sets ``collections`` or ``protocols`` but not ``responses`` turns the
     online-response rollouts off, and one that sets them but not ``strength_sweep`` the strength
-    sweep (a smaller study names its own: both name collections and a protocol)."""
+    sweep (a smaller study names its own: both name collections and a protocol). One that sets
+    ``collections`` but not ``protocols`` keeps the base's protocols whose collections it still
+    has (config.yaml's pre-registered protocols evaluate collections a smaller study does not
+    have); where none is left, all of them stay, and the config check names the missing one."""
     out = deep_merge(dict(base), {k: v for k, v in over.items() if k not in REPLACED})
     for k in REPLACED:
         if k in over:
             out[k] = copy.deepcopy(over[k])
+    if "collections" in over and "protocols" not in over and isinstance(out.get("protocols"), Mapping):
+        cols = over["collections"] or {}
+        kept = {p: spec for p, spec in out["protocols"].items()
+                if all((spec or {}).get(r) in cols for r in ("fit", "calibrate", "evaluate"))}
+        if kept:
+            out["protocols"] = kept
     if ("protocols" in over or "collections" in over) and "responses" not in over and "responses" in out:
         out["responses"] = {**out["responses"], "collections": {}}
     if ("protocols" in over or "collections" in over) and "strength_sweep" not in over and "strength_sweep" in out:

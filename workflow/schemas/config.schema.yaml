@@ -235,6 +235,20 @@ properties:
             collections; a shard's config and so its fingerprint carry it)
           type: number
           exclusiveMinimum: 0
+        resample:
+          description: >-
+            this collection's shift redraw, instead of shift.resample: step (redrawn at every
+            step, the study's flickering occluder) or episode (one draw per episode: an occluder
+            that stays where it is); a shard's config and so its fingerprint and manifest carry it
+          type: string
+          enum: [step, episode]
+        preregistered:
+          description: >-
+            the collection is one of the held-out sets of paper_outputs/PREREGISTRATION.md:
+            earlywarn audit then checks that every shard of it was rolled out at a commit that
+            descends from the commit that added that file, and that the file has not changed
+            since the earliest such shard's commit (absent: false)
+          type: boolean
   shift:
     description: the visual shifts' common settings
     type: object
@@ -449,6 +463,16 @@ properties:
         $ref: "#/$defs/protocol"
       task_holdout:
         description: as heldout, in leave-one-task-out folds
+        $ref: "#/$defs/protocol"
+      prereg:
+        description: >-
+          the pre-registered test (paper_outputs/PREREGISTRATION.md, H1-H3): as heldout (three
+          disjoint collections), evaluated on the per-step occluder's fresh held-out set
+        $ref: "#/$defs/protocol"
+      prereg_persistent:
+        description: >-
+          the pre-registered test on the persistent occluder (H4): as prereg, evaluated on the
+          held-out set whose occluder is drawn once per episode
         $ref: "#/$defs/protocol"
       seen:
         description: >-
