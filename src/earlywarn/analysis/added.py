@@ -161,7 +161,7 @@ def added_value_scores(traces, labels: pd.DataFrame, split: Mapping, layers: Seq
             kept = True
             if name == CLOCK:
                 clock_cv = cv
-            elif a.get("select_x", True) and CLOCK in ev and not cv > clock_cv:
+            elif a["select_x"] and not cv > clock_cv:
                 kept = False          # X did not beat the clock in cross-validation: its weight is 0
             ev[name] = model.decision_function((Xe - mean) / scale) if kept else ev[CLOCK].to_numpy()
             fits.append({"fold": fold["name"], "model": name, "C": C, "rows": len(y), "p": Xf.shape[1],

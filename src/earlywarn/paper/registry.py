@@ -489,7 +489,7 @@ def _added_value(ctx: Context) -> str:
     return tab_added_value(ctx.frame("added"), ctx.frame("added_paired"), ctx.fit_shift, spec, ctx.K, b["level"],
                            b["draws"], b["resample"], int(ctx.cfg["added_value"]["degree"]),
                            tables.shift_label(ctx.shifts, ctx.fit_shift).lower(),
-                           bool(ctx.cfg["added_value"].get("select_x", True)))
+                           bool(ctx.cfg["added_value"]["select_x"]))
 
 
 def _aligned_figure(ctx: Context) -> None:
@@ -568,7 +568,7 @@ def _added_value_of(proto: str):
         return tab_added_value(ctx.frame("added"), ctx.frame("added_paired"), ctx.fit_shift, spec, ctx.K, b["level"],
                                b["draws"], b["resample"], int(ctx.cfg["added_value"]["degree"]),
                                tables.shift_label(_proto_shifts(ctx, proto), ctx.fit_shift).lower(),
-                               bool(ctx.cfg["added_value"].get("select_x", True)), label=f"tab:added_value_{proto}")
+                               bool(ctx.cfg["added_value"]["select_x"]), label=f"tab:added_value_{proto}")
     return write
 
 
