@@ -252,7 +252,7 @@ def main(argv=None) -> int:
               + "; ".join(f"{n}: median {statistics.median(f):.3f} s, max {max(f):.3f} s, "
                           f"total {sum(f):.2f} s" for (n, *_), f in zip(studies, fulls)), "",
               "Physical ranges the quick study's real shards span (the contract's bounds: "
-              f"workspace {contract.WORKSPACE}, |finger| ≤ {contract.FINGER_LIMIT}, quaternion within "
+              f"end effector {contract.WORKSPACE}, objects {contract.OBJECT_BOX}, |finger| ≤ {contract.FINGER_LIMIT}, quaternion within "
               f"{contract.QUAT_TOL} of unit norm, distances in [0, {contract.DIST_MAX}]):", "",
               "| column | min | max |", "| --- | --- | --- |"]
     lines += [f"| {c} | {lo:.6g} | {hi:.6g} |" for c, lo, hi in rng]

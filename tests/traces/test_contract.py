@@ -390,3 +390,25 @@ def test_schemas_the_writer_uses_come_from_the_declaration():
                                           and contract.ROLLOUT in c.kinds]
     assert shard.world_schema(WORLD_SPEC).names == ["row"] + contract.world_columns(WORLD_SPEC)
     assert set(shard.OPTIONAL_STEP_FIELDS) >= set(contract.ROBOT_STATE_COLS)
+
+
+def test_an_object_thrown_far_by_the_simulation_passes_and_garbage_does_not(tmp_path):
+    """A contact instability can throw an object far from the table: in the decisive study's first
+    shards a task-0 butter went 20 m up and landed 15 m away (a real trace the former ±3 m box
+    refused). Such a world row passes (its goal distances too); a position of 1e6 m does not."""
+    shard = _rollout(tmp_path)
+    tab = pq.read_table(shard / WORLD)
+    obj = next(c[len("pos_"):-len("_x")] for c in tab.column_names if c.startswith("pos_") and c.endswith("_x"))
+    term_dist = next(c for c in tab.column_names if c.endswith("_dist"))
+    thrown = tab
+    for axis, value in (("x", 15.5), ("y", 3.2), ("z", 20.2)):
+        thrown = _replace(thrown, f"pos_{obj}_{axis}", _set(thrown[f"pos_{obj}_{axis}"], 5, value))
+    thrown = _replace(thrown, term_dist, _set(thrown[term_dist], 5, 25.3))
+    pq.write_table(thrown, shard / WORLD)
+    _rehash(shard, WORLD)
+    assert list(contract.shard_problems(shard)) == []
+    garbage = _replace(thrown, f"pos_{obj}_x", _set(thrown[f"pos_{obj}_x"], 7, 1e6))
+    pq.write_table(garbage, shard / WORLD)
+    _rehash(shard, WORLD)
+    (line,) = list(contract.shard_problems(shard))
+    assert f"column pos_{obj}_x is 1e+06" in line and "objects' box" in line and "row 7" in line, line

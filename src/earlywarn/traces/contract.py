@@ -51,20 +51,24 @@ EPISODES, STEPS, WORLD, FRAMES, MANIFEST = ("episodes.parquet", "steps.parquet",
                                             "frames.parquet", "manifest.json")
 ACTIVATIONS = "activations/L{layer:02d}.npy"
 
-# -- physical bounds (generous: every real LIBERO shard lies well inside them) ------------------
+# -- physical bounds (generous: they catch garbage, a unit error or a corrupted float, not physics) -
 #: LIBERO's world frame (m): the floor is z = 0; in the quick study's real shards (task 4) the end
-#: effector stays within x -0.14..0.17, y -0.60..0.46, z 0.45..0.70 and the objects within
-#: x -0.22..0.12, y -0.33..0.40, z 0.43..0.57 (benchmarks/results/trace_checks.md). The box holds
-#: the end effector and every object of any LIBERO-10 scene, one knocked onto the floor included,
-#: with metres of margin.
+#: effector stays within x -0.14..0.17, y -0.60..0.46, z 0.45..0.70 (benchmarks/results/trace_checks.md).
+#: The end effector's box holds the Panda's reach (0.855 m from its base) with metres of margin.
 WORKSPACE = {"x": (-3.0, 3.0), "y": (-3.0, 3.0), "z": (-0.5, 3.0)}
+#: An object's body is wherever the simulation puts it, which is not always near the table: a
+#: contact instability can throw one far (in the decisive study's first shards a task-0 butter was
+#: launched 20 m up and landed 15 m away, minivla/occlusion/t0/s21/r3137 from t = 264, a real
+#: trace that the workspace box above refused). The objects' box only rules out garbage.
+OBJECT_BOX = {"x": (-100.0, 100.0), "y": (-100.0, 100.0), "z": (-100.0, 100.0)}
 #: |finger joint| (m): each Panda finger slides 0 .. 0.04 m (robot0_gripper_qpos: + for the left
 #: finger, - for the right), with margin for MuJoCo's soft joint limits
 FINGER_LIMIT = 0.05
 #: | |q| - 1 | of robosuite's end-effector quaternion (unit norm, stored as float32)
 QUAT_TOL = 0.01
-#: a goal term's distance left and the hand's reach (m, or rad for a hinge: at most 2π)
-DIST_MAX = 10.0
+#: a goal term's distance left and the hand's reach (m, or rad for a hinge: at most 2π): at most
+#: the objects' box's diagonal (an object thrown far away keeps a finite distance to its goal)
+DIST_MAX = 350.0
 
 
 class TraceError(ValueError):
@@ -166,9 +170,12 @@ class Rule:
 
 
 def _pos(name: str, axis: str, what: str, family: str = "", required: bool = True) -> Column:
-    lo, hi = WORKSPACE[axis]
+    """A position column: the end effector's in :data:`WORKSPACE`, an object's (``family``
+    "objects") in :data:`OBJECT_BOX`."""
+    box, why = (OBJECT_BOX, "the objects' box") if family == "objects" else (WORKSPACE, "the workspace")
+    lo, hi = box[axis]
     return Column(name, ("float32",), f"{what} position {axis}", family=family, required=required, unit="m",
-                  lo=lo, hi=hi, why="the workspace")
+                  lo=lo, hi=hi, why=why)
 
 
 _EID_DOC = "the study-wide episode id (`{policy}/{shift}/t{task}/s{seed}/r{reset:02d}` for a rollout)"
